@@ -1,0 +1,203 @@
+"""Plant models ``x+ = f(r, x) + g(r, x) u`` written once in CasADi symbols.
+
+A user describes a plant by a Python function ``dynamics(x, r) -> (f, g)`` of
+CasADi symbols and the boxes of state, input and uncertain parameter. Every
+Jacobian the package needs (``A = ∂x+/∂x``, ``B = ∂x+/∂u``) is CasADi's exact
+one; nothing is differentiated by hand or by finite differences.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import casadi as ca
+import numpy as np
+
+from .errors import ModelError
+
+__all__ = ["Model", "load_model"]
+
+
+def _as_box(box, name: str) -> np.ndarray:
+    arr = np.asarray(box, dtype=float)
+    if arr.ndim != 2 or arr.shape[1] != 2 or arr.shape[0] < 1:
+        raise ModelError(f"{name} must be a list of [low, high] pairs, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)) or np.any(arr[:, 0] >= arr[:, 1]):
+        raise ModelError(f"{name} must have finite bounds with low < high, got {arr.tolist()}")
+    return arr
+
+
+@dataclass(frozen=True)
+class Model:
+    """A discrete-time control-affine plant with a boxed uncertain parameter.
+
+    Parameters
+    ----------
+    dynamics : callable
+        ``dynamics(x, r) -> (f, g)`` with ``x`` an ``n``-vector and ``r`` an
+        ``l``-vector of CasADi ``SX`` symbols; ``f`` is ``n x 1`` and ``g`` is
+        ``n x m`` so that ``x+ = f + g u``.
+    state_box : array_like, shape (n, 2)
+        Lower and upper bound of each state (the set 𝒳).
+    input_box : array_like, shape (m, 2)
+        Lower and upper bound of each input (the set 𝒰).
+    parameter_box : array_like, shape (l, 2)
+        Lower and upper bound of each uncertain parameter (the box ℛ).
+    dt : float
+        Sampling time of the discretisation, in ``time_unit``.
+    name : str
+        Short name of the plant.
+    state_names, input_names, parameter_names : list of str, optional
+        Labels used in reports; default ``x1, x2, …``, ``u1, …``, ``r1, …``.
+    time_unit : str
+        Unit of ``dt`` for reports.
+    source_hash : str
+        Hash of the model's source; part of the key of a saved metric.
+    """
+
+    dynamics: Callable
+    state_box: np.ndarray
+    input_box: np.ndarray
+    parameter_box: np.ndarray
+    dt: float
+    name: str = "plant"
+    state_names: list = field(default_factory=list)
+    input_names: list = field(default_factory=list)
+    parameter_names: list = field(default_factory=list)
+    time_unit: str = "s"
+    source_hash: str = ""
+
+    def __post_init__(self):
+        put = object.__setattr__
+        put(self, "state_box", _as_box(self.state_box, "state_box"))
+        put(self, "input_box", _as_box(self.input_box, "input_box"))
+        put(self, "parameter_box", _as_box(self.parameter_box, "parameter_box"))
+        if not (np.isfinite(self.dt) and self.dt > 0):
+            raise ModelError(f"dt must be a positive number, got {self.dt}")
+        n, m, l = self.n, self.m, self.l
+        for attr, count, stem in (("state_names", n, "x"), ("input_names", m, "u"),
+                                  ("parameter_names", l, "r")):
+            names = list(getattr(self, attr)) or [f"{stem}{i + 1}" for i in range(count)]
+            if len(names) != count:
+                raise ModelError(f"{attr} has {len(names)} entries, expected {count}")
+            put(self, attr, names)
+        x, u, r = ca.SX.sym("x", n), ca.SX.sym("u", m), ca.SX.sym("r", l)
+        try:
+            f, g = self.dynamics(x, r)
+            f, g = ca.SX(f), ca.SX(g)
+        except Exception as exc:  # the user's function failed on symbols
+            raise ModelError(f"model {self.name!r}: dynamics(x, r) failed: {exc}") from exc
+        if f.shape != (n, 1):
+            raise ModelError(f"model {self.name!r}: f has shape {f.shape}, expected ({n}, 1)")
+        if g.shape != (n, m):
+            raise ModelError(f"model {self.name!r}: g has shape {g.shape}, expected ({n}, {m})")
+        x_next = f + ca.mtimes(g, u)
+        put(self, "_step", ca.Function("step", [x, u, r], [x_next], ["x", "u", "r"], ["x_next"]))
+        put(self, "_linear", ca.Function(
+            "linearisation", [x, u, r],
+            [x_next, ca.jacobian(x_next, x), ca.jacobian(x_next, u)],
+            ["x", "u", "r"], ["x_next", "A", "B"]))
+
+    @property
+    def n(self) -> int:
+        """Number of states."""
+        return self.state_box.shape[0]
+
+    @property
+    def m(self) -> int:
+        """Number of inputs."""
+        return self.input_box.shape[0]
+
+    @property
+    def l(self) -> int:  # noqa: E743 - the paper's symbol
+        """Number of uncertain parameters (ℓ in the paper)."""
+        return self.parameter_box.shape[0]
+
+    @property
+    def step(self) -> ca.Function:
+        """CasADi Function ``(x, u, r) -> x+``."""
+        return self._step
+
+    @property
+    def linearisation(self) -> ca.Function:
+        """CasADi Function ``(x, u, r) -> (x+, A, B)`` with exact Jacobians."""
+        return self._linear
+
+    def affine_in_parameter(self) -> bool:
+        """Whether ``A`` and ``B`` are affine in ``r`` (their Hessian in ``r`` is zero).
+
+        Checked symbolically; when true, a condition that is convex in ``(A, B)``
+        holds on the whole parameter box once it holds at the box's vertices.
+        """
+        x, u, r = ca.SX.sym("x", self.n), ca.SX.sym("u", self.m), ca.SX.sym("r", self.l)
+        _, A, B = self._linear(x, u, r)
+        AB = ca.vec(ca.horzcat(A, B))
+        second = ca.jacobian(ca.jacobian(AB, r), r)
+        return second.nnz() == 0 or _zero_everywhere(second, (x, u, r), self)
+
+    def contains_state(self, x, tol: float = 0.0) -> bool:
+        """Whether ``x`` lies in the state box (with tolerance ``tol``)."""
+        return _inside(x, self.state_box, tol)
+
+    def contains_parameter(self, r, tol: float = 0.0) -> bool:
+        """Whether ``r`` lies in the parameter box (with tolerance ``tol``)."""
+        return _inside(r, self.parameter_box, tol)
+
+    def clip_input(self, u) -> np.ndarray:
+        """``u`` saturated to the input box."""
+        return np.clip(np.asarray(u, dtype=float), self.input_box[:, 0], self.input_box[:, 1])
+
+
+def _inside(v, box, tol) -> bool:
+    v = np.asarray(v, dtype=float).reshape(-1)
+    return v.shape[0] == box.shape[0] and bool(np.all(np.isfinite(v))) and bool(
+        np.all(v >= box[:, 0] - tol) and np.all(v <= box[:, 1] + tol))
+
+
+def _zero_everywhere(expr, symbols, model) -> bool:
+    """Structural check failed: evaluate ``expr`` on random points of the boxes."""
+    fun = ca.Function("second", list(symbols), [ca.densify(expr)])
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        args = [rng.uniform(b[:, 0], b[:, 1]) for b in
+                (model.state_box, model.input_box, model.parameter_box)]
+        if np.max(np.abs(np.array(fun(*args)))) > 1e-12:
+            return False
+    return True
+
+
+def load_model(path) -> Model:
+    """Load the ``model`` object defined by a Python file in ``problems/``.
+
+    Parameters
+    ----------
+    path : str or Path
+        A Python file that defines a module-level :class:`Model` named ``model``.
+
+    Returns
+    -------
+    Model
+        The model, with ``source_hash`` set to the SHA-256 of the file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f"model file {path} does not exist")
+    spec = importlib.util.spec_from_file_location(f"ccm_problem_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    try:
+        spec.loader.exec_module(module)
+    except ModelError:
+        raise
+    except Exception as exc:
+        raise ModelError(f"model file {path} failed to load: {exc}") from exc
+    model = getattr(module, "model", None)
+    if not isinstance(model, Model):
+        raise ModelError(f"model file {path} must define `model = Model(...)`")
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    object.__setattr__(model, "source_hash", digest)
+    return model
+
