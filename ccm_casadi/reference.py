@@ -1,0 +1,384 @@
+"""Model-feasible equilibrium references for a setpoint and a parameter estimate.
+
+For a setpoint ``x_sp`` and the current estimate ``r̂`` the reference generator
+finds the equilibrium ``(x*, u*)`` of the *estimated* plant (the paper's
+eq. (pro unc ref) with ``x*_{k+1} = x*_k``)
+
+    x* = f(r̂, x*) + g(r̂, x*) u*,    x* ∈ 𝒳,  u* ∈ 𝒰,
+
+closest to the setpoint in the weighted sense ``Σ_i w_i (x*_i − x_sp,i)²``.
+A state with weight 0 "follows": only the states with a positive weight are
+held near the setpoint, the others (and the input) take whatever value the
+equilibrium requires. For the CSTR with weights ``[0, 1]`` the temperature is
+held and the concentration follows.
+
+The answer is only a feasible trajectory of the true plant when ``r̂ = r``; with
+a wrong estimate it is the wrong equilibrium, which is the tracking offset the
+paper removes by estimating ``r`` online.
+
+One IPOPT ``nlpsol`` is built per generator; every call only changes the
+parameter values (setpoint and estimate) and the initial guess, which is the
+last feasible solution. IPOPT's answer is polished by Newton steps on the
+equilibrium equation so that ``max |x* − f − g u*|`` is at round-off level.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from .errors import ScenarioError
+from .model import Model
+
+__all__ = ["ReferenceSettings", "ReferenceResult", "FeasibilityReport",
+           "ReferenceGenerator", "check_feasible"]
+
+
+@dataclass(frozen=True)
+class ReferenceSettings:
+    """Settings of the reference generator.
+
+    Parameters
+    ----------
+    residual_tolerance : float
+        A reference is accepted only if ``max |x* − f(r̂, x*) − g(r̂, x*) u*|``
+        is below this value (after polishing).
+    newton_steps : int
+        Maximum number of Newton steps on the equilibrium equation after IPOPT.
+        Variables at a bound are kept fixed; the step is the minimum-norm one.
+    bound_margin : float
+        A variable closer than this to a bound counts as "at the bound" and is
+        not moved by the Newton polish.
+    max_iter : int
+        IPOPT ``max_iter`` of one solve.
+    tol : float
+        IPOPT ``tol``.
+    constr_viol_tol : float
+        IPOPT ``constr_viol_tol``.
+    print_level : int
+        IPOPT ``print_level`` (0 is silent).
+    retry_cold : bool
+        If the warm-started solve fails, retry from the (clipped) setpoint and
+        from the box centre before reporting failure.
+    ipopt_options : dict
+        Further IPOPT options (names without the ``ipopt.`` prefix); they
+        override the ones above.
+    """
+
+    residual_tolerance: float = 1e-10
+    newton_steps: int = 3
+    bound_margin: float = 1e-8
+    max_iter: int = 200
+    tol: float = 1e-12
+    constr_viol_tol: float = 1e-12
+    print_level: int = 0
+    retry_cold: bool = True
+    ipopt_options: dict = field(default_factory=dict)
+
+
+@dataclass
+class ReferenceResult:
+    """Outcome of one reference computation.
+
+    Parameters
+    ----------
+    x_ref : ndarray, shape (n,)
+        Equilibrium state ``x*`` (NaN when ``success`` is false).
+    u_ref : ndarray, shape (m,)
+        Equilibrium input ``u*`` (NaN when ``success`` is false).
+    success : bool
+        Whether a feasible equilibrium within the boxes was found.
+    residual : float
+        ``max |x* − f(r̂, x*) − g(r̂, x*) u*|`` of the returned point (of the
+        best point tried when ``success`` is false; inf if none was evaluated).
+    message : str
+        Human-readable status (IPOPT return status, reason of a failure).
+    distance : float
+        Weighted distance ``sqrt(Σ w_i (x*_i − x_sp,i)²)`` (NaN on failure).
+    iterations : int
+        IPOPT iterations summed over the attempts.
+    seconds : float
+        Wall time of the call.
+    """
+
+    x_ref: np.ndarray
+    u_ref: np.ndarray
+    success: bool
+    residual: float
+    message: str
+    distance: float = float("nan")
+    iterations: int = 0
+    seconds: float = 0.0
+
+
+@dataclass
+class FeasibilityReport:
+    """Whether a setpoint has a feasible equilibrium for an estimate.
+
+    Parameters
+    ----------
+    feasible : bool
+        True when an equilibrium within the boxes exists (and, if a held
+        tolerance was asked for, reaches the held states within it).
+    message : str
+        Reason when not feasible; a short summary otherwise.
+    result : ReferenceResult
+        The reference computed for the check.
+    held_error : float
+        Largest ``|x*_i − x_sp,i|`` over the held states (weight > 0); NaN when
+        no equilibrium was found.
+    """
+
+    feasible: bool
+    message: str
+    result: ReferenceResult
+    held_error: float = float("nan")
+
+
+class ReferenceGenerator:
+    """Closest model-feasible equilibrium to a setpoint, for a parameter estimate.
+
+    Parameters
+    ----------
+    model : Model
+        The plant model (its state and input boxes bound the equilibrium).
+    weights : array_like, shape (n,), optional
+        Non-negative weight of each state in ``Σ w_i (x*_i − x_sp,i)²``; a zero
+        weight lets that state follow. Default: all ones. At least one weight
+        must be positive.
+    settings : ReferenceSettings, optional
+        Solver settings; default ``ReferenceSettings()``.
+
+    Raises
+    ------
+    ScenarioError
+        If the weights have the wrong length, are negative or non-finite, or
+        are all zero.
+    """
+
+    def __init__(self, model: Model, weights=None, settings: ReferenceSettings | None = None):
+        self.model = model
+        self.settings = settings if settings is not None else ReferenceSettings()
+        n, m, l = model.n, model.m, model.l
+        w = np.ones(n) if weights is None else np.asarray(weights, dtype=float).reshape(-1)
+        if w.shape != (n,):
+            raise ScenarioError(f"reference weights have {w.size} entries, expected {n}")
+        if not np.all(np.isfinite(w)) or np.any(w < 0) or not np.any(w > 0):
+            raise ScenarioError("reference weights must be finite, non-negative and not all "
+                                f"zero, got {w.tolist()}")
+        self.weights = w
+        self._held = w > 0
+
+        x, u = ca.SX.sym("x", n), ca.SX.sym("u", m)
+        x_sp, r = ca.SX.sym("x_sp", n), ca.SX.sym("r", l)
+        z = ca.vertcat(x, u)
+        x_next = model.step(x, u, r)
+        equation = x_next - x
+        dev = x - x_sp
+        objective = ca.sum1(ca.DM(w) * dev * dev)
+        options = {"print_time": False, "error_on_fail": False,
+                   "ipopt.print_level": self.settings.print_level, "ipopt.sb": "yes",
+                   "ipopt.max_iter": self.settings.max_iter, "ipopt.tol": self.settings.tol,
+                   "ipopt.constr_viol_tol": self.settings.constr_viol_tol}
+        options.update({f"ipopt.{k}": v for k, v in self.settings.ipopt_options.items()})
+        self._solver = ca.nlpsol("reference", "ipopt",
+                                 {"x": z, "p": ca.vertcat(x_sp, r), "f": objective,
+                                  "g": equation}, options)
+        self._equation = ca.Function("equilibrium", [z, r],
+                                     [equation, ca.jacobian(equation, z)])
+        self._lbz = np.concatenate([model.state_box[:, 0], model.input_box[:, 0]])
+        self._ubz = np.concatenate([model.state_box[:, 1], model.input_box[:, 1]])
+        self._zeros = np.zeros(n)
+        self._last: ReferenceResult | None = None
+
+    @property
+    def last_feasible(self) -> ReferenceResult | None:
+        """The last successful result of :meth:`solve` (None before the first)."""
+        return self._last
+
+    def reset(self) -> None:
+        """Forget the warm start (the next call starts from the setpoint)."""
+        self._last = None
+
+    def solve(self, x_sp, estimate) -> ReferenceResult:
+        """Reference for a setpoint and an estimate, warm-started from the last one.
+
+        Never raises for numerical reasons: an infeasible setpoint, a solver
+        failure or non-finite / wrongly sized input gives ``success=False``
+        with a message, and the warm start is kept.
+
+        Parameters
+        ----------
+        x_sp : array_like, shape (n,)
+            Setpoint of the state.
+        estimate : array_like, shape (l,)
+            Parameter estimate ``r̂``.
+
+        Returns
+        -------
+        ReferenceResult
+            The equilibrium and its status.
+        """
+        warm = None
+        if self._last is not None:
+            warm = np.concatenate([self._last.x_ref, self._last.u_ref])
+        result = self._compute(x_sp, estimate, warm)
+        if result.success:
+            self._last = result
+        return result
+
+    def check_feasible(self, x_sp, estimate, held_tolerance: float | None = None
+                       ) -> FeasibilityReport:
+        """Whether ``x_sp`` has a feasible equilibrium for ``estimate`` (cold start).
+
+        Does not touch the warm start of :meth:`solve`; usable by scenario
+        validation before a run.
+
+        Parameters
+        ----------
+        x_sp : array_like, shape (n,)
+            Setpoint of the state.
+        estimate : array_like, shape (l,)
+            Parameter estimate ``r̂``.
+        held_tolerance : float, optional
+            If given, the setpoint counts as feasible only when every held
+            state (weight > 0) of the equilibrium is within this absolute
+            distance of the setpoint; otherwise any equilibrium within the
+            boxes will do.
+
+        Returns
+        -------
+        FeasibilityReport
+            Verdict, reason and the computed reference.
+        """
+        result = self._compute(x_sp, estimate, None)
+        if not result.success:
+            return FeasibilityReport(False, "setpoint has no feasible equilibrium for this "
+                                     f"estimate: {result.message}", result)
+        sp = np.asarray(x_sp, dtype=float).reshape(-1)
+        held_error = float(np.max(np.abs(result.x_ref - sp)[self._held]))
+        if held_tolerance is not None and held_error > held_tolerance:
+            names = [nm for nm, h in zip(self.model.state_names, self._held, strict=True) if h]
+            return FeasibilityReport(
+                False, f"the closest equilibrium misses the held states {names} by "
+                f"{held_error:.3g} > {held_tolerance:.3g}", result, held_error)
+        return FeasibilityReport(True, f"feasible equilibrium, held-state error "
+                                 f"{held_error:.3g}", result, held_error)
+
+    # ------------------------------------------------------------------ internals
+
+    def _failure(self, message, residual=float("inf"), iterations=0, start=None):
+        seconds = 0.0 if start is None else time.perf_counter() - start
+        return ReferenceResult(np.full(self.model.n, np.nan), np.full(self.model.m, np.nan),
+                               False, float(residual), message, float("nan"), iterations,
+                               seconds)
+
+    def _compute(self, x_sp, estimate, warm) -> ReferenceResult:
+        start = time.perf_counter()
+        n, l = self.model.n, self.model.l
+        sp = np.asarray(x_sp, dtype=float).reshape(-1)
+        r = np.asarray(estimate, dtype=float).reshape(-1)
+        if sp.shape != (n,) or r.shape != (l,):
+            return self._failure(f"setpoint has {sp.size} entries (expected {n}) and estimate "
+                                 f"{r.size} (expected {l})", start=start)
+        if not (np.all(np.isfinite(sp)) and np.all(np.isfinite(r))):
+            return self._failure("setpoint or estimate is not finite", start=start)
+        guesses = [] if warm is None else [warm]
+        if warm is None or self.settings.retry_cold:
+            centre = 0.5 * (self._lbz + self._ubz)
+            from_sp = centre.copy()
+            from_sp[:n] = np.clip(sp, self._lbz[:n], self._ubz[:n])
+            guesses += [from_sp, centre]
+        p = np.concatenate([sp, r])
+        iterations, best_residual, messages = 0, float("inf"), []
+        for guess in guesses:
+            try:
+                sol = self._solver(x0=guess, p=p, lbx=self._lbz, ubx=self._ubz,
+                                   lbg=self._zeros, ubg=self._zeros)
+                stats = self._solver.stats()
+            except Exception as exc:  # CasADi evaluation error: report, never raise
+                messages.append(f"solver error: {exc}")
+                continue
+            iterations += int(stats.get("iter_count", 0))
+            status = str(stats.get("return_status", "unknown"))
+            z = np.array(sol["x"], dtype=float).reshape(-1)
+            if not np.all(np.isfinite(z)):
+                messages.append(f"{status} (non-finite point)")
+                continue
+            z, residual = self._polish(z, r)
+            best_residual = min(best_residual, residual)
+            if not stats.get("success", False):
+                messages.append(status)
+                continue
+            if residual >= self.settings.residual_tolerance:
+                messages.append(f"{status} but equilibrium residual {residual:.3g}")
+                continue
+            x_ref, u_ref = z[:n], z[n:]
+            distance = float(np.sqrt(np.sum(self.weights * (x_ref - sp) ** 2)))
+            return ReferenceResult(x_ref, u_ref, True, residual, status, distance, iterations,
+                                   time.perf_counter() - start)
+        return self._failure("no feasible equilibrium within the state and input boxes: "
+                             + "; ".join(messages), best_residual, iterations, start)
+
+    def _residual(self, z, r):
+        eq, jac = self._equation(z, r)
+        return np.array(eq, dtype=float).reshape(-1), np.array(jac, dtype=float)
+
+    def _polish(self, z, r):
+        """Newton steps on ``x = f + g u`` moving only the variables off their bounds."""
+        z = np.clip(z, self._lbz, self._ubz)
+        eq, jac = self._residual(z, r)
+        residual = float(np.max(np.abs(eq)))
+        margin = self.settings.bound_margin
+        for _ in range(self.settings.newton_steps):
+            if not np.isfinite(residual) or residual <= 1e-15:
+                break
+            free = (z > self._lbz + margin) & (z < self._ubz - margin)
+            if not np.any(free):
+                break
+            step = np.linalg.lstsq(jac[:, free], -eq, rcond=None)[0]
+            trial = z.copy()
+            trial[free] += step
+            trial = np.clip(trial, self._lbz, self._ubz)
+            eq_t, jac_t = self._residual(trial, r)
+            res_t = float(np.max(np.abs(eq_t)))
+            if not res_t < residual:
+                break
+            z, eq, jac, residual = trial, eq_t, jac_t, res_t
+        return z, residual
+
+
+def check_feasible(model: Model, x_sp, estimate, weights=None,
+                   settings: ReferenceSettings | None = None,
+                   held_tolerance: float | None = None) -> FeasibilityReport:
+    """Whether a setpoint has a model-feasible equilibrium for an estimate.
+
+    Builds a :class:`ReferenceGenerator` and calls its
+    :meth:`~ReferenceGenerator.check_feasible`; for repeated checks build the
+    generator once instead.
+
+    Parameters
+    ----------
+    model : Model
+        The plant model.
+    x_sp : array_like, shape (n,)
+        Setpoint of the state.
+    estimate : array_like, shape (l,)
+        Parameter estimate ``r̂``.
+    weights : array_like, shape (n,), optional
+        State weights (see :class:`ReferenceGenerator`).
+    settings : ReferenceSettings, optional
+        Solver settings.
+    held_tolerance : float, optional
+        Maximum allowed distance of the held states from the setpoint.
+
+    Returns
+    -------
+    FeasibilityReport
+        Verdict, reason and the computed reference.
+    """
+    generator = ReferenceGenerator(model, weights, settings)
+    return generator.check_feasible(x_sp, estimate, held_tolerance)

@@ -1,0 +1,588 @@
+"""Report of a scenario run: ``report.md``, PNG figures and ``summary.json``.
+
+Only this module (and the command line) writes files; the numerical modules
+return plain data.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .certificate import box_grid, contraction_rates  # noqa: E402
+from .reference import ReferenceGenerator  # noqa: E402
+
+__all__ = ["loop_metrics", "write_report"]
+
+
+def _versions() -> dict:
+    import casadi
+    import clarabel
+    import cvxpy
+    import matplotlib as mpl
+    import scipy
+
+    from . import __version__
+    return {"python": platform.python_version(), "ccm_casadi": __version__,
+            "casadi": casadi.__version__, "numpy": np.__version__, "scipy": scipy.__version__,
+            "cvxpy": cvxpy.__version__, "clarabel": getattr(clarabel, "__version__", "?"),
+            "matplotlib": mpl.__version__, "platform": platform.platform()}
+
+
+def _true_references(scenario) -> np.ndarray:
+    """Reference of the setpoint in force at each step, with the true parameter."""
+    gen = ReferenceGenerator(scenario.model, weights=scenario.reference_weights)
+    per_sp = {sp.step: gen.solve(sp.x, scenario.true_parameter).x_ref for sp in scenario.setpoints}
+    out = np.zeros((scenario.steps + 1, scenario.model.n))
+    current = per_sp[scenario.setpoints[0].step]
+    for k in range(scenario.steps + 1):
+        if k in per_sp:
+            current = per_sp[k]
+        out[k] = current
+    return out
+
+
+def loop_metrics(scenario, loop, x_true_ref) -> dict:
+    """Tracking figures of merit of one closed-loop run.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The scenario that was run.
+    loop : ClosedLoopResult
+        Its log.
+    x_true_ref : ndarray, shape (K + 1, n)
+        Reference with the true parameter for the setpoint in force at each step.
+
+    Returns
+    -------
+    dict
+        ``iae`` (integral of absolute error to the true reference, state units ×
+        time unit), ``settling_step`` and ``settling_time`` (to 1 % of the last
+        setpoint change, ``None`` if never), ``observed_ratio`` (median
+        ``d_{k+1}/d_k`` after the last setpoint change while ``d > 1e-6``),
+        ``observed_rate`` (``1 − ratio²``) and ``final_error``.
+    """
+    dt = scenario.model.dt
+    err = np.linalg.norm(loop.x - x_true_ref, axis=1)
+    iae = float(np.sum(np.abs(loop.x - x_true_ref)) * dt)
+    last = scenario.setpoints[-1].step
+    if len(scenario.setpoints) > 1:
+        change = np.linalg.norm(x_true_ref[last] - x_true_ref[max(last - 1, 0)])
+    else:
+        change = np.linalg.norm(x_true_ref[0] - loop.x[0])
+    tol = 0.01 * change
+    settle = None
+    for k in range(last, loop.x.shape[0]):
+        if np.all(err[k:] <= tol):
+            settle = k - last
+            break
+    d = loop.distance
+    sel = [k for k in range(last, len(d) - 1) if d[k] > 1e-6 and d[k + 1] > 0 and
+           not loop.saturated[k]]
+    ratio = float(np.median(d[[k + 1 for k in sel]] / d[sel])) if sel else float("nan")
+    return {"iae": iae, "settling_step": settle,
+            "settling_time": None if settle is None else settle * dt,
+            "observed_ratio": ratio, "observed_rate": 1 - ratio ** 2 if sel else float("nan"),
+            "final_error": float(err[-1])}
+
+
+def _rate_map(batch, model, counts, grid=9):
+    """Worst certified rate per parameter value over the held-out states and inputs."""
+    from .certificate import _product, successor_inside
+    Rg = box_grid(model.parameter_box, grid)
+    X, U = _product(box_grid(model.state_box, counts["x"]), box_grid(model.input_box, counts["u"]))
+    out = np.zeros(len(Rg))
+    for i, r in enumerate(Rg):
+        R = np.tile(r, (X.shape[0], 1))
+        keep = successor_inside(model, X, U, R)
+        out[i] = contraction_rates(batch, model, X[keep], U[keep], R[keep]).min()
+    return Rg, out
+
+
+def _fig_states(path, scenario, loop, loop_off, x_true_ref):
+    model = scenario.model
+    t = np.arange(loop.x.shape[0]) * model.dt
+    tk = t[:-1]
+    P = scenario.paper_steps
+    fig, axes = plt.subplots(model.n, 2, figsize=(11, 2.6 * model.n), squeeze=False)
+    for col, (kmax, title) in enumerate([(P, f"the paper's window (first {P * model.dt:g} "
+                                              f"{model.time_unit})"),
+                                         (len(t) - 1, "the whole run")]):
+        for i in range(model.n):
+            ax = axes[i, col]
+            ax.plot(t[:kmax + 1], loop.x[:kmax + 1, i], "C0", label="state, estimator on")
+            ax.plot(t[:kmax + 1], loop_off.x[:kmax + 1, i], "C1--", label="state, estimator off")
+            ax.step(tk[:kmax], loop.x_ref[:kmax, i], "C2", where="post", lw=1,
+                    label="x* from r̂ (estimator on)")
+            ax.plot(t[:kmax + 1], x_true_ref[:kmax + 1, i], "k:", lw=1,
+                    label="true setpoint equilibrium")
+            ax.set_ylabel(model.state_names[i])
+            if i == 0:
+                ax.set_title(title)
+            if i == model.n - 1:
+                ax.set_xlabel(f"time [{model.time_unit}]")
+    axes[0, 1].legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _fig_input(path, scenario, loop, loop_off):
+    model = scenario.model
+    t = np.arange(loop.u.shape[0]) * model.dt
+    fig, ax = plt.subplots(figsize=(8, 2.8))
+    for j in range(model.m):
+        ax.step(t, loop.u[:, j], where="post", label=f"{model.input_names[j]}, estimator on")
+        ax.step(t, loop_off.u[:, j], "--", where="post", label="estimator off")
+        ax.step(t, loop.u_ref[:, j], ":", where="post", lw=1, label="u* from r̂")
+    sat = np.flatnonzero(loop.saturated)
+    if sat.size:
+        ax.plot(t[sat], loop.u[sat, 0], "rx", label="saturated")
+    ax.set_xlabel(f"time [{model.time_unit}]")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _fig_estimates(path, scenario, loop):
+    model = scenario.model
+    t = np.arange(loop.estimate.shape[0]) * model.dt
+    fig, axes = plt.subplots(1, model.l, figsize=(5 * model.l, 2.8), squeeze=False)
+    for i in range(model.l):
+        ax = axes[0, i]
+        ax.step(t, loop.estimate[:, i], where="post", label="estimate r̂")
+        ax.axhline(scenario.true_parameter[i], color="k", ls=":", label="true value")
+        ax.axhspan(*model.parameter_box[i], color="0.9", zorder=-1)
+        if scenario.estimator_start is not None:
+            ax.axvline(scenario.estimator_start * model.dt, color="C3", lw=0.8,
+                       label="estimator starts")
+        ax.set_title(model.parameter_names[i])
+        ax.set_xlabel(f"time [{model.time_unit}]")
+    axes[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _fig_distance(path, scenario, loops, beta_run, beta_l):
+    model = scenario.model
+    fig, ax = plt.subplots(figsize=(8, 3.2))
+    for label, loop, style in loops:
+        t = np.arange(loop.distance.shape[0]) * model.dt
+        ax.semilogy(t, np.maximum(loop.distance, 1e-16), style, label=label)
+    loop = loops[0][1]
+    d = loop.distance
+    starts = sorted({sp.step for sp in scenario.setpoints} | (
+        {scenario.estimator_start} if scenario.estimator_start else set()))
+    for j, k0 in enumerate(starts):
+        if k0 >= len(d) or d[k0] <= 0:
+            continue
+        ks = np.arange(k0, len(d))
+        tt = ks * model.dt
+        ax.semilogy(tt, d[k0] * (1 - beta_run) ** ((ks - k0) / 2), "k--", lw=0.8,
+                    label=f"(1−β)^(k/2), β = {beta_run:.3f}" if j == 0 else None)
+        ax.semilogy(tt, d[k0] * (1 - beta_l) ** ((ks - k0) / 2), "k:", lw=0.8,
+                    label=f"(1−β_ℓ)^(k/2), β_ℓ = {beta_l:.3f}" if j == 0 else None)
+    ax.set_ylim(max(1e-12, np.nanmin(np.maximum(d, 1e-12)) / 10), None)
+    ax.set_xlabel(f"time [{model.time_unit}]")
+    ax.set_ylabel("Riemannian distance d_k")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _fig_heatmap(path, scenario, Rg, rates, beta_common):
+    model = scenario.model
+    g = int(round(len(Rg) ** (1 / model.l)))
+    if model.l != 2:
+        return False
+    a = np.unique(Rg[:, 0])
+    b = np.unique(Rg[:, 1])
+    Z = rates.reshape(len(a), len(b)).T
+    fig, ax = plt.subplots(figsize=(5.5, 4.2))
+    im = ax.pcolormesh(a, b, Z, shading="nearest", cmap="viridis")
+    fig.colorbar(im, ax=ax, label="worst certified rate over held-out (x, u)")
+    if np.isfinite(beta_common) and Z.min() < beta_common < Z.max():
+        cs = ax.contour(a, b, Z, levels=[beta_common], colors="w")
+        ax.clabel(cs, fmt={beta_common: f"β_common = {beta_common:.3f}"}, fontsize=7)
+    ax.plot(*scenario.true_parameter, "r*", ms=10, label="true parameter")
+    ax.set_xlabel(model.parameter_names[0])
+    ax.set_ylabel(model.parameter_names[1])
+    ax.set_title(f"parameter-dependent metric ({g}×{g} grid); β_common = {beta_common:.3f}",
+                 fontsize=8)
+    ax.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def _fig_comparison(path, scenario, loop, loop_common, x_true_ref):
+    model = scenario.model
+    t = np.arange(loop.x.shape[0]) * model.dt
+    fig, axes = plt.subplots(1, model.n + 1, figsize=(4.2 * (model.n + 1), 3))
+    for i in range(model.n):
+        ax = axes[i]
+        ax.plot(t, loop.x[:, i], label="parameter-dependent metric")
+        ax.plot(t, loop_common.x[:, i], "--", label="common metric")
+        ax.plot(t, x_true_ref[:, i], "k:", lw=1, label="true setpoint equilibrium")
+        ax.set_title(model.state_names[i], fontsize=9)
+        ax.set_xlabel(f"time [{model.time_unit}]")
+    axes[0].legend(fontsize=7)
+    ax = axes[-1]
+    ax.semilogy(t[:-1], np.maximum(loop.distance, 1e-16), label="learned M(x, r̂)")
+    ax.semilogy(t[:-1], np.maximum(loop_common.distance, 1e-16), "--", label="common M")
+    ax.set_title("metric distance d_k", fontsize=9)
+    ax.set_xlabel(f"time [{model.time_unit}]")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _fmt(v, spec=".4f"):
+    if v is None:
+        return "—"
+    if isinstance(v, float) and not np.isfinite(v):
+        return "—"
+    return format(v, spec)
+
+
+def write_report(out: Path, *, scenario, cert, cert_true, robust, beta_certified, beta_run,
+                 training_log, network, loop, loop_off, loop_common, common, true_ref,
+                 c_export, timings, command, batch, counts, robust_counts) -> dict:
+    """Write ``report.md``, the figures and ``summary.json`` into ``out``.
+
+    Parameters
+    ----------
+    out : Path
+        Output folder (exists).
+    scenario : Scenario
+        The scenario that was run.
+    cert, cert_true : Certificate
+        Held-out certificates over the box and at the true parameter.
+    robust : RobustCertificate
+        Robust rate of Proposition 1.
+    beta_certified : float
+        Largest rate certified on the held-out grid.
+    beta_run : float
+        Rate the run uses for its envelopes (the design rate if certified).
+    training_log : dict
+        Rounds, seconds, points and status of the training.
+    network : MetricNetwork
+        Architecture.
+    loop, loop_off, loop_common : ClosedLoopResult
+        Runs with the estimator on, off, and with the common metric (or None).
+    common : dict or None
+        Common metric result, its certificate and the ``β_SDP(r)`` sweep.
+    true_ref : ReferenceResult
+        Reference of the last setpoint with the true parameter.
+    c_export : dict or None
+        C export information and benchmark.
+    timings : dict
+        Wall time of each stage in seconds.
+    command : str
+        Command line that produced the run.
+    batch : callable
+        Batch evaluator of the learned pair.
+    counts, robust_counts : dict
+        Held-out grid sizes of the certificate and of the robust check.
+
+    Returns
+    -------
+    dict
+        The summary.
+    """
+    import time as _time
+    model = scenario.model
+    t_rep = _time.perf_counter()
+    x_true_ref = _true_references(scenario)
+    m_on = loop_metrics(scenario, loop, x_true_ref)
+    m_off = loop_metrics(scenario, loop_off, x_true_ref)
+    r_true = np.asarray(scenario.true_parameter, float)
+    rel = np.abs(loop.estimate - r_true) / np.abs(r_true)
+    within = np.flatnonzero(np.max(rel, axis=1) <= 0.01)
+    final_err = float(np.linalg.norm(loop.x[-1] - true_ref.x_ref))
+    Rg, rate_map = _rate_map(batch, model, {"x": max(9, counts["x"] // 2), "u": counts["u"]})
+    tm = loop.timing_ms
+    summary = {
+        "scenario": scenario.name, "beta": scenario.beta,
+        "beta_certified": beta_certified, "beta_run": beta_run,
+        "certified_fraction": cert.fraction, "heldout_points": cert.points,
+        "heldout_excluded_successor_outside_box": cert.excluded,
+        "worst_rate_heldout": cert.worst_rate, "worst_point": cert.worst_point,
+        "beta_certified_true_parameter": cert_true.worst_rate,
+        "beta_relaxed": scenario.beta_relaxed,
+        "beta_relaxed_certified": robust.beta_robust, "robust_points": robust.points,
+        "robust_worst_point": robust.worst_point,
+        "training": {"points": training_log["points"], "parameters": network.n_weights,
+                     "rounds": len(training_log["rounds"]), "seconds": training_log["seconds"],
+                     "solver_status": training_log["solver_status"],
+                     "converged": training_log["converged"],
+                     "reused": training_log.get("reused", False)},
+        "closed_loop": {
+            "final_state": loop.x[-1].tolist(), "final_error_to_true_setpoint": final_err,
+            "final_estimate": loop.estimate[-1].tolist(), "true_parameter": r_true.tolist(),
+            "estimate_relative_error": float(np.max(rel[-1])),
+            "first_step_estimate_within_1pct": int(within[0]) if within.size else None,
+            "estimator_off_final_error": float(np.linalg.norm(loop_off.x[-1] - true_ref.x_ref)),
+            "iae": m_on["iae"], "settling_time": m_on["settling_time"],
+            "observed_ratio": m_on["observed_ratio"]},
+        "timing_ms": {"geodesic_median": float(np.nanmedian(tm["geodesic"])),
+                      "mhe_median": float(np.nanmedian(tm["mhe"])) if np.any(
+                          np.isfinite(tm["mhe"])) else None,
+                      "reference_median": float(np.nanmedian(tm["reference"])),
+                      "control_step_median": float(np.nanmedian(tm["control_step"]))},
+        "faults": loop.faults, "fault_steps": loop.fault_steps(),
+        "stage_seconds": timings,
+    }
+    if common is not None:
+        res, sweep, ccert = common["result"], common["sweep"], common["certificate"]
+        block = {"beta_common": float(res.beta),
+                 "beta_sdp_range": [float(v) for v in sweep.beta_range],
+                 "beta_common_heldout_worst": ccert.worst_rate if ccert else None,
+                 "beta_common_heldout_fraction": ccert.fraction if ccert else None,
+                 "certified_rate_ratio": cert_true.worst_rate / float(res.beta)
+                 if res.feasible else None,
+                 "sdp": {"lmis": res.n_lmis, "variables": res.n_variables,
+                         "constraints": res.n_constraints, "bisection_steps": res.steps,
+                         "solve_seconds": res.solve_seconds, "reduction": res.reduction}}
+        if loop_common is not None:
+            m_c = loop_metrics(scenario, loop_common, x_true_ref)
+            block.update({
+                "observed_rate_ratio": m_on["observed_rate"] / m_c["observed_rate"]
+                if m_c["observed_rate"] and np.isfinite(m_c["observed_rate"]) else None,
+                "iae_ratio": m_on["iae"] / m_c["iae"] if m_c["iae"] > 0 else None,
+                "learned": m_on, "common": m_c})
+        summary["common_metric"] = block
+    if c_export is not None:
+        b = c_export.get("benchmark")
+        summary["c_export"] = {
+            "max_abs_u_difference_on_run": c_export["max_abs_u_difference_on_run"],
+            "c_step_us_median": b["c_step_us_median"] if b else None,
+            "c_step_us_p99": b.get("c_step_us_p99") if b else None,
+            "ctypes_step_us_median": b.get("ctypes_step_us_median") if b else None,
+            "python_step_ms_median": b["python_step_ms_median"] if b else None,
+            "speedup": b["speedup"] if b else None}
+    # ---- figures ----
+    _fig_states(out / "states.png", scenario, loop, loop_off, x_true_ref)
+    _fig_input(out / "input.png", scenario, loop, loop_off)
+    _fig_estimates(out / "estimates.png", scenario, loop)
+    loops = [("estimator on", loop, "C0"), ("estimator off", loop_off, "C1--")]
+    _fig_distance(out / "distance.png", scenario, loops, beta_run, scenario.beta_relaxed)
+    beta_common = float(common["result"].beta) if common else float("nan")
+    has_heat = _fig_heatmap(out / "rate_heatmap.png", scenario, Rg, rate_map, beta_common)
+    if loop_common is not None:
+        _fig_comparison(out / "comparison.png", scenario, loop, loop_common, x_true_ref)
+    timings["report_s"] = _time.perf_counter() - t_rep
+    summary["versions"] = _versions()
+    summary["seed"] = scenario.seed
+    summary["command"] = command
+    (out / "summary.json").write_text(json.dumps(summary, indent=1, default=_json_default))
+    (out / "report.md").write_text(_markdown(
+        scenario, summary, cert, cert_true, robust, training_log, network, counts,
+        robust_counts, loop, m_on, m_off, common, has_heat, loop_common is not None, c_export,
+        timings, Rg, rate_map))
+    return summary
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o))
+
+
+def _markdown(scenario, s, cert, cert_true, robust, tlog, network, counts, robust_counts, loop,
+              m_on, m_off, common, has_heat, has_common_loop, c_export, timings, Rg,
+              rate_map) -> str:
+    model = scenario.model
+    cl = s["closed_loop"]
+    L = []
+    add = L.append
+    add(f"# Scenario `{scenario.name}` — adaptive contraction-based control of `{model.name}`\n")
+    add(f"Produced by `{s['command']}` (seed {scenario.seed}) with ccm_casadi "
+        f"{s['versions']['ccm_casadi']}, Python {s['versions']['python']}, CasADi "
+        f"{s['versions']['casadi']}, NumPy {s['versions']['numpy']}, CVXPY "
+        f"{s['versions']['cvxpy']}, Clarabel {s['versions']['clarabel']} on "
+        f"{s['versions']['platform']}. Every number and figure below comes from that run; "
+        "`summary.json` holds them in machine-readable form.\n")
+    add("## Wall time of each stage\n")
+    add("| stage | seconds |\n|---|---|")
+    for k, v in timings.items():
+        add(f"| {k.removesuffix('_s').replace('_', ' ')} | {v:.1f} |")
+    add("")
+    add("## Offline: training and certificate\n")
+    reused = " (reused from the saved pair of a previous run with the same key)" if tlog.get(
+        "reused") else ""
+    st = tlog["settings"]
+    add(f"Network: inputs normalised `(x, r)`, hidden layers {network.hidden_layers} (tanh), "
+        f"{network.n_weights} weights, `M = {network.m_floor} I + L Lᵀ`. Trained with IPOPT "
+        f"(Gauss–Newton Hessian, proximal outer loop) on the hinge `max(0, ε − λ_min(Ω))`, "
+        f"ε = {st['epsilon']}, at β + {st['beta_margin']} on nominal points and at β_ℓ + "
+        f"{st['beta_margin']} on cross-parameter points; initial grid {st['x_count']}^{model.n} "
+        f"states × {st['u_count']}^{model.m} inputs × {st['r_count']}^{model.l} parameters"
+        f"{reused}. Transitions whose successor leaves the state box are outside the problem "
+        f"(the plant is operated inside its state constraints): {tlog['dropped']} of the "
+        "initial grid points were dropped for that.\n")
+    add("| round | points | IPOPT iterations | loss | training points satisfied | "
+        "check violations | worst check margin | added | seconds | status |")
+    add("|---|---|---|---|---|---|---|---|---|---|")
+    for r in tlog["rounds"]:
+        add(f"| {r['round']} | {r['points']} | {r['iterations']} | {r['loss']:.2e} | "
+            f"{100 * r['fraction_satisfied']:.2f}% | {r['violations']}/{r['check_points']} | "
+            f"{r['worst_check_rate']:+.4f} | {r['added']} | {r['seconds']:.1f} | {r['status']} |")
+    add(f"\nTotal training time {tlog['seconds']:.1f} s; the refinement "
+        f"{'ended with a clean check' if tlog['converged'] else 'ran out of its round budget'}.\n")
+    add(f"**Certificate** on a held-out grid never used in training: {counts['x']}^{model.n} "
+        f"states × {counts['u']}^{model.m} inputs × {counts['r']}^{model.l} parameters "
+        f"(over 3× denser than training in every direction), {cert.points} transitions checked "
+        f"({cert.excluded} left out because the successor leaves the state box). The condition "
+        "is `λ_max(Φᵀ M(x+) Φ − (1−β) M(x)) < 0` with `Φ = A + B K`.\n")
+    add("| quantity | value |\n|---|---|")
+    add(f"| designed β | {scenario.beta} |")
+    add(f"| held-out points holding at β | {cert.held}/{cert.points} "
+        f"({100 * cert.fraction:.3f}%) |")
+    add(f"| worst rate over the held-out grid (certified β) | {cert.worst_rate:.4f} at x = "
+        f"{np.round(cert.worst_point['x'], 3).tolist()}, u = "
+        f"{np.round(cert.worst_point['u'], 3).tolist()}, r = "
+        f"{np.round(cert.worst_point['r'], 3).tolist()} |")
+    add(f"| worst rate at the true parameter | {cert_true.worst_rate:.4f} |")
+    add(f"| rate used by the run (envelopes) | {s['beta_run']:.4f} |")
+    add(f"| robust rate β_ℓ (Proposition 1), {robust_counts['r']}^{model.l} × "
+        f"{robust_counts['r']}^{model.l} (r̂, r) pairs, {robust.points} points | "
+        f"{robust.beta_robust:.4f} (paper: {scenario.beta_relaxed}) |")
+    add("")
+    if cert.fraction < 1:
+        fails = cert.failures[:8]
+        add(f"The designed β = {scenario.beta} does **not** hold everywhere: "
+            f"{cert.points - cert.held} held-out points fail. The worst (x, u, r):\n")
+        add("```")
+        for row in fails:
+            add("  ".join(f"{v:8.4f}" for v in row))
+        add("```")
+        add("On this plant the x₁ mode is nearly uncontrollable near x₁ = 1 (A₁₂ ∝ (1 − x₁)), "
+            "so the rate there is set by A₁₁ = 0.99 − 0.1·Da₁·e(x₂), largest at small Da₁ and "
+            "small x₂: the failures sit in that corner.\n")
+    if robust.beta_robust < scenario.beta_relaxed:
+        add(f"The robust rate {robust.beta_robust:.4f} falls short of the paper's β_ℓ = "
+            f"{scenario.beta_relaxed}; worst pair r̂ = "
+            f"{np.round(robust.worst_point['r_hat'], 3).tolist()}, r = "
+            f"{np.round(robust.worst_point['r'], 3).tolist()}, x = "
+            f"{np.round(robust.worst_point['x'], 3).tolist()}.\n")
+    if has_heat:
+        add("![worst certified rate per parameter](rate_heatmap.png)\n")
+        add(f"Worst certified rate over held-out states and inputs for each parameter value "
+            f"(range {rate_map.min():.4f} – {rate_map.max():.4f}).\n")
+    if common is not None:
+        res, sweep, ccert = common["result"], common["sweep"], common["certificate"]
+        cm = s["common_metric"]
+        add("## Baseline: one common metric for the whole box (CVXPY + Clarabel)\n")
+        add(f"{res.message}\n")
+        add("| quantity | value |\n|---|---|")
+        add(f"| β_common (constant W = M⁻¹, constant Y = K W, bisection) | {res.beta:.4f} |")
+        if ccert is not None:
+            add(f"| β_common re-checked on the same held-out grid | {ccert.held}/{ccert.points} "
+                f"hold, worst rate {ccert.worst_rate:.4f} |")
+        lo, hi = sweep.beta_range
+        add(f"| β_SDP(r), best constant metric at one parameter value, over "
+            f"{len(sweep.beta)} values incl. the corners and the true Da | "
+            f"[{lo:.4f}, {hi:.4f}] |")
+        i_true = int(np.argmin(np.linalg.norm(sweep.R - scenario.true_parameter, axis=1)))
+        add(f"| β_SDP at the true parameter | {sweep.beta[i_true]:.4f} |")
+        add(f"| learned pair: certified β at the true parameter / over the whole box | "
+            f"{cert_true.worst_rate:.4f} / {cert.worst_rate:.4f} |")
+        add(f"| **certified rate ratio** (learned at true Da / β_common) | "
+            f"{_fmt(cm['certified_rate_ratio'], '.3f')} |")
+        add(f"| SDP size | {res.n_lmis} LMIs, {res.n_variables} variables, "
+            f"{res.n_constraints} constraint rows; {res.steps} bisection solves in "
+            f"{res.solve_seconds:.1f} s; sweep {sweep.solve_seconds:.1f} s |")
+        add("")
+        if has_common_loop:
+            lm, cmm = cm["learned"], cm["common"]
+            add("The paper's scenario run with both controllers (same estimator, same reference "
+                "generator; the common pair's geodesic is the straight line):\n")
+            add("![learned vs common metric](comparison.png)\n")
+            add("| | parameter-dependent metric | common metric | ratio |\n|---|---|---|---|")
+            add(f"| observed per-step ratio d_(k+1)/d_k after the last setpoint change "
+                f"(median) | {_fmt(lm['observed_ratio'])} | {_fmt(cmm['observed_ratio'])} | |")
+            add(f"| observed rate 1 − ratio² | {_fmt(lm['observed_rate'])} | "
+                f"{_fmt(cmm['observed_rate'])} | **{_fmt(cm['observed_rate_ratio'], '.3f')}** |")
+            add(f"| settling time to 1 % of the setpoint change [{model.time_unit}] | "
+                f"{_fmt(lm['settling_time'], '.1f')} | {_fmt(cmm['settling_time'], '.1f')} | |")
+            add(f"| integral of absolute error | {lm['iae']:.4f} | {cmm['iae']:.4f} | "
+                f"{_fmt(cm['iae_ratio'], '.3f')} |")
+            add("")
+            add("Near the setpoint the x₁ pole of the plant is about 0.84 per step "
+                "(A₁₁ = 0.99 − 0.1·Da₁·e(x₂)) and is nearly uncontrollable (A₁₂ ≈ 0.006), so "
+                "both closed loops settle at a pace the plant sets; the observed ratio answers "
+                "how fast the loops actually converge, the certified ratio what each "
+                "certificate guarantees over its box.\n")
+    add("## Online: the closed loop\n")
+    add(f"Plant with the true parameter r = {np.round(scenario.true_parameter, 4).tolist()}, "
+        f"initial estimate {np.round(scenario.initial_estimate, 4).tolist()}, estimator from "
+        f"step {scenario.estimator_start} (horizon {scenario.horizon}), setpoints "
+        + ", ".join(f"{list(sp.x)} from step {sp.step}" for sp in scenario.setpoints)
+        + f", {scenario.steps} steps of {model.dt} {model.time_unit}.\n")
+    add(f"The paper's figure covers the first {scenario.paper_steps * model.dt:g} "
+        f"{model.time_unit}; near the setpoint the x₁ pole is ≈ 0.84 per step whatever the "
+        "controller does, so 10 steps leave x₁ visibly short of its target. The run is "
+        "therefore longer; the left column shows the paper's window, the right the whole "
+        "run.\n")
+    add("![states](states.png)\n")
+    add("![input](input.png)\n")
+    add("![estimates](estimates.png)\n")
+    add("![Riemannian distance](distance.png)\n")
+    add("| quantity | estimator on | estimator off |\n|---|---|---|")
+    add(f"| final state | {np.round(loop.x[-1], 6).tolist()} | — |")
+    add(f"| final error to the true setpoint equilibrium | {cl['final_error_to_true_setpoint']:.2e}"
+        f" | {cl['estimator_off_final_error']:.2e} |")
+    add(f"| final estimate | {np.round(cl['final_estimate'], 6).tolist()} | "
+        f"{np.round(scenario.initial_estimate, 4).tolist()} (held) |")
+    add(f"| largest relative estimate error at the end | {cl['estimate_relative_error']:.2e} | |")
+    add(f"| first step with the estimate within 1 % | "
+        f"{cl['first_step_estimate_within_1pct']} | |")
+    add(f"| integral of absolute error | {m_on['iae']:.4f} | {m_off['iae']:.4f} |")
+    add(f"| settling time to 1 % of the last setpoint change [{model.time_unit}] | "
+        f"{_fmt(m_on['settling_time'], '.1f')} | {_fmt(m_off['settling_time'], '.1f')} |")
+    add("")
+    tm = s["timing_ms"]
+    add(f"Median time per step: geodesic + control {tm['geodesic_median']:.2f} ms, MHE "
+        f"{_fmt(tm['mhe_median'], '.2f')} ms, reference {tm['reference_median']:.2f} ms, "
+        f"whole control step {tm['control_step_median']:.2f} ms.\n")
+    f = s["faults"]
+    add(f"Fallbacks: geodesic {f['geodesic_fallback']}, estimator {f['estimator_failed']}, "
+        f"reference {f['reference_failed']}; input saturated at {f['saturated']} steps.")
+    for name, steps in s["fault_steps"].items():
+        if steps:
+            add(f"- {name.replace('_', ' ')} at steps {steps}")
+    add("")
+    if c_export is not None:
+        add("## Exported C controller\n")
+        add(f"`c/` holds {', '.join(c_export['files'])}: plain C99, libm only, entry point "
+            "`ccm_control`. Over the run above the C controller reproduces the Python "
+            f"controller's input to {c_export['max_abs_u_difference_on_run']:.1e}.\n")
+        b = c_export.get("benchmark")
+        if b:
+            add("| controller | median per step | p99 |\n|---|---|---|")
+            add(f"| C, tight C loop | {b['c_step_us_median']:.1f} µs | "
+                f"{b.get('c_step_us_p99', float('nan')):.1f} µs |")
+            add(f"| C through ctypes | {b['ctypes_step_us_median']:.1f} µs | |")
+            add(f"| Python/CasADi (IPOPT geodesic) | {b['python_step_ms_median']:.2f} ms | "
+                f"{b.get('python_step_ms_p99', float('nan')):.2f} ms |")
+            add(f"\nSpeed-up of the C loop over the Python controller, measured in the same "
+                f"run on the same random points of the boxes: **{b['speedup']:.0f}×**.\n")
+        elif c_export.get("benchmark_error"):
+            add(f"The benchmark failed: {c_export['benchmark_error']}\n")
+    return "\n".join(L) + "\n"

@@ -1,0 +1,374 @@
+"""Scenario files: TOML data describing a plant, its true parameter and a run.
+
+A scenario names a model file (``model = "cstr"`` is ``cstr.py`` beside the
+scenario), the true parameter of the simulated plant, the estimator, the
+simulation with its setpoints, and the design of the metric. Every key is
+checked: an unknown, missing or mistyped key, a non-finite number, a
+parameter outside its box or a state outside the state box raises
+:class:`~ccm_casadi.errors.ScenarioError` naming the file and the key.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ModelError, ScenarioError
+from .model import Model, load_model
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+__all__ = ["Setpoint", "Scenario", "load_scenario", "parse_scenario"]
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """A desired state from a step on.
+
+    Attributes
+    ----------
+    step : int
+        First step at which the setpoint applies.
+    x : tuple of float
+        The desired state.
+    """
+
+    step: int
+    x: tuple
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario.
+
+    Attributes
+    ----------
+    name : str
+        Stem of the scenario file.
+    path : Path
+        The scenario file.
+    model_path : Path
+        The model file.
+    model : Model
+        The loaded plant.
+    true_parameter : ndarray
+        ``r`` of the simulated plant.
+    initial_estimate : ndarray
+        ``r̂`` before the estimator runs.
+    estimator_start : int
+        First step at which the moving-horizon estimator runs (``None``
+        switches it off).
+    horizon : int
+        Estimation horizon ``N``.
+    prior_weight : float
+        Weight of the last estimate in the estimator's cost.
+    steps : int
+        Number of simulated steps.
+    x0 : ndarray
+        Initial state of the plant.
+    setpoints : list of Setpoint
+        Setpoints sorted by step; the first is at step 0.
+    reference_weights : ndarray
+        Weight of each state in the reference generator (0: the state follows).
+    beta : float
+        Designed contraction rate ``β``.
+    beta_relaxed : float
+        Robust rate ``β_ℓ`` of Proposition 1.
+    hidden_layers : list of int
+        Hidden layer widths of the metric network.
+    seed : int
+        Seed of the weight initialisation and of any noise.
+    training : dict
+        Training settings overriding the defaults (see ``[training]``).
+    paper_steps : int
+        Steps shown as the paper's figure (its 1.0 h).
+    noise_std : ndarray
+        Standard deviation of the measurement noise per state (zeros: none).
+    noise_seed : int
+        Seed of the measurement noise.
+    """
+
+    name: str
+    path: Path
+    model_path: Path
+    model: Model
+    true_parameter: np.ndarray
+    initial_estimate: np.ndarray
+    estimator_start: int | None
+    horizon: int
+    prior_weight: float
+    steps: int
+    x0: np.ndarray
+    setpoints: list
+    reference_weights: np.ndarray
+    beta: float
+    beta_relaxed: float
+    hidden_layers: list
+    seed: int
+    training: dict = field(default_factory=dict)
+    paper_steps: int = 10
+    noise_std: np.ndarray = None
+    noise_seed: int = 0
+
+    def setpoint_at(self, k: int) -> np.ndarray:
+        """The setpoint in force at step ``k``.
+
+        Parameters
+        ----------
+        k : int
+            Step index.
+
+        Returns
+        -------
+        ndarray
+        """
+        current = self.setpoints[0].x
+        for sp in self.setpoints:
+            if sp.step <= k:
+                current = sp.x
+        return np.asarray(current, dtype=float)
+
+    def with_estimator_off(self) -> "Scenario":
+        """The same scenario with the estimator switched off (for contrast)."""
+        from dataclasses import replace
+        return replace(self, estimator_start=None)
+
+
+# key -> (type, required); a section maps to a dict of such entries
+_SCHEMA = {
+    "model": (str, True),
+    "plant": {"parameter": ("vector", True)},
+    "estimator": {"initial_estimate": ("vector", True), "start_step": ("int_or_false", True),
+                  "horizon": (int, True), "prior_weight": (float, False)},
+    "simulation": {"steps": (int, True), "x0": ("vector", True),
+                   "setpoints": ("setpoints", True), "paper_steps": (int, False)},
+    "design": {"beta": (float, True), "beta_relaxed": (float, True),
+               "hidden_layers": ("int_list", True), "seed": (int, False)},
+    "reference": {"weights": ("vector", False)},
+    "noise": {"measurement_std": ("vector", True), "seed": (int, False)},
+    "training": {"x_count": (int, False), "u_count": (int, False), "r_count": (int, False),
+                 "rounds": (int, False), "max_iter": (int, False), "epsilon": (float, False),
+                 "robust_r_count": (int, False), "check_points": (int, False),
+                 "certify_factor": (int, False), "beta_margin": (float, False)},
+}
+_OPTIONAL_SECTIONS = {"reference", "noise", "training"}
+
+
+def _fail(path, key, expected, got=None):
+    where = f"{path}: key '{key}'"
+    msg = f"{where}: expected {expected}" + ("" if got is None else f", got {got!r}")
+    raise ScenarioError(msg)
+
+
+def _finite(path, key, v):
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        _fail(path, key, "a number", v)
+    if not math.isfinite(float(v)):
+        _fail(path, key, "a finite number", v)
+    return float(v)
+
+
+def _check_value(path, key, kind, v):
+    if kind is str:
+        if not isinstance(v, str):
+            _fail(path, key, "a string", v)
+        return v
+    if kind is int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            _fail(path, key, "an integer", v)
+        return v
+    if kind is float:
+        return _finite(path, key, v)
+    if kind == "int_or_false":
+        if v is False:
+            return None
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            _fail(path, key, "a non-negative integer (or false to switch off)", v)
+        return v
+    if kind == "vector":
+        if not isinstance(v, list) or not v:
+            _fail(path, key, "a non-empty list of numbers", v)
+        return np.array([_finite(path, key, e) for e in v])
+    if kind == "int_list":
+        if not isinstance(v, list) or not v or any(
+                isinstance(e, bool) or not isinstance(e, int) or e < 1 for e in v):
+            _fail(path, key, "a non-empty list of positive integers", v)
+        return list(v)
+    if kind == "setpoints":
+        if not isinstance(v, list) or not v:
+            _fail(path, key, "a non-empty list of {step = int, x = [...]} tables", v)
+        out = []
+        for i, sp in enumerate(v):
+            k = f"{key}[{i}]"
+            if not isinstance(sp, dict) or set(sp) != {"step", "x"}:
+                _fail(path, k, "a table with exactly the keys 'step' and 'x'", sp)
+            step = _check_value(path, f"{k}.step", int, sp["step"])
+            if step < 0:
+                _fail(path, f"{k}.step", "a non-negative integer", step)
+            x = _check_value(path, f"{k}.x", "vector", sp["x"])
+            out.append(Setpoint(step, tuple(float(e) for e in x)))
+        return out
+    raise AssertionError(kind)  # pragma: no cover
+
+
+def _validate(path, data) -> dict:
+    """Check ``data`` against the schema; return ``{dotted key: value}``."""
+    if not isinstance(data, dict):
+        _fail(path, "<root>", "a table")
+    values = {}
+    for key in data:
+        if key not in _SCHEMA:
+            _fail(path, key, f"one of the known keys {sorted(_SCHEMA)} (unknown key)")
+    for key, spec in _SCHEMA.items():
+        if isinstance(spec, tuple):
+            kind, required = spec
+            if key not in data:
+                if required:
+                    _fail(path, key, "a value (missing key)")
+                continue
+            values[key] = _check_value(path, key, kind, data[key])
+            continue
+        section = data.get(key)
+        if section is None:
+            if key in _OPTIONAL_SECTIONS:
+                continue
+            _fail(path, key, "a table (missing section)")
+        if not isinstance(section, dict):
+            _fail(path, key, "a table", section)
+        for sub in section:
+            if sub not in spec:
+                _fail(path, f"{key}.{sub}", f"one of {sorted(spec)} (unknown key)")
+        for sub, (kind, required) in spec.items():
+            dotted = f"{key}.{sub}"
+            if sub not in section:
+                if required:
+                    _fail(path, dotted, "a value (missing key)")
+                continue
+            values[dotted] = _check_value(path, dotted, kind, section[sub])
+    return values
+
+
+def _check_box(path, key, v, box, what):
+    if v.shape != (box.shape[0],):
+        _fail(path, key, f"{box.shape[0]} numbers ({what} dimension)", v.tolist())
+    if np.any(v < box[:, 0]) or np.any(v > box[:, 1]):
+        _fail(path, key, f"a point inside the {what} box {box.tolist()}", v.tolist())
+
+
+def parse_scenario(data: dict, path) -> Scenario:
+    """Validate parsed TOML ``data`` of the scenario file ``path``.
+
+    Parameters
+    ----------
+    data : dict
+        The parsed TOML document.
+    path : str or Path
+        The file it came from (names the scenario and locates the model).
+
+    Returns
+    -------
+    Scenario
+
+    Raises
+    ------
+    ScenarioError
+        On any invalid key or value; the message names the file and the key.
+    """
+    path = Path(path)
+    v = _validate(path, data)
+    model_path = (path.parent / f"{v['model']}.py").resolve()
+    if not model_path.is_file():
+        _fail(path, "model", f"the name of a model file beside the scenario "
+                             f"({model_path} does not exist)", v["model"])
+    try:
+        model = load_model(model_path)
+    except ModelError as exc:
+        raise ScenarioError(f"{path}: key 'model': {exc}") from exc
+    _check_box(path, "plant.parameter", v["plant.parameter"], model.parameter_box, "parameter")
+    _check_box(path, "estimator.initial_estimate", v["estimator.initial_estimate"],
+               model.parameter_box, "parameter")
+    _check_box(path, "simulation.x0", v["simulation.x0"], model.state_box, "state")
+    setpoints = sorted(v["simulation.setpoints"], key=lambda s: s.step)
+    if setpoints[0].step != 0:
+        _fail(path, "simulation.setpoints", "a setpoint at step 0", setpoints[0].step)
+    for i, sp in enumerate(setpoints):
+        _check_box(path, f"simulation.setpoints[{i}].x", np.array(sp.x), model.state_box, "state")
+    if len({sp.step for sp in setpoints}) != len(setpoints):
+        _fail(path, "simulation.setpoints", "distinct steps")
+    steps = v["simulation.steps"]
+    if steps < 1:
+        _fail(path, "simulation.steps", "a positive integer", steps)
+    horizon = v["estimator.horizon"]
+    if horizon < 1:
+        _fail(path, "estimator.horizon", "a positive integer", horizon)
+    beta, beta_l = v["design.beta"], v["design.beta_relaxed"]
+    if not 0 < beta < 1:
+        _fail(path, "design.beta", "a number in (0, 1)", beta)
+    if not 0 < beta_l <= beta:
+        _fail(path, "design.beta_relaxed", f"a number in (0, beta = {beta}]", beta_l)
+    weights = v.get("reference.weights", np.ones(model.n))
+    if weights.shape != (model.n,) or np.any(weights < 0) or not np.any(weights > 0):
+        _fail(path, "reference.weights", f"{model.n} non-negative numbers, not all zero",
+              weights.tolist())
+    noise = v.get("noise.measurement_std", np.zeros(model.n))
+    if noise.shape != (model.n,) or np.any(noise < 0):
+        _fail(path, "noise.measurement_std", f"{model.n} non-negative numbers", noise.tolist())
+    training = {k.split(".", 1)[1]: val for k, val in v.items() if k.startswith("training.")}
+    for k, val in training.items():
+        if val <= 0:
+            _fail(path, f"training.{k}", "a positive number", val)
+    from .reference import check_feasible
+    for i, sp in enumerate(setpoints):
+        for label, r in (("estimator.initial_estimate", v["estimator.initial_estimate"]),
+                         ("plant.parameter", v["plant.parameter"])):
+            report = check_feasible(model, np.array(sp.x), r, weights=weights)
+            if not report.feasible:
+                _fail(path, f"simulation.setpoints[{i}].x",
+                      f"a setpoint with a feasible equilibrium in the boxes for {label} = "
+                      f"{r.tolist()} ({report.message})", list(sp.x))
+    paper_steps = v.get("simulation.paper_steps", min(10, steps))
+    prior = v.get("estimator.prior_weight", 1e-8)
+    if prior < 0:
+        _fail(path, "estimator.prior_weight", "a non-negative number", prior)
+    return Scenario(
+        name=path.stem, path=path, model_path=model_path, model=model,
+        true_parameter=v["plant.parameter"], initial_estimate=v["estimator.initial_estimate"],
+        estimator_start=v["estimator.start_step"], horizon=horizon, prior_weight=prior,
+        steps=steps, x0=v["simulation.x0"], setpoints=setpoints, reference_weights=weights,
+        beta=beta, beta_relaxed=beta_l, hidden_layers=v["design.hidden_layers"],
+        seed=v.get("design.seed", 0), training=training, paper_steps=paper_steps,
+        noise_std=noise, noise_seed=v.get("noise.seed", 0))
+
+
+def load_scenario(path) -> Scenario:
+    """Read and validate a scenario TOML file.
+
+    Parameters
+    ----------
+    path : str or Path
+        The scenario file.
+
+    Returns
+    -------
+    Scenario
+
+    Raises
+    ------
+    ScenarioError
+        If the file is missing, is not valid TOML, or any key is invalid.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ScenarioError(f"{path}: scenario file does not exist")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from exc
+    return parse_scenario(data, path)
