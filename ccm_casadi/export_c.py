@@ -14,6 +14,14 @@
 
 The code needs only ``<math.h>``: no IPOPT, no CasADi runtime, no allocation.
 
+``python -m ccm_casadi.export_c SCENARIO --out DIR`` writes them for a
+scenario's trained metric (``reports/NAME/metric.casadi``, written by
+``python -m ccm_casadi.run NAME``; ``--metric`` overrides it). From Python,
+:class:`CController` calls the compiled library through ``ctypes``, and
+:class:`CClosedLoopController` wraps it with the interface of
+:func:`~ccm_casadi.closed_loop.simulate`, so a closed loop can run with the C
+controller in place of :class:`~ccm_casadi.geodesic.GeodesicController`.
+
 Why damped Newton and not ``sqpmethod`` + ``qrqp``
 --------------------------------------------------
 With the endpoints eliminated the geodesic is an *unconstrained* minimisation

@@ -250,6 +250,46 @@ def _fig_comparison(path, scenario, loop, loop_common, x_true_ref):
     plt.close(fig)
 
 
+def _noise_block(scenario, loop, x_true_ref) -> dict:
+    """Tracking bound observed under measurement noise (second half of the run)."""
+    K = loop.x.shape[0]
+    start = K // 2
+    err = np.linalg.norm(loop.x - x_true_ref, axis=1)
+    r = np.asarray(scenario.true_parameter, float)
+    rel = np.max(np.abs(loop.estimate[start:] - r) / np.abs(r), axis=1)
+    return {"measurement_std": np.asarray(scenario.noise_std).tolist(),
+            "noise_seed": scenario.noise_seed, "bound_window_start_step": int(start),
+            "tracking_bound": float(err[start:].max()),
+            "estimate_relative_error_max_in_window": float(rel.max()),
+            "estimate_relative_error_final": float(rel[-1])}
+
+
+def _fig_noise(path, scenario, loop, x_true_ref, block):
+    model = scenario.model
+    t = np.arange(loop.x.shape[0]) * model.dt
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3))
+    err = np.linalg.norm(loop.x - x_true_ref, axis=1)
+    axes[0].semilogy(t, np.maximum(err, 1e-12), label="‖x − x*_true‖ (true state)")
+    axes[0].semilogy(t, np.maximum(np.linalg.norm(loop.y - x_true_ref, axis=1), 1e-12), ".",
+                     ms=2, label="‖y − x*_true‖ (measured)")
+    t0 = block["bound_window_start_step"] * model.dt
+    axes[0].hlines(block["tracking_bound"], t0, t[-1], colors="k", linestyles="--",
+                   label=f"bound {block['tracking_bound']:.2e}")
+    axes[0].set_xlabel(f"time [{model.time_unit}]")
+    axes[0].legend(fontsize=7)
+    r = np.asarray(scenario.true_parameter, float)
+    tk = t[:-1]
+    for i in range(model.l):
+        axes[1].plot(tk, 100 * (loop.estimate[:, i] - r[i]) / r[i], label=model.parameter_names[i])
+    axes[1].axhspan(-2, 2, color="0.9", zorder=-1, label="±2 %")
+    axes[1].set_ylabel("estimate error [%]")
+    axes[1].set_xlabel(f"time [{model.time_unit}]")
+    axes[1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _fmt(v, spec=".4f"):
     if v is None:
         return "—"
@@ -355,7 +395,8 @@ def write_report(out: Path, *, scenario, cert, cert_true, robust, beta_certified
                  "certified_rate_ratio": cert_true.worst_rate / float(res.beta)
                  if res.feasible else None,
                  "sdp": {"lmis": res.n_lmis, "variables": res.n_variables,
-                         "constraints": res.n_constraints, "bisection_steps": res.steps,
+                         "constraints": res.n_constraints,
+                         "bisection_steps": res.bisection_steps,
                          "solve_seconds": res.solve_seconds, "reduction": res.reduction}}
         if loop_common is not None:
             m_c = loop_metrics(scenario, loop_common, x_true_ref)
@@ -384,6 +425,9 @@ def write_report(out: Path, *, scenario, cert, cert_true, robust, beta_certified
     has_heat = _fig_heatmap(out / "rate_heatmap.png", scenario, Rg, rate_map, beta_common)
     if loop_common is not None:
         _fig_comparison(out / "comparison.png", scenario, loop, loop_common, x_true_ref)
+    if np.any(np.asarray(scenario.noise_std) > 0):
+        summary["noise"] = _noise_block(scenario, loop, x_true_ref)
+        _fig_noise(out / "noise.png", scenario, loop, x_true_ref, summary["noise"])
     timings["report_s"] = _time.perf_counter() - t_rep
     summary["versions"] = _versions()
     summary["seed"] = scenario.seed
@@ -472,9 +516,11 @@ def _markdown(scenario, s, cert, cert_true, robust, tlog, network, counts, robus
         for row in fails:
             add("  ".join(f"{v:8.4f}" for v in row))
         add("```")
-        add("On this plant the x₁ mode is nearly uncontrollable near x₁ = 1 (A₁₂ ∝ (1 − x₁)), "
-            "so the rate there is set by A₁₁ = 0.99 − 0.1·Da₁·e(x₂), largest at small Da₁ and "
-            "small x₂: the failures sit in that corner.\n")
+        names = model.state_names + model.input_names + model.parameter_names
+        fails_all = cert.failures
+        add("The failing points (up to 50 worst) span: " + "; ".join(
+            f"{nm.split(' ')[0]} ∈ [{fails_all[:, i].min():.3f}, {fails_all[:, i].max():.3f}]"
+            for i, nm in enumerate(names)) + ".\n")
     if robust.beta_robust < scenario.beta_relaxed:
         add(f"The robust rate {robust.beta_robust:.4f} falls short of the paper's β_ℓ = "
             f"{scenario.beta_relaxed}; worst pair r̂ = "
@@ -506,7 +552,7 @@ def _markdown(scenario, s, cert, cert_true, robust, tlog, network, counts, robus
         add(f"| **certified rate ratio** (learned at true Da / β_common) | "
             f"{_fmt(cm['certified_rate_ratio'], '.3f')} |")
         add(f"| SDP size | {res.n_lmis} LMIs, {res.n_variables} variables, "
-            f"{res.n_constraints} constraint rows; {res.steps} bisection solves in "
+            f"{res.n_constraints} constraint rows; {res.bisection_steps} bisection solves in "
             f"{res.solve_seconds:.1f} s; sweep {sweep.solve_seconds:.1f} s |")
         add("")
         if has_common_loop:
@@ -524,11 +570,12 @@ def _markdown(scenario, s, cert, cert_true, robust, tlog, network, counts, robus
             add(f"| integral of absolute error | {lm['iae']:.4f} | {cmm['iae']:.4f} | "
                 f"{_fmt(cm['iae_ratio'], '.3f')} |")
             add("")
-            add("Near the setpoint the x₁ pole of the plant is about 0.84 per step "
-                "(A₁₁ = 0.99 − 0.1·Da₁·e(x₂)) and is nearly uncontrollable (A₁₂ ≈ 0.006), so "
-                "both closed loops settle at a pace the plant sets; the observed ratio answers "
-                "how fast the loops actually converge, the certified ratio what each "
-                "certificate guarantees over its box.\n")
+            if model.name == "cstr":
+                add("Near the setpoint the x₁ pole of the plant is about 0.84 per step "
+                    "(A₁₁ = 0.99 − 0.1·Da₁·e(x₂)) and nearly uncontrollable (A₁₂ ≈ 0.006), so "
+                    "both closed loops settle at a pace the plant sets there; the observed ratio "
+                    "answers how fast the loops actually converge, the certified ratio what "
+                    "each certificate guarantees over its box.\n")
     add("## Online: the closed loop\n")
     add(f"Plant with the true parameter r = {np.round(scenario.true_parameter, 4).tolist()}, "
         f"initial estimate {np.round(scenario.initial_estimate, 4).tolist()}, estimator from "
@@ -544,6 +591,17 @@ def _markdown(scenario, s, cert, cert_true, robust, tlog, network, counts, robus
     add("![input](input.png)\n")
     add("![estimates](estimates.png)\n")
     add("![Riemannian distance](distance.png)\n")
+    if "noise" in s:
+        nb = s["noise"]
+        add(f"**Measurement noise**: the estimator and the controller see the state plus "
+            f"Gaussian noise of standard deviation {nb['measurement_std']} (seed "
+            f"{nb['noise_seed']}); the truth is logged apart. From step "
+            f"{nb['bound_window_start_step']} on, the true state stays within "
+            f"**{nb['tracking_bound']:.2e}** (Euclidean) of the true setpoint equilibrium, and "
+            f"the estimate within {100 * nb['estimate_relative_error_max_in_window']:.2f} % of "
+            f"the true parameter ({100 * nb['estimate_relative_error_final']:.2f} % at the "
+            "end).\n")
+        add("![noise](noise.png)\n")
     add("| quantity | estimator on | estimator off |\n|---|---|---|")
     add(f"| final state | {np.round(loop.x[-1], 6).tolist()} | — |")
     add(f"| final error to the true setpoint equilibrium | {cl['final_error_to_true_setpoint']:.2e}"

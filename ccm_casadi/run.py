@@ -125,6 +125,20 @@ def _load_cached(out: Path, key: str, network: MetricNetwork):
     return weights
 
 
+def _find_cached(out: Path, key: str, network: MetricNetwork):
+    """Folder holding the saved pair to reuse: ``out`` itself, else a sibling with this key."""
+    if (out / "weights.npz").is_file():
+        return out  # must match, or _load_cached refuses it
+    for sibling in sorted(out.parent.glob("*/weights.npz")):
+        try:
+            with np.load(sibling, allow_pickle=False) as z:
+                if str(z["key"]) == key:
+                    return sibling.parent
+        except (OSError, KeyError, ValueError):
+            continue
+    return None
+
+
 def _checkpoint_path(out: Path) -> Path:
     return out.parent / f".{out.name}.checkpoint.npz"
 
@@ -135,7 +149,8 @@ def _say(progress, line):
 
 
 def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c: bool = True,
-                 benchmark: bool = True, progress=print, command: str = "") -> dict:
+                 benchmark: bool = True, common_metric: bool = True, progress=print,
+                 command: str = "") -> dict:
     """Run every stage of a scenario and write its report folder.
 
     Parameters
@@ -150,6 +165,8 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
         Export and compile the C controller.
     benchmark : bool
         Time the C and Python controllers (needs ``export_c``).
+    common_metric : bool
+        Compute the common-metric baseline and run the loop with it.
     progress : callable or None
         Receives progress lines.
     command : str
@@ -173,11 +190,12 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
     try:
         # ---- offline: training (or the saved pair) ----
         t0 = time.perf_counter()
-        weights = None if retrain else _load_cached(out, key, network)
+        source = None if retrain else _find_cached(out, key, network)
+        weights = None if source is None else _load_cached(source, key, network)
         training_log = None
         if weights is not None:
-            _say(progress, f"reusing the trained metric saved in {out} (key {key[:12]}…)")
-            log_path = out / "training_log.json"
+            _say(progress, f"reusing the trained metric saved in {source} (key {key[:12]}…)")
+            log_path = source / "training_log.json"
             if log_path.is_file():
                 training_log = json.loads(log_path.read_text())
                 training_log["reused"] = True
@@ -237,7 +255,7 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
 
         # ---- common-metric baseline ----
         t0 = time.perf_counter()
-        common = _common_metric_stage(scenario, counts, progress)
+        common = _common_metric_stage(scenario, counts, progress) if common_metric else None
         timings["common_metric_s"] = time.perf_counter() - t0
 
         # ---- closed loops ----
@@ -368,6 +386,8 @@ def main(argv=None) -> int:
     parser.add_argument("--no-c", action="store_true", help="skip the C export and benchmark")
     parser.add_argument("--no-benchmark", action="store_true",
                         help="export C but skip the timing benchmark")
+    parser.add_argument("--no-common", action="store_true",
+                        help="skip the common-metric baseline")
     parser.add_argument("--quiet", action="store_true", help="print only errors")
     args = parser.parse_args(argv)
     try:
@@ -377,6 +397,7 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         summary = run_scenario(scenario, out, retrain=args.retrain, export_c=not args.no_c,
                                benchmark=not (args.no_c or args.no_benchmark),
+                               common_metric=not args.no_common,
                                progress=None if args.quiet else print,
                                command="python -m ccm_casadi.run " + " ".join(
                                    argv if argv is not None else sys.argv[1:]))

@@ -92,7 +92,8 @@ class TrainingSettings:
     damping : float
         Initial weight ``μ`` of the proximal term ``μ/2 ‖θ − θ_k‖²``.
     check_points : int
-        Random points checked after each round to find counterexamples.
+        Random points (and as many on the boxes' faces) checked after each
+        round to find counterexamples, besides a lattice.
     add_per_round : int
         Largest number of counterexamples added per round.
     seed : int
@@ -114,7 +115,7 @@ class TrainingSettings:
     max_iter: int = 150
     inner_iter: int = 3
     damping: float = 1e-2
-    check_points: int = 40_000
+    check_points: int = 20_000
     add_per_round: int = 1500
     seed: int = 0
     jit: bool = True
@@ -298,8 +299,12 @@ class _LossOracle:
             self.last_res = self._res
         return self._res, self._Jt
 
+    def all_satisfied(self, theta) -> bool:
+        """Whether every residual is zero up to rounding (``≤ 1e-12``)."""
+        return bool(np.max(self.residuals(theta), initial=0.0) <= 1e-12)
+
     def fraction_satisfied(self, res):
-        return float(np.mean(np.all(res.reshape(-1, self.n_res) <= 1e-9, axis=1)))
+        return float(np.mean(np.all(res.reshape(-1, self.n_res) <= 1e-12, axis=1)))
 
 
 class _Loss(ca.Callback):
@@ -505,27 +510,42 @@ class TrainingResult:
 
 
 def _check_points(model: Model, s: TrainingSettings, rng) -> list:
-    """Points for the counterexample search: random points plus a lattice.
+    """Points for the counterexample search, none of them on the held-out grid.
 
-    The lattice has ``2 k − 1`` points per direction (the training nodes and
-    the midpoints between them), so the box's faces and corners, where the
-    hardest points of a plant often lie, are searched too; random points cover
-    the rest.
+    Random points in the boxes, random points on their faces and corners (each
+    coordinate snapped to a bound with probability 0.3: the hardest points of a
+    plant often lie there), and a lattice with ``2 k − 1`` points per direction
+    (the training nodes and the midpoints between them). For the robust
+    condition, the same for ``(x, u)`` with every ordered pair of a
+    ``(r̂, r)`` lattice that includes the parameter box's corners.
     """
-    def uniform(box, N):
-        return rng.uniform(box[:, 0], box[:, 1], (N, box.shape[0]))
+    def uniform(box, N, faces=False):
+        v = rng.uniform(box[:, 0], box[:, 1], (N, box.shape[0]))
+        if faces:
+            snap = rng.random(v.shape) < 0.3
+            side = np.where(rng.random(v.shape) < 0.5, box[:, 0], box[:, 1])
+            v = np.where(snap, side, v)
+        return v
+
     N = s.check_points
-    lattice = _product(box_grid(model.state_box, 2 * s.x_count - 1),
-                       box_grid(model.input_box, 2 * s.u_count - 1),
-                       box_grid(model.parameter_box, 2 * s.r_count - 1))
-    X = np.vstack([uniform(model.state_box, N), lattice[0]])
-    U = np.vstack([uniform(model.input_box, N), lattice[1]])
-    R = np.vstack([uniform(model.parameter_box, N), lattice[2]])
+    xb, ub, rb = model.state_box, model.input_box, model.parameter_box
+    lattice = _product(box_grid(xb, 2 * s.x_count - 1), box_grid(ub, 2 * s.u_count - 1),
+                       box_grid(rb, 2 * s.r_count - 1))
+    X = np.vstack([uniform(xb, N), uniform(xb, N, True), lattice[0]])
+    U = np.vstack([uniform(ub, N), uniform(ub, N, True), lattice[1]])
+    R = np.vstack([uniform(rb, N), uniform(rb, N, True), lattice[2]])
     parts = [(X, U, R, R, s.beta + s.beta_margin)]
     if s.beta_relaxed is not None:
-        X, U = uniform(model.state_box, N), uniform(model.input_box, N)
-        parts.append((X, U, uniform(model.parameter_box, N), uniform(model.parameter_box, N),
-                      s.beta_relaxed + s.beta_margin))
+        Rg = box_grid(rb, s.robust_r_count + 1)
+        pairs = [(a, b) for a in Rg for b in Rg if np.any(a != b)]
+        XU = _product(box_grid(xb, 2 * s.robust_x_count - 1), box_grid(ub, 2 * s.u_count - 1))
+        Xr = np.vstack([uniform(xb, N), uniform(xb, N, True)] + [XU[0]] * len(pairs))
+        Ur = np.vstack([uniform(ub, N), uniform(ub, N, True)] + [XU[1]] * len(pairs))
+        Rp = np.vstack([uniform(rb, N), uniform(rb, N, True)]
+                       + [np.tile(b, (len(XU[0]), 1)) for _, b in pairs])
+        Rm = np.vstack([uniform(rb, N), uniform(rb, N, True)]
+                       + [np.tile(a, (len(XU[0]), 1)) for a, _ in pairs])
+        parts.append((Xr, Ur, Rp, Rm, s.beta_relaxed + s.beta_margin))
     return parts
 
 
@@ -598,7 +618,7 @@ def train(model: Model, network: MetricNetwork, settings: TrainingSettings,
         mu = s.damping
         iterations, status = 0, "Solve_Succeeded"
         for _ in range(s.max_iter):
-            if loss == 0.0:
+            if oracle.all_satisfied(theta):
                 break
             sol = solver(x0=theta, p=np.append(theta, mu))
             trial = np.array(sol["x"]).ravel()
@@ -645,11 +665,11 @@ def train(model: Model, network: MetricNetwork, settings: TrainingSettings,
                        check_points=n_checked, violations=violations,
                        worst_check_rate=worst, added=added)
         rounds.append(log)
+        if checkpoint is not None:
+            checkpoint(theta, rounds)
         say(f"round {k + 1}: {log.points} points, {log.iterations} iterations, loss {loss:.2e}, "
             f"{100 * frac:.2f}% satisfied, check {violations}/{n_checked} violations "
             f"(worst margin {worst:+.4f}), {log.seconds:.1f} s [{log.status}]")
-        if checkpoint is not None:
-            checkpoint(theta, rounds)
         if violations == 0:
             converged = True
             break

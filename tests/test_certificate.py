@@ -131,7 +131,7 @@ def test_rates_with_the_estimate_different_from_the_truth():
     np.testing.assert_allclose(nominal, 0.75, rtol=0, atol=1e-12)  # Φ = diag(c, 0.5)
     robust = contraction_rates(metric, model, X, U, R, R_hat)
     np.testing.assert_allclose(robust, rate(R[:, 0], R_hat[:, 0]), rtol=0, atol=1e-12)
-    assert np.any(robust < nominal - 0.1)
+    assert robust.min() < nominal.min() - 0.02  # some (r̂, r) pairs contract more slowly
 
 
 def test_robust_rate_over_parameter_pairs():
@@ -146,7 +146,12 @@ def test_robust_rate_over_parameter_pairs():
     # worst pair: r̂ = 0, r = 0.4, |Φ11| = 0.6
     assert result.beta_robust == pytest.approx(1.0 - 0.36, abs=1e-12)
     assert result.worst_point["r_hat"] == [0.0] and result.worst_point["r"] == [0.4]
-    assert result.points == 9 * 9 * 2
+    # transitions leaving the box are left out: x1+ = r x1 + u with |x1| = |u| = 1 of the
+    # same sign leaves [-1, 1] for r > 0 (6 of 18 states and inputs at r = 0.2 and 0.4)
+    assert result.points == 3 * (18 + 12 + 12)
+    everything = robust_rate(metric, model, 3, 2, 3, successor_in_box=False)
+    assert everything.points == 9 * 18
+    assert everything.beta_robust == pytest.approx(result.beta_robust, abs=1e-12)
 
 
 def test_certify_counts_held_points_at_the_designed_rate():
@@ -165,14 +170,15 @@ def test_certify_counts_held_points_at_the_designed_rate():
 def test_certify_leaves_out_transitions_that_leave_the_box():
     # x+ = 0.5 x + u leaves [-1, 1] for large |u|
     model = linear_model(np.diag([0.5, 0.5]), [[1.0], [0.0]])
-    X, U, R = (box_grid(model.state_box, 5), box_grid(model.input_box, 3),
-               box_grid(model.parameter_box, 2))
     metric = constant(np.eye(2), np.zeros((1, 2)))
     cert = certify(metric, model, 0.5, x_count=5, u_count=3, r_count=2)
-    xn, _, _ = linearise_batch(model, *np.broadcast_arrays(
-        X[:, None, None, :], U[None, :, None, :], R[None, None, :, :]))
-    assert cert.excluded > 0
-    assert cert.points + cert.excluded == 25 * 3 * 2
+    # |x1/2 + u| > 1 for (x1, u) in {(0.5, 1), (1, 1), (-0.5, -1), (-1, -1)}: 4 of the 15
+    # pairs, times 5 values of x2 and 2 of r
+    assert cert.excluded == 4 * 5 * 2
+    assert cert.points == 25 * 3 * 2 - cert.excluded == cert.points_xur.shape[0]
+    xn, _, _ = linearise_batch(model, cert.points_xur[:, :2], cert.points_xur[:, 2:3],
+                               cert.points_xur[:, 3:])
+    assert np.all(np.abs(xn) <= 1.0)
     everything = certify(metric, model, 0.5, 5, 3, 2, successor_in_box=False)
     assert everything.points == 25 * 3 * 2 and everything.excluded == 0
 
@@ -190,17 +196,20 @@ def test_heldout_axis_is_denser_and_shares_only_the_ends(train, factor):
 
 @pytest.mark.parametrize("counts", [(7, 3, 3), (5, 2, 2), (8, 3, 4)])
 def test_heldout_lattice_shares_only_the_box_corners(counts):
-    """A (x, u, r) lattice like the training grid and its held-out grid."""
+    """A CSTR-like (x, u, r) training lattice and its held-out grid."""
     x_count, u_count, r_count = counts
     box = np.array([[0.1, 1.1], [-0.1, 1.1], [-1.0, 1.0], [1.15, 3.125], [1.275, 3.438]])
     train_counts = [x_count, x_count, u_count, r_count, r_count]
-    train = box_grid(box, train_counts)
     held = box_grid(box, [heldout_axis(c) for c in train_counts])
-    train_keys = {tuple(np.round(p, 12)) for p in train}
-    shared = [p for p in held if tuple(np.round(p, 12)) in train_keys]
+    # the training lattice is a product: a point lies on it iff every coordinate is a node
+    on_train = np.ones(held.shape[0], dtype=bool)
+    for j, c in enumerate(train_counts):
+        nodes = np.linspace(box[j, 0], box[j, 1], c)
+        on_train &= np.isclose(held[:, j, None], nodes, rtol=0, atol=1e-12).any(axis=1)
+    shared = held[on_train]
     corners = box_grid(box, 2)
-    assert len(shared) == len(corners) == 2 ** box.shape[0]
-    np.testing.assert_allclose(np.sort(np.array(shared), axis=0), np.sort(corners, axis=0))
+    assert shared.shape == corners.shape, f"{len(shared)} shared points, not only the corners"
+    np.testing.assert_allclose(shared, corners, rtol=0, atol=1e-12)
 
 
 def test_box_grid_order_and_single_point():

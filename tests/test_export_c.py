@@ -14,8 +14,10 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from ccm_casadi.closed_loop import simulate
 from ccm_casadi.export_c import (
     RETURN_CODES,
+    CClosedLoopController,
     CController,
     ExportSettings,
     build_shared_library,
@@ -23,9 +25,13 @@ from ccm_casadi.export_c import (
     main,
 )
 from ccm_casadi.geodesic import GeodesicController, GeodesicSettings, random_mlp_metric
+from ccm_casadi.mhe import MheSettings, MovingHorizonEstimator
 from ccm_casadi.model import load_model
+from ccm_casadi.reference import ReferenceGenerator
+from ccm_casadi.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "problems" / "paper_example.toml"
 CC = shutil.which("cc")
 pytestmark = pytest.mark.skipif(CC is None, reason="no C compiler `cc` on PATH")
 
@@ -129,6 +135,134 @@ def test_closed_loop_trajectories_agree(cstr, c_controller, python_controller):
         worst = max(worst, np.abs(x_py - x_c).max())
     assert worst <= 1e-8, worst
     assert np.abs(x_c - x_ref).max() < 0.02  # and the loop does track the reference
+
+
+class _Recorder:
+    """Passes calls to a controller and keeps its results."""
+
+    def __init__(self, inner):
+        self.inner, self.results = inner, []
+
+    def reset(self):
+        self.results.clear()
+        self.inner.reset()
+
+    def control(self, x, x_ref, u_ref, r_hat):
+        res = self.inner.control(x, x_ref, u_ref, r_hat)
+        self.results.append(res)
+        return res
+
+
+def test_paper_scenario_closed_loop_with_c_controller(c_controller, python_controller):
+    # the paper scenario through closed_loop.simulate, estimator (MHE) on, once
+    # with the Python controller and once with the C one; estimator and
+    # reference generator are shared, so differences come from the controller
+    scenario = load_scenario(PAPER)
+    model = scenario.model
+    estimator = MovingHorizonEstimator(model, scenario.horizon,
+                                       MheSettings(prior_weight=scenario.prior_weight))
+    reference = ReferenceGenerator(model, weights=scenario.reference_weights)
+    c_rec = _Recorder(CClosedLoopController(c_controller))
+    py_rec = _Recorder(python_controller)
+    loop_c = simulate(scenario, c_rec, estimator=estimator, reference=reference)
+    loop_py = simulate(scenario, py_rec, estimator=estimator, reference=reference)
+    assert loop_c.u.shape[0] == loop_py.u.shape[0] == scenario.steps  # the full run
+    assert len(c_rec.results) == scenario.steps
+    assert all(r.code == RETURN_CODES["CCM_OK"] for r in c_rec.results)
+    assert loop_c.faults == loop_py.faults
+    assert loop_py.faults["geodesic_fallback"] == 0
+    assert np.abs(loop_c.x - loop_py.x).max() <= 1e-8
+    assert np.abs(loop_c.u - loop_py.u).max() <= 1e-8
+    assert np.abs(loop_c.estimate - loop_py.estimate).max() <= 1e-8
+    assert np.abs(loop_c.distance - loop_py.distance).max() <= 1e-8
+    assert np.array_equal(loop_c.saturated, loop_py.saturated)
+    # the metric is state dependent: the geodesics are not straight lines
+    assert max(np.abs(r.interior).max() for r in c_rec.results) > 5e-3  # 0.019 here
+    # and the run is a meaningful one: the estimate and the state converge
+    assert np.abs(loop_c.estimate[-1] - scenario.true_parameter).max() < 1e-3
+    assert np.abs(loop_c.x[-1] - loop_c.x_ref[-1]).max() < 1e-3
+
+
+def test_closed_loop_adapter_flags(cstr, exported, c_controller, python_controller):
+    adapter = CClosedLoopController(c_controller)
+    lo, hi = cstr.input_box[:, 0], cstr.input_box[:, 1]
+    rng = np.random.default_rng(11)
+    saturated = 0
+    for _ in range(200):
+        x, x_ref = rng.uniform(*cstr.state_box.T), rng.uniform(*cstr.state_box.T)
+        u_ref, r_hat = rng.uniform(*cstr.input_box.T), rng.uniform(*cstr.parameter_box.T)
+        c = adapter.control(x, x_ref, u_ref, r_hat)
+        py = python_controller.control(x, x_ref, u_ref, r_hat)
+        assert c.code == 0 and not c.fallback
+        assert c.saturated == py.saturated
+        assert np.abs(c.u_unsaturated - py.u_unsaturated).max() <= 1e-8
+        assert abs(c.distance - py.distance) <= 1e-8
+        saturated += c.saturated
+    assert saturated >= 5  # the saturation branch is exercised (8 of 200 with this seed)
+    x_ref, u_ref = reference_point(cstr)
+    same = adapter.control(x_ref, x_ref, u_ref, R_TRUE)
+    assert same.code == 0 and same.distance == 0.0 and not same.saturated
+    assert np.array_equal(same.u, u_ref)
+    bad = adapter.control([np.nan, 0.1], x_ref, u_ref, R_TRUE)
+    assert bad.code == RETURN_CODES["CCM_ERR_NONFINITE_INPUT"] and not bad.fallback
+    assert np.isnan(bad.distance) and np.all((bad.u >= lo) & (bad.u <= hi))
+    overflow = adapter.control([1e308, 1e308], [-1e308, -1e308], u_ref, R_TRUE)
+    assert overflow.fallback and overflow.code in (2, 3)
+    assert np.all(np.isfinite(overflow.u)) and np.all((overflow.u >= lo) & (overflow.u <= hi))
+    adapter.reset()  # a no-op, for simulate
+    with pytest.raises(ValueError, match="diagnostics"):
+        CClosedLoopController(CController(exported.directory / "libccm_controller.so", cstr))
+
+
+def test_closed_loop_adapter_build(cstr, tmp_path):
+    x, r = ca.SX.sym("x", 2), ca.SX.sym("r", 2)
+    M = ca.vertcat(ca.horzcat(1 + 0.5 * ca.tanh(x[0]) ** 2 + 0.1 * r[0], 0.2 * ca.sin(x[1])),
+                   ca.horzcat(0.2 * ca.sin(x[1]), 2 + ca.cos(x[0])))
+    metric = ca.Function("metric", [x, r], [M, ca.horzcat(-0.5 * r[1], -1.0 + 0 * x[0])])
+    geo = GeodesicSettings(degree=3, nodes=3)
+    adapter = CClosedLoopController.build(cstr, metric, geo, directory=tmp_path)
+    assert (tmp_path / "libccm_controller.so").is_file()
+    python = GeodesicController(cstr, metric, geo)
+    x_ref, u_ref = reference_point(cstr)
+    for x in ([0.8, 0.3], [0.95, 0.1], [0.5, 0.45]):
+        c, py = adapter.control(x, x_ref, u_ref, R_TRUE), python.control(x, x_ref, u_ref, R_TRUE)
+        assert c.code == 0 and np.abs(c.u - py.u).max() <= 1e-8
+        assert abs(c.distance - py.distance) <= 1e-8
+    temporary = CClosedLoopController.build(cstr, metric, geo)  # in a temporary folder
+    assert temporary.control([0.8, 0.3], x_ref, u_ref, R_TRUE).code == 0
+
+
+def test_command_line_with_scenario(metric, tmp_path, monkeypatch, capsys):
+    metric_file = tmp_path / "metric.casadi"
+    metric.save(str(metric_file))
+    out = tmp_path / "c"
+    assert main([str(PAPER), "--metric", str(metric_file), "--out", str(out)]) == 0
+    exe = tmp_path / "example"
+    build = subprocess.run([CC, "-std=c99", "-O0", "-Wall", "-Werror", "-pedantic", "-o",
+                            str(exe), str(out / "example_main.c"), str(out / "ccm_controller.c"),
+                            "-I", str(out), "-lm"], capture_output=True, text=True)
+    assert build.returncode == 0, build.stderr
+    run = subprocess.run([str(exe)], input="0.8 0.3 0.936 0.2 0.0 1.25 1.375\n",
+                         capture_output=True, text=True, timeout=30)
+    assert run.returncode == 0 and run.stdout.split()[0] == "0"
+    # the metric defaults to reports/NAME/metric.casadi, relative to the working folder
+    monkeypatch.chdir(tmp_path)
+    capsys.readouterr()
+    assert main(["paper_example", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "reports/paper_example/metric.casadi" in err
+    assert "python -m ccm_casadi.run paper_example" in err
+    (tmp_path / "reports" / "paper_example").mkdir(parents=True)
+    metric.save(str(tmp_path / "reports" / "paper_example" / "metric.casadi"))
+    out2 = tmp_path / "c2"
+    assert main(["paper_example", "--out", str(out2)]) == 0
+    assert (out2 / "ccm_controller.c").read_text() == (out / "ccm_controller.c").read_text()
+    assert main([str(PAPER), "--metric", str(tmp_path / "missing.casadi"),
+                 "--out", str(out)]) == 2
+    assert main([str(PAPER), "--model", str(ROOT / "problems" / "cstr.py"), "--metric",
+                 str(metric_file), "--out", str(out)]) == 2
+    assert main(["no_such_scenario", "--out", str(out)]) == 2
 
 
 def _sanitizer_inputs(model, rng):

@@ -1,0 +1,111 @@
+"""End-to-end tests of the command line: refusal, output, cache, interruption."""
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from ccm_casadi.errors import CacheError
+from ccm_casadi.run import main, run_scenario
+from ccm_casadi.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+
+TINY = """
+model = "cstr"
+[plant]
+parameter = [1.25, 1.375]
+[estimator]
+initial_estimate = [2.50, 1.522]
+start_step = 2
+horizon = 10
+[simulation]
+steps = 25
+x0 = [0.6, 0.01]
+setpoints = [{{ step = 0, x = [0.936, 0.2] }}, {{ step = 6, x = [0.940, 0.3] }}]
+[reference]
+weights = [0.0, 1.0]
+[design]
+beta = {beta}
+beta_relaxed = 0.05
+hidden_layers = [6, 6]
+seed = 3
+[training]
+x_count = 3
+u_count = 2
+r_count = 2
+robust_r_count = 2
+robust_x_count = 3
+rounds = 2
+max_iter = 40
+check_points = 2000
+"""
+
+
+def _scenario(tmp_path, beta=0.1, name="tiny"):
+    shutil.copy(ROOT / "problems" / "cstr.py", tmp_path / "cstr.py")
+    path = tmp_path / f"{name}.toml"
+    path.write_text(TINY.format(beta=beta))
+    return path
+
+
+def _run(path, out, **kw):
+    lines = []
+    kw.setdefault("progress", lines.append)
+    summary = run_scenario(load_scenario(path), out, export_c=False, benchmark=False,
+                           common_metric=False, **kw)
+    return summary, lines
+
+
+def test_bad_scenario_exits_2_and_writes_nothing(tmp_path, capsys):
+    path = _scenario(tmp_path)
+    path.write_text(path.read_text().replace("horizon = 10", "horizon = 'ten'"))
+    out = tmp_path / "out"
+    assert main([str(path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "estimator.horizon" in err and str(path) in err
+    assert not out.exists()
+    assert list(tmp_path.glob(".out*")) == []
+
+
+def test_run_writes_report_then_reuses_and_refuses_foreign_cache(tmp_path):
+    path = _scenario(tmp_path)
+    out = tmp_path / "out"
+    summary, lines = _run(path, out)
+    for name in ("report.md", "summary.json", "metric.casadi", "weights.npz",
+                 "training_log.json", "states.png", "distance.png", "estimates.png"):
+        assert (out / name).is_file(), name
+    saved = json.loads((out / "summary.json").read_text())
+    assert saved["training"]["reused"] is False
+    assert saved["heldout_points"] > 0 and 0 <= saved["certified_fraction"] <= 1
+    assert set(saved["faults"]) >= {"geodesic_fallback", "estimator_failed", "reference_failed"}
+    # a second run with the same design reuses the saved pair
+    summary2, lines2 = _run(path, out)
+    assert summary2["training"]["reused"] is True
+    assert any("reusing" in line for line in lines2)
+    assert summary2["beta_certified"] == summary["beta_certified"]
+    # a different design must not silently use it
+    other = _scenario(tmp_path, beta=0.12, name="tiny")
+    with pytest.raises(CacheError, match="--retrain"):
+        _run(other, out)
+    assert main([str(other), "--out", str(out), "--no-c", "--no-common", "--quiet"]) == 2
+
+
+def test_interrupted_training_resumes_from_checkpoint(tmp_path):
+    path = _scenario(tmp_path)
+    out = tmp_path / "out"
+
+    def interrupt(line):
+        if line.startswith("round 1:"):
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        _run(path, out, progress=interrupt)
+    assert not out.exists()
+    checkpoint = tmp_path / ".out.checkpoint.npz"
+    assert checkpoint.is_file()
+    summary, lines = _run(path, out)
+    assert any("resuming training from the checkpoint" in line for line in lines)
+    assert (out / "summary.json").is_file()
+    assert not checkpoint.exists()
