@@ -19,6 +19,7 @@ makes one from any CasADi Function ``(x, r) -> (M, K)``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable
 
@@ -59,9 +60,10 @@ def box_grid(box, counts) -> np.ndarray:
 def heldout_axis(train_count: int, factor: int = 3) -> int:
     """Points per direction of a held-out grid ``factor`` times denser than training.
 
-    The count ``factor * train_count + 1`` is chosen so that, unless
-    ``train_count - 1`` is a multiple of ``factor``, only the two end points of
-    an axis coincide with training nodes.
+    The count is the smallest one from ``factor * train_count + 1`` on whose
+    spacing shares no interior node with the training axis (the numbers of
+    intervals are coprime), so only the two end points of an axis coincide
+    with training nodes.
 
     Parameters
     ----------
@@ -76,7 +78,7 @@ def heldout_axis(train_count: int, factor: int = 3) -> int:
         Points per direction of the held-out grid.
     """
     count = factor * train_count + 1
-    if train_count > 1 and (train_count - 1) % factor == 0:
+    while train_count > 1 and math.gcd(count - 1, train_count - 1) != 1:
         count += 1
     return count
 
@@ -294,6 +296,12 @@ def certify(metric: MetricBatch, model: Model, beta: float, x_count, u_count: in
         keep = successor_inside(model, X, U, R)
         excluded = int((~keep).sum())
         X, U, R = X[keep], U[keep], R[keep]
+    if X.shape[0] == 0:
+        return Certificate(beta=float(beta), points=0, held=0, fraction=float("nan"),
+                           worst_rate=float("nan"), worst_point={},
+                           failures=np.zeros((0, model.n + model.m + model.l)), counts={},
+                           excluded=excluded, rates=np.zeros(0),
+                           points_xur=np.zeros((0, model.n + model.m + model.l)))
     rates = contraction_rates(metric, model, X, U, R)
     order = np.argsort(rates)
     fail = order[rates[order] <= beta][:50]
@@ -368,6 +376,8 @@ def robust_rate(metric: MetricBatch, model: Model, x_count, u_count: int,
                 keep = inside[tuple(r)]
                 X, U = X[keep], U[keep]
             N = X.shape[0]
+            if N == 0:
+                continue
             rates = contraction_rates(metric, model, X, U, np.tile(r, (N, 1)),
                                       np.tile(r_hat, (N, 1)))
             total += N

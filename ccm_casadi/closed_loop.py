@@ -31,6 +31,10 @@ from .scenario import Scenario
 __all__ = ["ClosedLoopResult", "simulate"]
 
 
+_FAULTS = ("geodesic_fallback", "estimator_failed", "reference_failed", "measurement_invalid",
+           "saturated")
+
+
 @dataclass
 class ClosedLoopResult:
     """Per-step log of a closed-loop run (``K`` steps).
@@ -54,6 +58,8 @@ class ClosedLoopResult:
         ``d_{k+1} / d_k`` (NaN where ``d_k`` is zero).
     saturated, geodesic_fallback, estimator_failed, reference_failed : ndarray of bool
         Per-step flags.
+    measurement_invalid : ndarray of bool
+        Steps whose measurement was not finite (input held).
     timing_ms : dict of ndarray
         Wall time per step of ``geodesic`` (the controller call), ``mhe`` (NaN
         when not run), ``reference`` and ``control_step`` (all three).
@@ -75,6 +81,7 @@ class ClosedLoopResult:
     geodesic_fallback: np.ndarray
     estimator_failed: np.ndarray
     reference_failed: np.ndarray
+    measurement_invalid: np.ndarray = None
     timing_ms: dict = field(default_factory=dict)
     true_parameter: np.ndarray = None
     estimator_on: bool = True
@@ -82,20 +89,16 @@ class ClosedLoopResult:
     @property
     def faults(self) -> dict:
         """Counts of the fallbacks used (the ``faults`` block of ``summary.json``)."""
-        return {"geodesic_fallback": int(self.geodesic_fallback.sum()),
-                "estimator_failed": int(self.estimator_failed.sum()),
-                "reference_failed": int(self.reference_failed.sum()),
-                "saturated": int(self.saturated.sum())}
+        return {name: int(getattr(self, name).sum()) for name in _FAULTS}
 
     def fault_steps(self) -> dict:
         """Steps at which each fallback was used."""
-        return {name: np.flatnonzero(getattr(self, name)).tolist() for name in
-                ("geodesic_fallback", "estimator_failed", "reference_failed", "saturated")}
+        return {name: np.flatnonzero(getattr(self, name)).tolist() for name in _FAULTS}
 
 
 def simulate(scenario: Scenario, controller, estimator_on: bool = True,
              mhe_settings: MheSettings | None = None, estimator=None,
-             reference=None) -> ClosedLoopResult:
+             reference=None, measurement=None) -> ClosedLoopResult:
     """Run the scenario's closed loop.
 
     Parameters
@@ -116,6 +119,11 @@ def simulate(scenario: Scenario, controller, estimator_on: bool = True,
         A prebuilt estimator (built once, reused across runs).
     reference : ReferenceGenerator, optional
         A prebuilt reference generator.
+    measurement : callable, optional
+        ``measurement(k, y) -> y`` applied to each (noisy) measurement, e.g. to
+        model a sensor fault. A measurement that is not finite is not used: the
+        previous input is held for that step and the step is counted in
+        ``measurement_invalid``.
 
     Returns
     -------
@@ -142,14 +150,25 @@ def simulate(scenario: Scenario, controller, estimator_on: bool = True,
     x_ref, u_ref = np.zeros((K, n)), np.zeros((K, m))
     u, est = np.zeros((K, m)), np.zeros((K, l))
     dist = np.zeros(K)
-    flags = {k: np.zeros(K, dtype=bool) for k in
-             ("saturated", "geodesic_fallback", "estimator_failed", "reference_failed")}
+    flags = {k: np.zeros(K, dtype=bool) for k in _FAULTS}
     timing = {k: np.full(K, np.nan) for k in ("geodesic", "mhe", "reference", "control_step")}
     r_hat = np.asarray(s.initial_estimate, dtype=float).copy()
     last_ref = None
     for k in range(K):
         y[k] = x[k] + noise_std * rng.standard_normal(n)
+        if measurement is not None:
+            y[k] = measurement(k, y[k].copy())
         t0 = time.perf_counter()
+        if not np.all(np.isfinite(y[k])):
+            # a sensor fault: nothing to estimate or control from; hold the last input
+            flags["measurement_invalid"][k] = True
+            est[k] = r_hat
+            if last_ref is not None:
+                x_ref[k], u_ref[k] = last_ref.x_ref, last_ref.u_ref
+            u[k] = u[k - 1] if k > 0 else model.input_box.mean(axis=1)
+            dist[k] = np.nan
+            x[k + 1] = np.array(model.step(x[k], u[k], s.true_parameter)).ravel()
+            continue
         if run_mhe and k >= s.estimator_start and k >= 1:
             t = time.perf_counter()
             res = estimator.update(y[:k + 1], u[:k], r_hat)
@@ -181,6 +200,8 @@ def simulate(scenario: Scenario, controller, estimator_on: bool = True,
     y[K] = x[K] + noise_std * rng.standard_normal(n)
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(dist[:-1] > 0, dist[1:] / dist[:-1], np.nan)
+    if K and np.any(flags["measurement_invalid"]):
+        y = np.where(np.isfinite(y), y, np.nan)
     return ClosedLoopResult(x=x, y=y, x_ref=x_ref, u_ref=u_ref, u=u, estimate=est,
                             distance=dist, ratio=ratio, timing_ms=timing,
                             true_parameter=np.asarray(s.true_parameter, float),

@@ -140,15 +140,49 @@ class Model:
         return second.nnz() == 0 or _zero_everywhere(second, (x, u, r), self)
 
     def contains_state(self, x, tol: float = 0.0) -> bool:
-        """Whether ``x`` lies in the state box (with tolerance ``tol``)."""
+        """Whether ``x`` lies in the state box.
+
+        Parameters
+        ----------
+        x : array_like
+            A state.
+        tol : float
+            Tolerance added to each side of the box.
+
+        Returns
+        -------
+        bool
+        """
         return _inside(x, self.state_box, tol)
 
     def contains_parameter(self, r, tol: float = 0.0) -> bool:
-        """Whether ``r`` lies in the parameter box (with tolerance ``tol``)."""
+        """Whether ``r`` lies in the parameter box.
+
+        Parameters
+        ----------
+        r : array_like
+            A parameter value.
+        tol : float
+            Tolerance added to each side of the box.
+
+        Returns
+        -------
+        bool
+        """
         return _inside(r, self.parameter_box, tol)
 
     def clip_input(self, u) -> np.ndarray:
-        """``u`` saturated to the input box."""
+        """``u`` saturated to the input box.
+
+        Parameters
+        ----------
+        u : array_like
+            An input.
+
+        Returns
+        -------
+        ndarray
+        """
         return np.clip(np.asarray(u, dtype=float), self.input_box[:, 0], self.input_box[:, 1])
 
 

@@ -621,7 +621,8 @@ def _markdown(scenario, s, cert, cert_true, robust, tlog, network, counts, robus
         f"whole control step {tm['control_step_median']:.2f} ms.\n")
     f = s["faults"]
     add(f"Fallbacks: geodesic {f['geodesic_fallback']}, estimator {f['estimator_failed']}, "
-        f"reference {f['reference_failed']}; input saturated at {f['saturated']} steps.")
+        f"reference {f['reference_failed']}, invalid measurement {f['measurement_invalid']}; "
+        f"input saturated at {f['saturated']} steps.")
     for name, steps in s["fault_steps"].items():
         if steps:
             add(f"- {name.replace('_', ' ')} at steps {steps}")

@@ -296,10 +296,12 @@ def parse_scenario(data: dict, path) -> Scenario:
     _check_box(path, "estimator.initial_estimate", v["estimator.initial_estimate"],
                model.parameter_box, "parameter")
     _check_box(path, "simulation.x0", v["simulation.x0"], model.state_box, "state")
-    setpoints = sorted(v["simulation.setpoints"], key=lambda s: s.step)
+    raw = v["simulation.setpoints"]
+    order = sorted(range(len(raw)), key=lambda i: raw[i].step)  # file positions, by step
+    setpoints = [raw[i] for i in order]
     if setpoints[0].step != 0:
         _fail(path, "simulation.setpoints", "a setpoint at step 0", setpoints[0].step)
-    for i, sp in enumerate(setpoints):
+    for i, sp in zip(order, setpoints, strict=True):
         _check_box(path, f"simulation.setpoints[{i}].x", np.array(sp.x), model.state_box, "state")
     if len({sp.step for sp in setpoints}) != len(setpoints):
         _fail(path, "simulation.setpoints", "distinct steps")
@@ -326,7 +328,7 @@ def parse_scenario(data: dict, path) -> Scenario:
         if val <= 0:
             _fail(path, f"training.{k}", "a positive number", val)
     from .reference import check_feasible
-    for i, sp in enumerate(setpoints):
+    for i, sp in zip(order, setpoints, strict=True):
         for label, r in (("estimator.initial_estimate", v["estimator.initial_estimate"]),
                          ("plant.parameter", v["plant.parameter"])):
             report = check_feasible(model, np.array(sp.x), r, weights=weights)

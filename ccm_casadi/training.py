@@ -56,8 +56,8 @@ from .certificate import box_grid, linearise_batch
 from .model import Model
 from .network import MetricNetwork
 
-__all__ = ["TrainingSettings", "TrainingData", "grid_data", "RoundLog", "TrainingResult",
-           "train"]
+__all__ = ["TrainingSettings", "TrainingData", "points_data", "grid_data", "RoundLog",
+           "TrainingResult", "train"]
 
 
 @dataclass(frozen=True)
@@ -159,7 +159,17 @@ class TrainingData:
                           self.beta[:, None]]).T
 
     def concat(self, other: "TrainingData") -> "TrainingData":
-        """Both sets of points together."""
+        """Both sets of points together.
+
+        Parameters
+        ----------
+        other : TrainingData
+            Points appended after these.
+
+        Returns
+        -------
+        TrainingData
+        """
         return TrainingData(*[np.concatenate([getattr(self, f), getattr(other, f)])
                               for f in ("x", "x_next", "A", "B", "r_metric", "r_plant", "u",
                                         "beta")])

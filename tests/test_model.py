@@ -110,7 +110,8 @@ model = Model(dynamics=dynamics, state_box=[[0, 1], [0, 1]], input_box=[[-1, 1]]
 
 
 @pytest.mark.parametrize("f, g, expected", [
-    ("ca.vertcat(x[0], x[1], x[0])", "ca.vertcat(0, 1)", r"f has shape \(3, 1\), expected \(2, 1\)"),
+    ("ca.vertcat(x[0], x[1], x[0])", "ca.vertcat(0, 1)",
+     r"f has shape \(3, 1\), expected \(2, 1\)"),
     ("ca.vertcat(x[0], x[1])", "ca.SX.zeros(2, 2)", r"g has shape \(2, 2\), expected \(2, 1\)"),
     ("ca.vertcat(x[0], x[1])", "ca.vertcat(0, 1, 2)", r"g has shape \(3, 1\), expected \(2, 1\)"),
     ("x[5]", "ca.vertcat(0, 1)", "dynamics"),

@@ -116,5 +116,5 @@ def test_saved_function_loads_with_the_same_values(cstr, tmp_path):
         assert loaded.size_out(0) == (net.n, net.n) and loaded.size_out(1) == (net.m, net.n)
         X, R = random_inputs(net, 20, rng, spread=2.0)
         for i in range(X.shape[0]):
-            for a, b in zip(fn(X[i], R[i]), loaded(X[i], R[i])):
+            for a, b in zip(fn(X[i], R[i]), loaded(X[i], R[i]), strict=True):
                 np.testing.assert_array_equal(np.array(a), np.array(b))

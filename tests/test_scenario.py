@@ -36,6 +36,8 @@ beta_relaxed = 0.21
 hidden_layers = [15, 15, 15]
 """
 
+SETPOINTS = "setpoints = [{ step = 0, x = [0.936, 0.2] }, { step = 6, x = [0.940, 0.3] }]"
+
 WRONG_SHAPES = """\
 import casadi as ca
 from ccm_casadi.model import Model
@@ -85,9 +87,10 @@ def test_valid_file_loads(folder):
 
 
 def test_estimator_can_be_switched_off_and_setpoints_are_sorted(folder):
-    text = edited("start_step = 2", "start_step = false")
-    text = text.replace("setpoints = [{ step = 0, x = [0.936, 0.2] }, { step = 6, x = [0.940, 0.3] }]",
-                        "setpoints = [{ step = 6, x = [0.940, 0.3] }, { step = 0, x = [0.936, 0.2] }]")
+    text = edited(SETPOINTS, "setpoints = [{ step = 6, x = [0.940, 0.3] }, "
+                             "{ step = 0, x = [0.936, 0.2] }]")
+    text = text.replace("start_step = 2", "start_step = false")
+    assert "start_step = false" in text
     s = load_scenario(write(folder, text))
     assert s.estimator_start is None
     assert [sp.step for sp in s.setpoints] == [0, 6]
@@ -173,8 +176,8 @@ def test_model_file_without_model_is_refused(folder):
 
 def test_setpoint_errors_name_the_entry_as_written(folder):
     """The index in the key is the entry's position in the file, not in step order."""
-    text = edited("setpoints = [{ step = 0, x = [0.936, 0.2] }, { step = 6, x = [0.940, 0.3] }]",
-                  "setpoints = [{ step = 6, x = [0.940, 1.2] }, { step = 0, x = [0.936, 0.2] }]")
+    text = edited(SETPOINTS, "setpoints = [{ step = 6, x = [0.940, 1.2] }, "
+                             "{ step = 0, x = [0.936, 0.2] }]")
     refused(write(folder, text), "'simulation.setpoints[0].x'")
 
 

@@ -135,7 +135,8 @@ def test_grid_data_with_robust_pairs(cstr):
     # nominal points: r̂ = r on the grid; robust points: every ordered pair with r̂ ≠ r
     np.testing.assert_array_equal(data.r_metric[nominal], data.r_plant[nominal])
     assert np.all(np.any(data.r_metric[robust] != data.r_plant[robust], axis=1))
-    pairs = {(tuple(a), tuple(b)) for a, b in zip(data.r_metric[robust], data.r_plant[robust])}
+    pairs = {(tuple(a), tuple(b))
+             for a, b in zip(data.r_metric[robust], data.r_plant[robust], strict=True)}
     assert len(pairs) == 4 * 3
     total = 4 ** 2 * 2 * 2 ** 2 + len(pairs) * 3 ** 2 * 2
     assert len(data) + dropped == total
