@@ -135,7 +135,8 @@ def simulate(scenario: Scenario, controller, estimator_on: bool = True,
     run_mhe = estimator_on and s.estimator_start is not None
     if run_mhe and estimator is None:
         estimator = MovingHorizonEstimator(
-            model, s.horizon, mhe_settings or MheSettings(prior_weight=s.prior_weight))
+            model, s.horizon, mhe_settings or MheSettings(
+                prior_weight=s.prior_weight, output_error=s.estimator_method == "output_error"))
     if reference is None:
         reference = ReferenceGenerator(model, weights=s.reference_weights)
     reference.reset()

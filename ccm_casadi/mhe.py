@@ -55,6 +55,14 @@ class MheSettings:
         returns the previous estimate with ``success=False``.
     max_iter : int
         IPOPT ``max_iter`` (0 forces a failure, which tests use).
+    output_error : bool
+        ``False`` (default): the paper's prediction-error form, each
+        ``x_{i+1}`` predicted from the *measured* ``x_i``. ``True``: the
+        output-error form, which also estimates the window's first state
+        ``ξ`` and compares the measurements with the trajectory simulated
+        from ``ξ`` with ``r̂``; it is not biased by measurement noise in the
+        regressor (the prediction-error form is: noise on ``x_i`` enters
+        the prediction), at the price of ``n`` more decision variables.
     tol : float
         IPOPT ``tol``.
     acceptable_tol : float
@@ -75,6 +83,7 @@ class MheSettings:
     acceptable_tol: float = 1e-10
     print_level: int = 0
     ipopt_options: dict = field(default_factory=dict)
+    output_error: bool = False
 
 
 @dataclass
@@ -157,18 +166,35 @@ class MovingHorizonEstimator:
         z_prev = ca.SX.sym("z_prev", l)
         r = ca.DM(self._lo) + ca.DM(self._width) * z
         data = 0
-        for i in range(N):
-            res = scale * (X[:, i + 1] - model.step(X[:, i], U[:, i], r))
-            data += w[i] * ca.sumsqr(res)
+        start = ca.SX.sym("start", N + 1)  # 1 up to the first measured slot, then 0
+        if s.output_error:
+            xi = ca.SX.sym("xi", n)  # estimated first state of the window
+            x_hat = xi
+            for i in range(N):
+                x_hat = start[i + 1] * xi + (1 - start[i + 1]) * model.step(x_hat, U[:, i], r)
+                data += w[i] * ca.sumsqr(scale * (X[:, i + 1] - x_hat))
+            first = ca.mtimes(X, start) / ca.fmax(ca.sum1(start), 1)  # measured first state
+            data += ca.sumsqr(scale * (first - xi)) * ca.fmax(ca.mmax(w), 0)
+            decision = ca.vertcat(z, xi)
+        else:
+            for i in range(N):
+                res = scale * (X[:, i + 1] - model.step(X[:, i], U[:, i], r))
+                data += w[i] * ca.sumsqr(res)
+            decision = z
         total = ca.fmax(ca.sum1(w), 1e-300)
         objective = data / total + s.prior_weight * ca.sumsqr(z - z_prev)
-        p = ca.vertcat(ca.vec(X), ca.vec(U), w, z_prev)
+        p = ca.vertcat(ca.vec(X), ca.vec(U), w, z_prev, start)
         options = {"print_time": False, "error_on_fail": False,
                    "ipopt.print_level": s.print_level, "ipopt.sb": "yes",
                    "ipopt.max_iter": s.max_iter, "ipopt.tol": s.tol,
                    "ipopt.acceptable_tol": s.acceptable_tol}
         options.update({f"ipopt.{k}": v for k, v in s.ipopt_options.items()})
-        self._solver = ca.nlpsol("mhe", "ipopt", {"x": z, "p": p, "f": objective}, options)
+        self._solver = ca.nlpsol("mhe", "ipopt", {"x": decision, "p": p, "f": objective},
+                                 options)
+        wide = model.state_box + np.array([-1.0, 1.0]) * (model.state_box[:, 1:] -
+                                                          model.state_box[:, :1])
+        self._lbx = np.concatenate([np.zeros(l), wide[:, 0]]) if s.output_error else 0.0
+        self._ubx = np.concatenate([np.ones(l), wide[:, 1]]) if s.output_error else 1.0
         self._age_weights = s.forgetting ** np.arange(N - 1, -1, -1, dtype=float)
         self._x_fill = model.state_box.mean(axis=1)
         self._u_fill = model.input_box.mean(axis=1)
@@ -236,15 +262,18 @@ class MovingHorizonEstimator:
         z_prev = np.clip((prev - self._lo) / self._width, 0.0, 1.0)
         # rows of X_full / U_full are x_i / u_i: row-major flattening equals vec() of
         # the n x (N+1) / m x N symbol matrices (column-major)
-        p = np.concatenate([X_full.reshape(-1), U_full.reshape(-1), w, z_prev])
+        start_mask = np.zeros(N + 1)
+        start_mask[:N - k + 1] = 1.0
+        p = np.concatenate([X_full.reshape(-1), U_full.reshape(-1), w, z_prev, start_mask])
+        x0 = np.concatenate([z_prev, Xw[0]]) if self.settings.output_error else z_prev
         try:
-            sol = self._solver(x0=z_prev, p=p, lbx=0.0, ubx=1.0)
+            sol = self._solver(x0=x0, p=p, lbx=self._lbx, ubx=self._ubx)
             stats = self._solver.stats()
         except Exception as exc:  # CasADi evaluation error: report, never raise
             return fail(f"solver error: {exc}", 0, k)
         iterations = int(stats.get("iter_count", 0))
         status = str(stats.get("return_status", "unknown"))
-        z = np.array(sol["x"], dtype=float).reshape(-1)
+        z = np.array(sol["x"], dtype=float).reshape(-1)[:l]
         cost = float(sol["f"])
         if not stats.get("success", False):
             return fail(f"IPOPT: {status}", iterations, k)

@@ -405,6 +405,13 @@ def write_report(out: Path, *, scenario, cert, cert_true, robust, beta_certified
                 if m_c["observed_rate"] and np.isfinite(m_c["observed_rate"]) else None,
                 "iae_ratio": m_on["iae"] / m_c["iae"] if m_c["iae"] > 0 else None,
                 "learned": m_on, "common": m_c})
+        aff, acert = common.get("affine"), common.get("affine_certificate")
+        if aff is not None:
+            block["affine_in_state"] = {
+                "beta": float(aff.beta), "kappa": aff.kappa,
+                "heldout_worst": acert.worst_rate if acert else None,
+                "heldout_fraction": acert.fraction if acert else None,
+                "solve_seconds": aff.solve_seconds}
         summary["common_metric"] = block
     if c_export is not None:
         b = c_export.get("benchmark")
@@ -551,6 +558,11 @@ def _markdown(scenario, s, cert, cert_true, robust, tlog, network, counts, robus
             f"{cert_true.worst_rate:.4f} / {cert.worst_rate:.4f} |")
         add(f"| **certified rate ratio** (learned at true Da / β_common) | "
             f"{_fmt(cm['certified_rate_ratio'], '.3f')} |")
+        aff, acert = common.get("affine"), common.get("affine_certificate")
+        if aff is not None and aff.feasible and acert is not None:
+            add(f"| common W(x), Y(x) affine in the state (κ = {aff.kappa:g}): SDP β / held-out "
+                f"worst rate / held-out fraction at its β | {aff.beta:.4f} / "
+                f"{acert.worst_rate:.4f} / {100 * acert.fraction:.3f}% |")
         add(f"| SDP size | {res.n_lmis} LMIs, {res.n_variables} variables, "
             f"{res.n_constraints} constraint rows; {res.bisection_steps} bisection solves in "
             f"{res.solve_seconds:.1f} s; sweep {sweep.solve_seconds:.1f} s |")
@@ -570,6 +582,23 @@ def _markdown(scenario, s, cert, cert_true, robust, tlog, network, counts, robus
             add(f"| integral of absolute error | {lm['iae']:.4f} | {cmm['iae']:.4f} | "
                 f"{_fmt(cm['iae_ratio'], '.3f')} |")
             add("")
+            orr, irr = cm.get("observed_rate_ratio"), cm.get("iae_ratio")
+            if orr is not None and orr < 1.1:
+                add(f"**Plainly:** on this scenario the common metric's closed loop converges "
+                    f"about as fast as the parameter-dependent one's (observed rate ratio "
+                    f"{orr:.3f}). The parameter-dependent metric's advantage here is in what is "
+                    f"certified (certified rate ratio {_fmt(cm['certified_rate_ratio'], '.3f')}),"
+                    " not in the observed convergence.\n")
+            if irr is not None and irr > 1:
+                add(f"The learned controller's integral of absolute error is "
+                    f"{irr:.2f}× the common one's: it reacts harder (a larger transient in "
+                    "the input-driven state) when the estimate and with it the reference "
+                    "change.\n")
+            if aff is not None and acert is not None and acert.worst_rate > cert.worst_rate:
+                add(f"A common metric that depends on the *state* (affine W(x)) certifies "
+                    f"{acert.worst_rate:.4f} over the whole box on the held-out grid, more than "
+                    f"the learned pair's worst case {cert.worst_rate:.4f}: on this plant the "
+                    "state dependence, not the parameter dependence, buys most of the rate.\n")
             if model.name == "cstr":
                 add("Near the setpoint the x₁ pole of the plant is about 0.84 per step "
                     "(A₁₁ = 0.99 − 0.1·Da₁·e(x₂)) and nearly uncontrollable (A₁₂ ≈ 0.006), so "

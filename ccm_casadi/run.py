@@ -23,7 +23,7 @@ import shutil
 import sys
 import tempfile
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +40,9 @@ from .training import TrainingSettings, train
 __all__ = ["main", "resolve_scenario", "design_key", "training_settings", "run_scenario"]
 
 _ROOT = Path(__file__).resolve().parent.parent
+
+#: Part of the cache key: bump when the training code changes what a design produces.
+TRAINING_FORMAT = 2
 
 
 def resolve_scenario(name: str) -> Path:
@@ -106,7 +109,7 @@ def design_key(scenario: Scenario, network: MetricNetwork, settings: TrainingSet
         "model": m.source_hash, "boxes": [m.state_box.tolist(), m.input_box.tolist(),
                                           m.parameter_box.tolist()],
         "network": {"sizes": network.sizes, "m_floor": network.m_floor},
-        "training": asdict(settings), "format": 1}, sort_keys=True)
+        "training": asdict(settings), "format": TRAINING_FORMAT}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
@@ -323,7 +326,18 @@ def _common_metric_stage(scenario, counts, progress):
     sweep = sdp_rate_sweep(model, r_count=3, extra=[scenario.true_parameter], settings=settings)
     lo, hi = sweep.beta_range
     _say(progress, f"  β_SDP(r) over {len(sweep.beta)} parameter values: [{lo:.4f}, {hi:.4f}]")
-    return {"result": result, "certificate": cert, "sweep": sweep}
+    # the same SDP with W(x), Y(x) affine in the state: state-dependent, parameter-independent
+    affine_settings = replace(settings, degree=1, kappa=1e3)
+    affine = common_metric(model, affine_settings, check=False)
+    affine_cert = None
+    if affine.feasible:
+        affine_cert = heldout_certificate(affine, model, x_count=counts["x"],
+                                          u_count=counts["u"], r_count=counts["r"])
+    _say(progress, f"  common W(x) affine in x: β = {affine.beta:.4f}" + (
+        f", held-out {affine_cert.held}/{affine_cert.points}, worst "
+        f"{affine_cert.worst_rate:.4f}" if affine_cert else ""))
+    return {"result": result, "certificate": cert, "sweep": sweep, "affine": affine,
+            "affine_certificate": affine_cert}
 
 
 def _export_stage(scenario, metric, geo, loop, tmp, benchmark, progress):

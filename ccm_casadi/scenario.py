@@ -69,6 +69,8 @@ class Scenario:
         Estimation horizon ``N``.
     prior_weight : float
         Weight of the last estimate in the estimator's cost.
+    estimator_method : str
+        ``"prediction_error"`` (the paper's form) or ``"output_error"``.
     steps : int
         Number of simulated steps.
     x0 : ndarray
@@ -116,6 +118,7 @@ class Scenario:
     paper_steps: int = 10
     noise_std: np.ndarray = None
     noise_seed: int = 0
+    estimator_method: str = "prediction_error"
 
     def setpoint_at(self, k: int) -> np.ndarray:
         """The setpoint in force at step ``k``.
@@ -146,7 +149,8 @@ _SCHEMA = {
     "model": (str, True),
     "plant": {"parameter": ("vector", True)},
     "estimator": {"initial_estimate": ("vector", True), "start_step": ("int_or_false", True),
-                  "horizon": (int, True), "prior_weight": (float, False)},
+                  "horizon": (int, True), "prior_weight": (float, False),
+                  "method": (str, False)},
     "simulation": {"steps": (int, True), "x0": ("vector", True),
                    "setpoints": ("setpoints", True), "paper_steps": (int, False)},
     "design": {"beta": (float, True), "beta_relaxed": (float, True),
@@ -337,6 +341,9 @@ def parse_scenario(data: dict, path) -> Scenario:
                       f"a setpoint with a feasible equilibrium in the boxes for {label} = "
                       f"{r.tolist()} ({report.message})", list(sp.x))
     paper_steps = v.get("simulation.paper_steps", min(10, steps))
+    method = v.get("estimator.method", "prediction_error")
+    if method not in ("prediction_error", "output_error"):
+        _fail(path, "estimator.method", "'prediction_error' or 'output_error'", method)
     prior = v.get("estimator.prior_weight", 1e-8)
     if prior < 0:
         _fail(path, "estimator.prior_weight", "a non-negative number", prior)
@@ -347,7 +354,7 @@ def parse_scenario(data: dict, path) -> Scenario:
         steps=steps, x0=v["simulation.x0"], setpoints=setpoints, reference_weights=weights,
         beta=beta, beta_relaxed=beta_l, hidden_layers=v["design.hidden_layers"],
         seed=v.get("design.seed", 0), training=training, paper_steps=paper_steps,
-        noise_std=noise, noise_seed=v.get("noise.seed", 0))
+        noise_std=noise, noise_seed=v.get("noise.seed", 0), estimator_method=method)
 
 
 def load_scenario(path) -> Scenario:

@@ -526,13 +526,14 @@ def _check_points(model: Model, s: TrainingSettings, rng) -> list:
     coordinate snapped to a bound with probability 0.3: the hardest points of a
     plant often lie there), and a lattice with ``2 k − 1`` points per direction
     (the training nodes and the midpoints between them). For the robust
-    condition, the same for ``(x, u)`` with every ordered pair of a
-    ``(r̂, r)`` lattice that includes the parameter box's corners.
+    condition, the same for ``(x, u)`` (snapping with probability 0.5) with every
+    ordered pair of a ``(r̂, r)`` lattice of ``robust_r_count + 3`` points per
+    direction, which includes the parameter box's corners.
     """
-    def uniform(box, N, faces=False):
+    def uniform(box, N, snap_probability=0.0):
         v = rng.uniform(box[:, 0], box[:, 1], (N, box.shape[0]))
-        if faces:
-            snap = rng.random(v.shape) < 0.3
+        if snap_probability:
+            snap = rng.random(v.shape) < snap_probability
             side = np.where(rng.random(v.shape) < 0.5, box[:, 0], box[:, 1])
             v = np.where(snap, side, v)
         return v
@@ -541,19 +542,19 @@ def _check_points(model: Model, s: TrainingSettings, rng) -> list:
     xb, ub, rb = model.state_box, model.input_box, model.parameter_box
     lattice = _product(box_grid(xb, 2 * s.x_count - 1), box_grid(ub, 2 * s.u_count - 1),
                        box_grid(rb, 2 * s.r_count - 1))
-    X = np.vstack([uniform(xb, N), uniform(xb, N, True), lattice[0]])
-    U = np.vstack([uniform(ub, N), uniform(ub, N, True), lattice[1]])
-    R = np.vstack([uniform(rb, N), uniform(rb, N, True), lattice[2]])
+    X = np.vstack([uniform(xb, N), uniform(xb, N, 0.3), lattice[0]])
+    U = np.vstack([uniform(ub, N), uniform(ub, N, 0.3), lattice[1]])
+    R = np.vstack([uniform(rb, N), uniform(rb, N, 0.3), lattice[2]])
     parts = [(X, U, R, R, s.beta + s.beta_margin)]
     if s.beta_relaxed is not None:
-        Rg = box_grid(rb, s.robust_r_count + 1)
+        Rg = box_grid(rb, s.robust_r_count + 3)
         pairs = [(a, b) for a in Rg for b in Rg if np.any(a != b)]
         XU = _product(box_grid(xb, 2 * s.robust_x_count - 1), box_grid(ub, 2 * s.u_count - 1))
-        Xr = np.vstack([uniform(xb, N), uniform(xb, N, True)] + [XU[0]] * len(pairs))
-        Ur = np.vstack([uniform(ub, N), uniform(ub, N, True)] + [XU[1]] * len(pairs))
-        Rp = np.vstack([uniform(rb, N), uniform(rb, N, True)]
+        Xr = np.vstack([uniform(xb, N), uniform(xb, N, 0.5)] + [XU[0]] * len(pairs))
+        Ur = np.vstack([uniform(ub, N), uniform(ub, N, 0.5)] + [XU[1]] * len(pairs))
+        Rp = np.vstack([uniform(rb, N), uniform(rb, N, 0.5)]
                        + [np.tile(b, (len(XU[0]), 1)) for _, b in pairs])
-        Rm = np.vstack([uniform(rb, N), uniform(rb, N, True)]
+        Rm = np.vstack([uniform(rb, N), uniform(rb, N, 0.5)]
                        + [np.tile(a, (len(XU[0]), 1)) for a, _ in pairs])
         parts.append((Xr, Ur, Rp, Rm, s.beta_relaxed + s.beta_margin))
     return parts
