@@ -173,7 +173,8 @@ class MovingHorizonEstimator:
             for i in range(N):
                 x_hat = start[i + 1] * xi + (1 - start[i + 1]) * model.step(x_hat, U[:, i], r)
                 data += w[i] * ca.sumsqr(scale * (X[:, i + 1] - x_hat))
-            first = ca.mtimes(X, start) / ca.fmax(ca.sum1(start), 1)  # measured first state
+            # the measured first state of the window: the last slot where start = 1
+            first = ca.mtimes(X, start - ca.vertcat(start[1:], 0))
             data += ca.sumsqr(scale * (first - xi)) * ca.fmax(ca.mmax(w), 0)
             decision = ca.vertcat(z, xi)
         else:

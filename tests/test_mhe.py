@@ -124,3 +124,25 @@ def test_invalid_settings_rejected(cstr):
         MovingHorizonEstimator(cstr, horizon=5, settings=MheSettings(forgetting=0.0))
     with pytest.raises(ScenarioError):
         MovingHorizonEstimator(cstr, horizon=5, settings=MheSettings(state_weights=(1.0,)))
+
+
+def test_output_error_form_recovers_the_parameter(cstr, data):
+    X, U = data
+    est = MovingHorizonEstimator(cstr, horizon=10, settings=MheSettings(output_error=True))
+    for k in (1, 4, 20, 40):
+        res = est.update(X[:k + 1], U[:k], WRONG_DA)
+        assert res.success, res.message
+        assert np.max(np.abs(res.estimate / TRUE_DA - 1.0)) < 1e-6
+
+
+def test_output_error_form_is_less_biased_by_measurement_noise(cstr, data):
+    X, U = data
+    noisy = X + np.random.default_rng(3).normal(0.0, [0.01, 0.012], X.shape)
+    errors = {}
+    for output_error in (False, True):
+        est = MovingHorizonEstimator(cstr, horizon=40,
+                                     settings=MheSettings(output_error=output_error))
+        res = est.update(noisy, U, WRONG_DA)
+        assert res.success, res.message
+        errors[output_error] = np.max(np.abs(res.estimate / TRUE_DA - 1.0))
+    assert errors[True] < errors[False]
