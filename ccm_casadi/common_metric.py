@@ -1019,23 +1019,6 @@ class CommonMetricResult:
             raise ValueError(f"no common pair was found: {self.message}")
 
 
-def _affine_in_r(model: Model, expr_index: int) -> bool:
-    """Whether output ``expr_index`` of the linearisation (0: x+) is affine in ``r``."""
-    x, u, r = ca.SX.sym("x", model.n), ca.SX.sym("u", model.m), ca.SX.sym("r", model.l)
-    expr = ca.vec(model.linearisation(x, u, r)[expr_index])
-    second = ca.jacobian(ca.jacobian(expr, r), r)
-    if second.nnz() == 0:
-        return True
-    fun = ca.Function("second", [x, u, r], [ca.densify(second)])
-    rng = np.random.default_rng(0)
-    for _ in range(20):
-        args = [rng.uniform(b[:, 0], b[:, 1]) for b in
-                (model.state_box, model.input_box, model.parameter_box)]
-        if np.max(np.abs(np.array(fun(*args)))) > 1e-12:
-            return False
-    return True
-
-
 def _solve_on(model, settings, R_used, reduction, exact, message, progress, context,
               check) -> CommonMetricResult:
     t0 = time.perf_counter()
@@ -1111,7 +1094,7 @@ def common_metric(model: Model, settings: CommonMetricSettings | None = None,
     if s.degree == 0:
         exact_ok, why = affine, "A, B affine in r"
     elif s.degree == 1:
-        exact_ok = affine and _affine_in_r(model, 0)
+        exact_ok = model.affine_in_parameter(include_successor=True)
         why = "A, B and x+ affine in r" if exact_ok else "x+ or A, B not affine in r"
     else:
         exact_ok, why = False, f"W of degree {s.degree} is not affine in r"

@@ -127,16 +127,28 @@ class Model:
         """CasADi Function ``(x, u, r) -> (x+, A, B)`` with exact Jacobians."""
         return self._linear
 
-    def affine_in_parameter(self) -> bool:
+    def affine_in_parameter(self, include_successor: bool = False) -> bool:
         """Whether ``A`` and ``B`` are affine in ``r`` (their Hessian in ``r`` is zero).
 
-        Checked symbolically; when true, a condition that is convex in ``(A, B)``
-        holds on the whole parameter box once it holds at the box's vertices.
+        Checked symbolically (and, where the structure is not zero, numerically on
+        random points of the boxes); when true, a condition that is convex in
+        ``(A, B)`` holds on the whole parameter box once it holds at the box's
+        vertices.
+
+        Parameters
+        ----------
+        include_successor : bool
+            Also require the successor ``x+`` to be affine in ``r``.
+
+        Returns
+        -------
+        bool
         """
         x, u, r = ca.SX.sym("x", self.n), ca.SX.sym("u", self.m), ca.SX.sym("r", self.l)
-        _, A, B = self._linear(x, u, r)
-        AB = ca.vec(ca.horzcat(A, B))
-        second = ca.jacobian(ca.jacobian(AB, r), r)
+        x_next, A, B = self._linear(x, u, r)
+        parts = [A, B, x_next] if include_successor else [A, B]
+        expr = ca.vertcat(*[ca.vec(p) for p in parts])
+        second = ca.jacobian(ca.jacobian(expr, r), r)
         return second.nnz() == 0 or _zero_everywhere(second, (x, u, r), self)
 
     def contains_state(self, x, tol: float = 0.0) -> bool:
