@@ -122,7 +122,7 @@ def _fig_states(path, scenario, loop, loop_off, x_true_ref):
             ax.plot(t[:kmax + 1], loop_off.x[:kmax + 1, i], "C1--", label="state, estimator off")
             ax.step(tk[:kmax], loop.x_ref[:kmax, i], "C2", where="post", lw=1,
                     label="x* from r̂ (estimator on)")
-            ax.plot(t[:kmax + 1], x_true_ref[:kmax + 1, i], "k:", lw=1,
+            ax.step(t[:kmax + 1], x_true_ref[:kmax + 1, i], "k:", lw=1, where="post",
                     label="true setpoint equilibrium")
             ax.set_ylabel(model.state_names[i])
             if i == 0:
@@ -235,7 +235,7 @@ def _fig_comparison(path, scenario, loop, loop_common, x_true_ref):
         ax = axes[i]
         ax.plot(t, loop.x[:, i], label="parameter-dependent metric")
         ax.plot(t, loop_common.x[:, i], "--", label="common metric")
-        ax.plot(t, x_true_ref[:, i], "k:", lw=1, label="true setpoint equilibrium")
+        ax.step(t, x_true_ref[:, i], "k:", lw=1, where="post", label="true setpoint equilibrium")
         ax.set_title(model.state_names[i], fontsize=9)
         ax.set_xlabel(f"time [{model.time_unit}]")
     axes[0].legend(fontsize=7)
@@ -482,7 +482,8 @@ def _markdown(scenario, s, cert, cert_true, robust, tlog, network, counts, robus
         f"{network.n_weights} weights, `M = {network.m_floor} I + L Lᵀ`. Trained with IPOPT "
         f"(Gauss–Newton Hessian, proximal outer loop) on the hinge `max(0, ε − λ_min(Ω))`, "
         f"ε = {st['epsilon']}, at β + {st['beta_margin']} on nominal points and at β_ℓ + "
-        f"{st['beta_margin']} on cross-parameter points; initial grid {st['x_count']}^{model.n} "
+        f"{st['beta_margin'] if st.get('robust_margin') is None else st['robust_margin']} "
+        f"on cross-parameter points; initial grid {st['x_count']}^{model.n} "
         f"states × {st['u_count']}^{model.m} inputs × {st['r_count']}^{model.l} parameters"
         f"{reused}. Transitions whose successor leaves the state box are outside the problem "
         f"(the plant is operated inside its state constraints): {tlog['dropped']} of the "
