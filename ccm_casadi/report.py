@@ -482,8 +482,7 @@ def _markdown(scenario, s, cert, cert_true, robust, tlog, network, counts, robus
         f"{network.n_weights} weights, `M = {network.m_floor} I + L Lᵀ`. Trained with IPOPT "
         f"(Gauss–Newton Hessian, proximal outer loop) on the hinge `max(0, ε − λ_min(Ω))`, "
         f"ε = {st['epsilon']}, at β + {st['beta_margin']} on nominal points and at β_ℓ + "
-        f"{st['beta_margin'] if st.get('robust_margin') is None else st['robust_margin']} "
-        f"on cross-parameter points; initial grid {st['x_count']}^{model.n} "
+        f"{st['beta_margin']} on cross-parameter points; initial grid {st['x_count']}^{model.n} "
         f"states × {st['u_count']}^{model.m} inputs × {st['r_count']}^{model.l} parameters"
         f"{reused}. Transitions whose successor leaves the state box are outside the problem "
         f"(the plant is operated inside its state constraints): {tlog['dropped']} of the "
@@ -592,9 +591,10 @@ def _markdown(scenario, s, cert, cert_true, robust, tlog, network, counts, robus
                     " not in the observed convergence.\n")
             if irr is not None and irr > 1:
                 add(f"The learned controller's integral of absolute error is "
-                    f"{irr:.2f}× the common one's: it reacts harder (a larger transient in "
-                    "the input-driven state) when the estimate and with it the reference "
-                    "change.\n")
+                    f"{irr:.2f}× the common one's: its gain drives the states harder in the "
+                    "transients (see the comparison figure), which a larger certified rate "
+                    "does not forbid: a contraction rate bounds the decay of the metric "
+                    "distance, not the size of the excursion in each state.\n")
             if aff is not None and acert is not None and acert.worst_rate > cert.worst_rate:
                 add(f"A common metric that depends on the *state* (affine W(x)) certifies "
                     f"{acert.worst_rate:.4f} over the whole box on the held-out grid, more than "

@@ -161,8 +161,7 @@ _SCHEMA = {
                  "rounds": (int, False), "max_iter": (int, False), "epsilon": (float, False),
                  "robust_r_count": (int, False), "robust_x_count": (int, False),
                  "check_points": (int, False), "add_per_round": (int, False),
-                 "certify_factor": (int, False), "beta_margin": (float, False),
-                 "robust_margin": (float, False)},
+                 "certify_factor": (int, False), "beta_margin": (float, False)},
 }
 _OPTIONAL_SECTIONS = {"reference", "noise", "training"}
 

@@ -74,11 +74,8 @@ class TrainingSettings:
     epsilon : float
         Margin ``ε`` of ``Ω ⪰ ε I``.
     beta_margin : float
-        Training uses ``β + beta_margin`` so that the certificate at ``β`` has
-        room between grid points.
-    robust_margin : float or None
-        Training uses ``β_ℓ + robust_margin`` on cross-parameter points
-        (``None``: ``beta_margin``).
+        Training uses ``β + beta_margin`` (and ``β_ℓ + beta_margin``) so that the
+        certificate at ``β`` has room between grid points.
     x_count, u_count, r_count : int
         Initial grid: points per state, input and parameter direction.
     robust_r_count : int
@@ -109,7 +106,6 @@ class TrainingSettings:
     beta_relaxed: float | None = None
     epsilon: float = 1e-3
     beta_margin: float = 0.005
-    robust_margin: float | None = None
     x_count: int = 7
     u_count: int = 3
     r_count: int = 3
@@ -239,13 +235,9 @@ def grid_data(model: Model, settings: TrainingSettings) -> tuple:
             X, U = _product(Xg, Ug)
             N = X.shape[0]
             more, d = points_data(model, X, U, np.tile(r, (N, 1)), np.tile(r_hat, (N, 1)),
-                                  s.beta_relaxed + _robust_margin(s))
+                                  s.beta_relaxed + s.beta_margin)
             data, dropped = data.concat(more), dropped + d
     return data, dropped
-
-
-def _robust_margin(s: TrainingSettings) -> float:
-    return s.beta_margin if s.robust_margin is None else s.robust_margin
 
 
 def _point_residual(net: MetricNetwork, model: Model, epsilon: float):
@@ -564,7 +556,7 @@ def _check_points(model: Model, s: TrainingSettings, rng) -> list:
                        + [np.tile(b, (len(XU[0]), 1)) for _, b in pairs])
         Rm = np.vstack([uniform(rb, N), uniform(rb, N, 0.5)]
                        + [np.tile(a, (len(XU[0]), 1)) for a, _ in pairs])
-        parts.append((Xr, Ur, Rp, Rm, s.beta_relaxed + _robust_margin(s)))
+        parts.append((Xr, Ur, Rp, Rm, s.beta_relaxed + s.beta_margin))
     return parts
 
 
