@@ -109,7 +109,9 @@ def design_key(scenario: Scenario, network: MetricNetwork, settings: TrainingSet
         "model": m.source_hash, "boxes": [m.state_box.tolist(), m.input_box.tolist(),
                                           m.parameter_box.tolist()],
         "network": {"sizes": network.sizes, "m_floor": network.m_floor},
-        "training": asdict(settings), "format": TRAINING_FORMAT}, sort_keys=True)
+        # a setting left at None means "as before the setting existed": not in the key
+        "training": {k: v for k, v in asdict(settings).items() if v is not None},
+        "format": TRAINING_FORMAT}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 

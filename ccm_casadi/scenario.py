@@ -160,6 +160,7 @@ _SCHEMA = {
     "training": {"x_count": (int, False), "u_count": (int, False), "r_count": (int, False),
                  "rounds": (int, False), "max_iter": (int, False), "epsilon": (float, False),
                  "robust_r_count": (int, False), "robust_x_count": (int, False),
+                 "robust_check_x_count": (int, False),
                  "check_points": (int, False), "add_per_round": (int, False),
                  "certify_factor": (int, False), "beta_margin": (float, False)},
 }

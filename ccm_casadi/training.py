@@ -83,6 +83,9 @@ class TrainingSettings:
         condition (every ordered pair with ``r̂ ≠ r``).
     robust_x_count : int
         Points per state direction for the robust condition.
+    robust_check_x_count : int or None
+        Points per state direction of the lattice searched for robust
+        counterexamples (``None``: ``2 robust_x_count − 1``).
     rounds : int
         Budget of refinement rounds (the first solve counts as one).
     max_iter : int
@@ -111,6 +114,7 @@ class TrainingSettings:
     r_count: int = 3
     robust_r_count: int = 2
     robust_x_count: int = 5
+    robust_check_x_count: int | None = None
     rounds: int = 8
     max_iter: int = 150
     inner_iter: int = 3
@@ -549,7 +553,8 @@ def _check_points(model: Model, s: TrainingSettings, rng) -> list:
     if s.beta_relaxed is not None:
         Rg = box_grid(rb, s.robust_r_count + 3)
         pairs = [(a, b) for a in Rg for b in Rg if np.any(a != b)]
-        XU = _product(box_grid(xb, 2 * s.robust_x_count - 1), box_grid(ub, 2 * s.u_count - 1))
+        x_check = s.robust_check_x_count or 2 * s.robust_x_count - 1
+        XU = _product(box_grid(xb, x_check), box_grid(ub, 2 * s.u_count - 1))
         Xr = np.vstack([uniform(xb, N), uniform(xb, N, 0.5)] + [XU[0]] * len(pairs))
         Ur = np.vstack([uniform(ub, N), uniform(ub, N, 0.5)] + [XU[1]] * len(pairs))
         Rp = np.vstack([uniform(rb, N), uniform(rb, N, 0.5)]
