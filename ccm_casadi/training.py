@@ -321,27 +321,36 @@ class _LossOracle:
         return float(np.mean(np.all(res.reshape(-1, self.n_res) <= 1e-12, axis=1)))
 
 
-class _Loss(ca.Callback):
-    def __init__(self, oracle, P):
+class _OracleCallback(ca.Callback):
+    """A CasADi Callback on the loss oracle with fixed input and output sparsities."""
+
+    def __init__(self, name, oracle, P, sparsity_in, sparsity_out):
         ca.Callback.__init__(self)
         self.oracle, self.P = oracle, P
-        self.construct("loss", {"enable_fd": False})
+        self._in, self._out = sparsity_in, sparsity_out
+        self.construct(name, {"enable_fd": False})
 
     def get_n_in(self):
-        return 1
+        return len(self._in)
 
     def get_n_out(self):
-        return 1
+        return len(self._out)
 
     def get_sparsity_in(self, i):
-        return ca.Sparsity.dense(self.P, 1)
+        return self._in[i]
 
     def get_sparsity_out(self, i):
-        return ca.Sparsity.dense(1, 1)
+        return self._out[i]
+
+
+class _Loss(_OracleCallback):
+    """``θ -> ½‖r(θ)‖²`` (the NLP's objective expression)."""
+
+    def __init__(self, oracle, P):
+        super().__init__("loss", oracle, P, [ca.Sparsity.dense(P, 1)], [ca.Sparsity.dense(1, 1)])
 
     def eval(self, arg):
-        r = self.oracle.residuals(np.array(arg[0]).ravel())
-        return [0.5 * float(r @ r)]
+        return [self.oracle.loss(np.array(arg[0]).ravel())]
 
     def has_jacobian(self):
         return True
@@ -352,50 +361,26 @@ class _Loss(ca.Callback):
         return ca.Function(name, [x, out], [self._jac(x)], inames, onames, opts)
 
 
-class _LossJacobian(ca.Callback):
+class _LossJacobian(_OracleCallback):
     """Row gradient of the loss (CasADi asks for it when it builds the NLP)."""
 
     def __init__(self, oracle, P):
-        ca.Callback.__init__(self)
-        self.oracle, self.P = oracle, P
-        self.construct("loss_jacobian", {"enable_fd": False})
-
-    def get_n_in(self):
-        return 1
-
-    def get_n_out(self):
-        return 1
-
-    def get_sparsity_in(self, i):
-        return ca.Sparsity.dense(self.P, 1)
-
-    def get_sparsity_out(self, i):
-        return ca.Sparsity.dense(1, self.P)
+        super().__init__("loss_jacobian", oracle, P, [ca.Sparsity.dense(P, 1)],
+                         [ca.Sparsity.dense(1, P)])
 
     def eval(self, arg):
         res, Jt = self.oracle.jac(np.array(arg[0]).ravel())
         return [ca.DM(Jt @ res).T]
 
 
-class _Gradient(ca.Callback):
+class _Gradient(_OracleCallback):
     """``(θ, p) -> (f, ∇f)`` of the proximal loss, ``p = [θ_k; μ]``."""
 
     def __init__(self, oracle, P, monitor):
-        ca.Callback.__init__(self)
-        self.oracle, self.P, self.monitor = oracle, P, monitor
-        self.construct("grad_f", {"enable_fd": False})
-
-    def get_n_in(self):
-        return 2
-
-    def get_n_out(self):
-        return 2
-
-    def get_sparsity_in(self, i):
-        return ca.Sparsity.dense(self.P + i, 1)
-
-    def get_sparsity_out(self, i):
-        return ca.Sparsity.dense(1, 1) if i == 0 else ca.Sparsity.dense(self.P, 1)
+        self.monitor = monitor
+        super().__init__("grad_f", oracle, P,
+                         [ca.Sparsity.dense(P, 1), ca.Sparsity.dense(P + 1, 1)],
+                         [ca.Sparsity.dense(1, 1), ca.Sparsity.dense(P, 1)])
 
     def eval(self, arg):
         theta = np.array(arg[0]).ravel()
@@ -407,26 +392,14 @@ class _Gradient(ca.Callback):
         return [loss + 0.5 * p[-1] * float(step @ step), Jt @ res + p[-1] * step]
 
 
-class _Hessian(ca.Callback):
+class _Hessian(_OracleCallback):
     """Gauss–Newton Hessian ``σ (J_aᵀ J_a + μ I)`` over the active residuals."""
 
     def __init__(self, oracle, P):
-        ca.Callback.__init__(self)
-        self.oracle, self.P = oracle, P
-        self.construct("hess_lag", {"enable_fd": False})
-
-    def get_n_in(self):
-        return 4
-
-    def get_n_out(self):
-        return 1
-
-    def get_sparsity_in(self, i):
-        return [ca.Sparsity.dense(self.P, 1), ca.Sparsity.dense(self.P + 1, 1),
-                ca.Sparsity.dense(1, 1), ca.Sparsity.dense(0, 1)][i]
-
-    def get_sparsity_out(self, i):
-        return ca.Sparsity.upper(self.P)
+        super().__init__("hess_lag", oracle, P,
+                         [ca.Sparsity.dense(P, 1), ca.Sparsity.dense(P + 1, 1),
+                          ca.Sparsity.dense(1, 1), ca.Sparsity.dense(0, 1)],
+                         [ca.Sparsity.upper(P)])
 
     def eval(self, arg):
         res, Jt = self.oracle.jac(np.array(arg[0]).ravel())
