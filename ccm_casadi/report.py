@@ -19,7 +19,7 @@ import numpy as np  # noqa: E402
 from .certificate import box_grid, contraction_rates  # noqa: E402
 from .reference import ReferenceGenerator  # noqa: E402
 
-__all__ = ["loop_metrics", "write_report"]
+__all__ = ["loop_metrics", "lemma1_bound", "write_report"]
 
 
 def _versions() -> dict:
@@ -173,7 +173,63 @@ def _fig_estimates(path, scenario, loop):
     plt.close(fig)
 
 
-def _fig_distance(path, scenario, loops, beta_run, beta_l):
+def lemma1_bound(scenario, loop, batch, beta, x_count: int = 16) -> np.ndarray:
+    """The bound of the paper's Lemma 1 along a run, on the Riemannian distance.
+
+    ``b_{k+1} = (1−β)^{1/2} b_k + sqrt(α₂) max‖g‖ ‖u*_k − û*_k‖`` with ``b_0 = d_0``,
+    where ``û*_k`` is the reference input the run used (from ``r̂_k``),
+    ``u*_k`` the one the true parameter gives for the same setpoint, ``α₂`` the
+    largest eigenvalue of ``M(·, r̂_k)`` over a state grid and ``max‖g‖`` the
+    largest norm of ``g = ∂x+/∂u`` over the state box at the true parameter.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The scenario that was run.
+    loop : ClosedLoopResult
+        Its log.
+    batch : callable
+        Batch evaluator of the metric the run used.
+    beta : float
+        Contraction rate of the metric.
+    x_count : int
+        Points per state direction of the grid for ``α₂`` and ``max‖g‖``.
+
+    Returns
+    -------
+    ndarray, shape (K,)
+        The bound at every step (NaN where it cannot be evaluated).
+    """
+    from .certificate import linearise_batch
+    model = scenario.model
+    X = box_grid(model.state_box, x_count)
+    N = X.shape[0]
+    r_true = np.asarray(scenario.true_parameter, float)
+    _, _, B = linearise_batch(model, X, np.tile(model.input_box.mean(axis=1), (N, 1)),
+                              np.tile(r_true, (N, 1)))
+    g_max = float(np.max(np.linalg.norm(B, ord=2, axis=(1, 2))))
+    gen = ReferenceGenerator(model, weights=scenario.reference_weights)
+    u_true = {sp.step: gen.solve(sp.x, r_true).u_ref for sp in scenario.setpoints}
+    K = loop.u.shape[0]
+    bound = np.full(K, np.nan)
+    alpha2 = {}
+    current = u_true[scenario.setpoints[0].step]
+    b = loop.distance[0]
+    for k in range(K):
+        current = u_true.get(k, current)
+        key = tuple(loop.estimate[k])
+        if key not in alpha2:
+            M, _ = batch(X, np.tile(loop.estimate[k], (N, 1)))
+            alpha2[key] = float(np.max(np.linalg.eigvalsh(M)[:, -1]))
+        bound[k] = b
+        du = float(np.linalg.norm(np.asarray(current) - loop.u_ref[k]))
+        b = np.sqrt(1 - beta) * b + np.sqrt(alpha2[key]) * g_max * du
+        if any(sp.step == k + 1 for sp in scenario.setpoints):
+            b = max(b, loop.distance[min(k + 1, K - 1)])  # a new setpoint restarts the bound
+    return bound
+
+
+def _fig_distance(path, scenario, loops, beta_run, beta_l, lemma=None):
     model = scenario.model
     fig, ax = plt.subplots(figsize=(8, 3.2))
     for label, loop, style in loops:
@@ -192,6 +248,10 @@ def _fig_distance(path, scenario, loops, beta_run, beta_l):
                     label=f"(1−β)^(k/2), β = {beta_run:.3f}" if j == 0 else None)
         ax.semilogy(tt, d[k0] * (1 - beta_l) ** ((ks - k0) / 2), "k:", lw=0.8,
                     label=f"(1−β_ℓ)^(k/2), β_ℓ = {beta_l:.3f}" if j == 0 else None)
+    if lemma is not None:
+        label, bound = lemma
+        tt = np.arange(bound.shape[0]) * model.dt
+        ax.semilogy(tt, bound, "C3-.", lw=1, label=f"Lemma 1 bound ({label})")
     ax.set_ylim(max(1e-12, np.nanmin(np.maximum(d, 1e-12)) / 10), None)
     ax.set_xlabel(f"time [{model.time_unit}]")
     ax.set_ylabel("Riemannian distance d_k")
@@ -427,7 +487,16 @@ def write_report(out: Path, *, scenario, cert, cert_true, robust, beta_certified
     _fig_input(out / "input.png", scenario, loop, loop_off)
     _fig_estimates(out / "estimates.png", scenario, loop)
     loops = [("estimator on", loop, "C0"), ("estimator off", loop_off, "C1--")]
-    _fig_distance(out / "distance.png", scenario, loops, beta_run, scenario.beta_relaxed)
+    noisy = np.any(np.asarray(scenario.noise_std) > 0)
+    lemma_loop = loop if noisy else loop_off
+    lemma = lemma1_bound(scenario, lemma_loop, batch, beta_run)
+    summary["lemma1_bound"] = {"run": "estimator on" if noisy else "estimator off",
+                               "final": float(lemma[-1]),
+                               "final_distance": float(lemma_loop.distance[-1]),
+                               "held": bool(np.all(lemma_loop.distance <= lemma * (1 + 1e-9)
+                                                   + 1e-12))}
+    _fig_distance(out / "distance.png", scenario, loops, beta_run, scenario.beta_relaxed,
+                  lemma=("estimator on" if noisy else "estimator off", lemma))
     beta_common = float(common["result"].beta) if common else float("nan")
     has_heat = _fig_heatmap(out / "rate_heatmap.png", scenario, Rg, rate_map, beta_common)
     if loop_common is not None:
@@ -632,6 +701,15 @@ def _markdown(scenario, s, cert, cert_true, robust, tlog, network, counts, robus
             f"the true parameter ({100 * nb['estimate_relative_error_final']:.2f} % at the "
             "end).\n")
         add("![noise](noise.png)\n")
+    lb = s.get("lemma1_bound")
+    if lb:
+        add(f"The distance figure also shows the bound of the paper's Lemma 1 for the run with "
+            f"the {lb['run']}, evaluated along it (α₂ from M over a state grid at each "
+            f"estimate, max‖g‖ over the box, ‖u* − û*‖ from the true and the estimated "
+            f"reference): it ends at {lb['final']:.2e} against a distance of "
+            f"{lb['final_distance']:.2e}, and it {'holds' if lb['held'] else 'does NOT hold'} "
+            "at every step" + (" (measurement noise is not part of the lemma)" if "noise" in s
+                               else "") + ".\n")
     add("| quantity | estimator on | estimator off |\n|---|---|---|")
     add(f"| final state | {np.round(loop.x[-1], 6).tolist()} | — |")
     add(f"| final error to the true setpoint equilibrium | {cl['final_error_to_true_setpoint']:.2e}"
