@@ -174,58 +174,56 @@ def _fig_estimates(path, scenario, loop):
 
 
 def lemma1_bound(scenario, loop, batch, beta, x_count: int = 16) -> np.ndarray:
-    """The bound of the paper's Lemma 1 along a run, on the Riemannian distance.
+    """A bound in the manner of the paper's Lemma 1 along a run with a fixed estimate.
 
-    ``b_{k+1} = (1−β)^{1/2} b_k + sqrt(α₂) max‖g‖ ‖u*_k − û*_k‖`` with ``b_0 = d_0``,
-    where ``û*_k`` is the reference input the run used (from ``r̂_k``),
-    ``u*_k`` the one the true parameter gives for the same setpoint, ``α₂`` the
-    largest eigenvalue of ``M(·, r̂_k)`` over a state grid and ``max‖g‖`` the
-    largest norm of ``g = ∂x+/∂u`` over the state box at the true parameter.
+    Lemma 1 bounds the disturbance by ``‖g‖ ‖u* − û*‖``, which presumes that an
+    input ``u*`` makes the *same* reference state feasible for the true plant
+    (matched uncertainty). Where the parameter enters rows that ``g`` does not
+    reach (the CSTR's Da₁ in the x₁ row) no such input exists, so this function
+    evaluates the general form: the reference is a trajectory of the true plant
+    up to the mismatch ``w_k = x*_{k+1} − f(r, x*_k) − g(r, x*_k) û*_k``, and
+
+        b_{k+1} = (1 − β)^{1/2} b_k + sqrt(α₂) ‖w_k‖,   b_0 = d_0,
+
+    with ``β`` the rate at which the metric of ``r̂`` contracts the plant at
+    ``r`` (the robust rate ``β_ℓ`` of Proposition 1) and ``α₂`` the largest
+    eigenvalue of ``M(·, r̂)`` over a state grid. A setpoint change restarts the
+    bound at the distance measured then. Valid while ``r̂`` is constant.
 
     Parameters
     ----------
     scenario : Scenario
         The scenario that was run.
     loop : ClosedLoopResult
-        Its log.
+        Its log (with a constant estimate).
     batch : callable
         Batch evaluator of the metric the run used.
     beta : float
-        Contraction rate of the metric.
+        Rate at which the metric contracts the true plant.
     x_count : int
-        Points per state direction of the grid for ``α₂`` and ``max‖g‖``.
+        Points per state direction of the grid for ``α₂``.
 
     Returns
     -------
     ndarray, shape (K,)
-        The bound at every step (NaN where it cannot be evaluated).
+        The bound at every step.
     """
-    from .certificate import linearise_batch
     model = scenario.model
     X = box_grid(model.state_box, x_count)
-    N = X.shape[0]
     r_true = np.asarray(scenario.true_parameter, float)
-    _, _, B = linearise_batch(model, X, np.tile(model.input_box.mean(axis=1), (N, 1)),
-                              np.tile(r_true, (N, 1)))
-    g_max = float(np.max(np.linalg.norm(B, ord=2, axis=(1, 2))))
-    gen = ReferenceGenerator(model, weights=scenario.reference_weights)
-    u_true = {sp.step: gen.solve(sp.x, r_true).u_ref for sp in scenario.setpoints}
+    M, _ = batch(X, np.tile(loop.estimate[0], (X.shape[0], 1)))
+    alpha2 = float(np.max(np.linalg.eigvalsh(M)[:, -1]))
+    changes = {sp.step for sp in scenario.setpoints}
     K = loop.u.shape[0]
-    bound = np.full(K, np.nan)
-    alpha2 = {}
-    current = u_true[scenario.setpoints[0].step]
-    b = loop.distance[0]
-    for k in range(K):
-        current = u_true.get(k, current)
-        key = tuple(loop.estimate[k])
-        if key not in alpha2:
-            M, _ = batch(X, np.tile(loop.estimate[k], (N, 1)))
-            alpha2[key] = float(np.max(np.linalg.eigvalsh(M)[:, -1]))
-        bound[k] = b
-        du = float(np.linalg.norm(np.asarray(current) - loop.u_ref[k]))
-        b = np.sqrt(1 - beta) * b + np.sqrt(alpha2[key]) * g_max * du
-        if any(sp.step == k + 1 for sp in scenario.setpoints):
-            b = max(b, loop.distance[min(k + 1, K - 1)])  # a new setpoint restarts the bound
+    bound = np.zeros(K)
+    bound[0] = loop.distance[0]
+    for k in range(K - 1):
+        if k + 1 in changes:
+            bound[k + 1] = loop.distance[k + 1]
+            continue
+        w = loop.x_ref[k + 1] - np.array(model.step(loop.x_ref[k], loop.u_ref[k],
+                                                     r_true)).ravel()
+        bound[k + 1] = np.sqrt(1 - beta) * bound[k] + np.sqrt(alpha2) * np.linalg.norm(w)
     return bound
 
 
@@ -487,16 +485,15 @@ def write_report(out: Path, *, scenario, cert, cert_true, robust, beta_certified
     _fig_input(out / "input.png", scenario, loop, loop_off)
     _fig_estimates(out / "estimates.png", scenario, loop)
     loops = [("estimator on", loop, "C0"), ("estimator off", loop_off, "C1--")]
-    noisy = np.any(np.asarray(scenario.noise_std) > 0)
-    lemma_loop = loop if noisy else loop_off
-    lemma = lemma1_bound(scenario, lemma_loop, batch, beta_run)
-    summary["lemma1_bound"] = {"run": "estimator on" if noisy else "estimator off",
-                               "final": float(lemma[-1]),
-                               "final_distance": float(lemma_loop.distance[-1]),
-                               "held": bool(np.all(lemma_loop.distance <= lemma * (1 + 1e-9)
-                                                   + 1e-12))}
+    lemma, lb = None, None
+    if robust.beta_robust > 0 and np.all(loop_off.estimate == loop_off.estimate[0]):
+        lemma = lemma1_bound(scenario, loop_off, batch, robust.beta_robust)
+        lb = {"run": "estimator off", "beta_robust": robust.beta_robust,
+              "final": float(lemma[-1]), "final_distance": float(loop_off.distance[-1]),
+              "held": bool(np.all(loop_off.distance <= lemma * (1 + 1e-9) + 1e-12))}
+        summary["lemma1_bound"] = lb
     _fig_distance(out / "distance.png", scenario, loops, beta_run, scenario.beta_relaxed,
-                  lemma=("estimator on" if noisy else "estimator off", lemma))
+                  lemma=None if lemma is None else ("estimator off", lemma))
     beta_common = float(common["result"].beta) if common else float("nan")
     has_heat = _fig_heatmap(out / "rate_heatmap.png", scenario, Rg, rate_map, beta_common)
     if loop_common is not None:
@@ -703,13 +700,19 @@ def _markdown(scenario, s, cert, cert_true, robust, tlog, network, counts, robus
         add("![noise](noise.png)\n")
     lb = s.get("lemma1_bound")
     if lb:
-        add(f"The distance figure also shows the bound of the paper's Lemma 1 for the run with "
-            f"the {lb['run']}, evaluated along it (α₂ from M over a state grid at each "
-            f"estimate, max‖g‖ over the box, ‖u* − û*‖ from the true and the estimated "
-            f"reference): it ends at {lb['final']:.2e} against a distance of "
-            f"{lb['final_distance']:.2e}, and it {'holds' if lb['held'] else 'does NOT hold'} "
-            "at every step" + (" (measurement noise is not part of the lemma)" if "noise" in s
-                               else "") + ".\n")
+        add("The distance figure also shows, for the run with the estimator off (a fixed, "
+            "wrong estimate), a bound in the manner of the paper's Lemma 1. The lemma's own "
+            "form, with ‖g‖‖u* − û*‖, presumes matched uncertainty (an input that makes the same "
+            "reference state feasible for the true plant); "
+            + ("on the CSTR Da₁ enters the unactuated x₁ row, so no such input exists and "
+               if model.name == "cstr" else "where that fails, ")
+            + "the general form is evaluated instead: the reference's model mismatch "
+            f"w_k = x*_(k+1) − f(r, x*_k) − g(r, x*_k) û*_k, the robust rate β_ℓ = "
+            f"{lb['beta_robust']:.4f} and α₂ from M over a state grid. It ends at "
+            f"{lb['final']:.2e} against a distance of {lb['final_distance']:.2e} and it "
+            f"{'holds' if lb['held'] else 'does NOT hold'} at every step"
+            + (" (measurement noise is not part of the bound)" if "noise" in s else "")
+            + ".\n")
     add("| quantity | estimator on | estimator off |\n|---|---|---|")
     add(f"| final state | {np.round(loop.x[-1], 6).tolist()} | — |")
     add(f"| final error to the true setpoint equilibrium | {cl['final_error_to_true_setpoint']:.2e}"

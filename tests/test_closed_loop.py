@@ -219,3 +219,15 @@ def test_poisoned_measurement_is_counted_and_the_loop_continues(scenario, contro
     assert np.all(np.isfinite(result.x)) and np.all(np.isfinite(result.u))
     np.testing.assert_allclose(result.estimate[-1], TRUE_DA, rtol=1e-3)
     assert np.linalg.norm(result.x[-1] - true_equilibrium) < 1e-4
+
+
+def test_wrong_estimate_stays_within_the_lemma1_bound(scenario, controller, constant_pair):
+    from ccm_casadi.report import lemma1_bound
+    s = replace(scenario, estimator_start=None, initial_estimate=np.array([3.0, 3.0]))
+    result = simulate(s, controller)
+    # the constant pair contracts the plant at every r of the box at its β
+    bound = lemma1_bound(s, result, constant_pair.metric_batch(), constant_pair.beta)
+    assert np.all(np.isfinite(bound))
+    assert np.all(result.distance <= bound * (1 + 1e-9) + 1e-12)
+    # the offset is real, so the bound is not trivially met by a vanishing distance
+    assert result.distance[-1] > 1e-3
