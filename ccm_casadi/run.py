@@ -131,17 +131,24 @@ def _load_cached(out: Path, key: str, network: MetricNetwork):
 
 
 def _find_cached(out: Path, key: str, network: MetricNetwork):
-    """Folder holding the saved pair to reuse: ``out`` itself, else a sibling with this key."""
-    if (out / "weights.npz").is_file():
-        return out  # must match, or _load_cached refuses it
-    for sibling in sorted(out.parent.glob("*/weights.npz")):
+    """Folder holding the saved pair to reuse.
+
+    ``out`` itself or a sibling report folder whose pair has this key; failing
+    both, ``out`` if it holds a pair at all (which :func:`_load_cached` then
+    refuses as foreign), else ``None``.
+    """
+    candidates = [out / "weights.npz"] + sorted(
+        p for p in out.parent.glob("*/weights.npz") if p.parent != out)
+    for path in candidates:
+        if not path.is_file():
+            continue
         try:
-            with np.load(sibling, allow_pickle=False) as z:
+            with np.load(path, allow_pickle=False) as z:
                 if str(z["key"]) == key:
-                    return sibling.parent
+                    return path.parent
         except (OSError, KeyError, ValueError):
             continue
-    return None
+    return out if (out / "weights.npz").is_file() else None
 
 
 def _checkpoint_path(out: Path) -> Path:

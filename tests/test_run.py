@@ -85,6 +85,10 @@ def test_run_writes_report_then_reuses_and_refuses_foreign_cache(tmp_path):
     assert summary2["training"]["reused"] is True
     assert any("reusing" in line for line in lines2)
     assert summary2["beta_certified"] == summary["beta_certified"]
+    # another report folder beside it reuses the pair of the same design
+    summary3, _ = _run(path, tmp_path / "sibling")
+    assert summary3["training"]["reused"] is True
+    assert summary3["beta_certified"] == summary["beta_certified"]
     # a different design must not silently use it
     other = _scenario(tmp_path, beta=0.12, name="tiny")
     with pytest.raises(CacheError, match="--retrain"):
