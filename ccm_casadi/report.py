@@ -348,6 +348,26 @@ def _fig_noise(path, scenario, loop, x_true_ref, block):
     plt.close(fig)
 
 
+def _write_log(path, scenario, loop):
+    """Per-step log of a run as CSV: x, y, x*, u*, u, r̂, d_k, d_(k+1)/d_k and the flags."""
+    model = scenario.model
+    K = loop.u.shape[0]
+    cols = (["step", "time"] + [f"x{i + 1}" for i in range(model.n)]
+            + [f"y{i + 1}" for i in range(model.n)] + [f"x_ref{i + 1}" for i in range(model.n)]
+            + [f"u_ref{j + 1}" for j in range(model.m)] + [f"u{j + 1}" for j in range(model.m)]
+            + [f"r_hat{i + 1}" for i in range(model.l)] + ["distance", "ratio"]
+            + ["saturated", "geodesic_fallback", "estimator_failed", "reference_failed",
+               "measurement_invalid"])
+    ratio = np.append(loop.ratio, np.nan)
+    rows = np.column_stack([
+        np.arange(K), np.arange(K) * model.dt, loop.x[:K], loop.y[:K], loop.x_ref, loop.u_ref,
+        loop.u, loop.estimate, loop.distance, ratio,
+        *[getattr(loop, f).astype(int) for f in ("saturated", "geodesic_fallback",
+                                                 "estimator_failed", "reference_failed",
+                                                 "measurement_invalid")]])
+    np.savetxt(path, rows, delimiter=",", header=",".join(cols), comments="", fmt="%.12g")
+
+
 def _fmt(v, spec=".4f"):
     if v is None:
         return "—"
@@ -480,6 +500,11 @@ def write_report(out: Path, *, scenario, cert, cert_true, robust, beta_certified
             "ctypes_step_us_median": b.get("ctypes_step_us_median") if b else None,
             "python_step_ms_median": b["python_step_ms_median"] if b else None,
             "speedup": b["speedup"] if b else None}
+    # ---- per-step logs ----
+    _write_log(out / "log_estimator_on.csv", scenario, loop)
+    _write_log(out / "log_estimator_off.csv", scenario, loop_off)
+    if loop_common is not None:
+        _write_log(out / "log_common_metric.csv", scenario, loop_common)
     # ---- figures ----
     _fig_states(out / "states.png", scenario, loop, loop_off, x_true_ref)
     _fig_input(out / "input.png", scenario, loop, loop_off)
@@ -683,6 +708,9 @@ def _markdown(scenario, s, cert, cert_true, robust, tlog, network, counts, robus
         "controller does, so 10 steps leave x₁ visibly short of its target. The run is "
         "therefore longer; the left column shows the paper's window, the right the whole "
         "run.\n")
+    add("Per-step logs (x, measured y, x*, u*, u, r̂, d_k, d_(k+1)/d_k and the fault flags): "
+        "`log_estimator_on.csv`, `log_estimator_off.csv`"
+        + (", `log_common_metric.csv`" if has_common_loop else "") + ".\n")
     add("![states](states.png)\n")
     add("![input](input.png)\n")
     add("![estimates](estimates.png)\n")

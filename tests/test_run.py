@@ -4,6 +4,7 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from ccm_casadi.errors import CacheError
@@ -74,8 +75,12 @@ def test_run_writes_report_then_reuses_and_refuses_foreign_cache(tmp_path):
     out = tmp_path / "out"
     summary, lines = _run(path, out)
     for name in ("report.md", "summary.json", "metric.casadi", "weights.npz",
-                 "training_log.json", "states.png", "distance.png", "estimates.png"):
+                 "training_log.json", "states.png", "distance.png", "estimates.png",
+                 "log_estimator_on.csv", "log_estimator_off.csv"):
         assert (out / name).is_file(), name
+    log = np.genfromtxt(out / "log_estimator_on.csv", delimiter=",", names=True)
+    assert log.shape == (25,) and np.all(np.isfinite(log["u1"]))
+    np.testing.assert_allclose(log["r_hat1"][-1], summary["closed_loop"]["final_estimate"][0])
     saved = json.loads((out / "summary.json").read_text())
     assert saved["training"]["reused"] is False
     assert saved["heldout_points"] > 0 and 0 <= saved["certified_fraction"] <= 1
