@@ -273,6 +273,9 @@ def _fig_heatmap(path, scenario, Rg, rates, beta_common):
     if np.isfinite(beta_common) and Z.min() < beta_common < Z.max():
         cs = ax.contour(a, b, Z, levels=[beta_common], colors="w")
         ax.clabel(cs, fmt={beta_common: f"β_common = {beta_common:.3f}"}, fontsize=7)
+    elif np.isfinite(beta_common) and Z.min() >= beta_common:
+        ax.text(0.02, 0.02, f"whole map above β_common = {beta_common:.3f} "
+                f"(minimum {Z.min():.3f})", transform=ax.transAxes, color="w", fontsize=8)
     ax.plot(*scenario.true_parameter, "r*", ms=10, label="true parameter")
     ax.set_xlabel(model.parameter_names[0])
     ax.set_ylabel(model.parameter_names[1])
