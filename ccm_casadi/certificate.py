@@ -29,8 +29,8 @@ import numpy as np
 from .model import Model
 
 __all__ = ["box_grid", "heldout_axis", "linearise_batch", "casadi_metric_batch",
-           "contraction_rates", "successor_inside", "Certificate", "certify", "RobustCertificate",
-           "robust_rate"]
+           "contraction_rates", "grid_product", "in_state_box", "successor_inside",
+           "Certificate", "certify", "RobustCertificate", "robust_rate"]
 
 MetricBatch = Callable[[np.ndarray, np.ndarray], tuple]
 
@@ -233,11 +233,40 @@ class Certificate:
     points_xur: np.ndarray = None
 
 
-def _product(*blocks):
-    """Cartesian product of row sets."""
+def grid_product(*blocks) -> list:
+    """Cartesian product of row sets.
+
+    Parameters
+    ----------
+    *blocks : ndarray
+        Arrays of rows (e.g. state, input and parameter grids).
+
+    Returns
+    -------
+    list of ndarray
+        One array per block, each with ``prod(len(b))`` rows, so that row ``i``
+        of all of them together is the ``i``-th combination (first block slowest).
+    """
     grids = np.meshgrid(*[np.arange(len(b)) for b in blocks], indexing="ij")
-    idx = [g.reshape(-1) for g in grids]
-    return [b[i] for b, i in zip(blocks, idx, strict=True)]
+    return [b[g.reshape(-1)] for b, g in zip(blocks, grids, strict=True)]
+
+
+def in_state_box(model: Model, X) -> np.ndarray:
+    """Mask of the rows of ``X`` inside the state box.
+
+    Parameters
+    ----------
+    model : Model
+        The plant.
+    X : ndarray, shape (N, n)
+        States.
+
+    Returns
+    -------
+    ndarray of bool
+    """
+    box = model.state_box
+    return np.all((X >= box[:, 0]) & (X <= box[:, 1]), axis=1)
 
 
 def successor_inside(model: Model, X, U, R) -> np.ndarray:
@@ -255,8 +284,7 @@ def successor_inside(model: Model, X, U, R) -> np.ndarray:
     ndarray of bool
     """
     xn, _, _ = linearise_batch(model, X, U, R)
-    box = model.state_box
-    return np.all((xn >= box[:, 0]) & (xn <= box[:, 1]), axis=1)
+    return in_state_box(model, xn)
 
 
 def certify(metric: MetricBatch, model: Model, beta: float, x_count, u_count: int,
@@ -290,7 +318,7 @@ def certify(metric: MetricBatch, model: Model, beta: float, x_count, u_count: in
     Ug = box_grid(model.input_box, u_count)
     Rg = (box_grid(model.parameter_box, r_count) if parameters is None
           else np.atleast_2d(np.asarray(parameters, dtype=float)))
-    X, U, R = _product(Xg, Ug, Rg)
+    X, U, R = grid_product(Xg, Ug, Rg)
     excluded = 0
     if successor_in_box:
         keep = successor_inside(model, X, U, R)
@@ -365,7 +393,7 @@ def robust_rate(metric: MetricBatch, model: Model, x_count, u_count: int,
     Xg = box_grid(model.state_box, x_count)
     Ug = box_grid(model.input_box, u_count)
     Rg = box_grid(model.parameter_box, r_count)
-    XU = _product(Xg, Ug)
+    XU = grid_product(Xg, Ug)
     rows, worst, worst_point, total = [], np.inf, {}, 0
     N0 = XU[0].shape[0]
     inside = {tuple(r): successor_inside(model, XU[0], XU[1], np.tile(r, (N0, 1))) for r in Rg}

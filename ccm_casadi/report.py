@@ -96,9 +96,10 @@ def loop_metrics(scenario, loop, x_true_ref) -> dict:
 
 def _rate_map(batch, model, counts, grid=9):
     """Worst certified rate per parameter value over the held-out states and inputs."""
-    from .certificate import _product, successor_inside
+    from .certificate import grid_product, successor_inside
     Rg = box_grid(model.parameter_box, grid)
-    X, U = _product(box_grid(model.state_box, counts["x"]), box_grid(model.input_box, counts["u"]))
+    X, U = grid_product(box_grid(model.state_box, counts["x"]),
+                        box_grid(model.input_box, counts["u"]))
     out = np.zeros(len(Rg))
     for i, r in enumerate(Rg):
         R = np.tile(r, (X.shape[0], 1))

@@ -52,7 +52,13 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
-from .certificate import box_grid, linearise_batch
+from .certificate import (
+    box_grid,
+    grid_product,
+    in_state_box,
+    linearise_batch,
+    successor_inside,
+)
 from .model import Model
 from .network import MetricNetwork
 
@@ -198,16 +204,10 @@ def points_data(model: Model, X, U, R_plant, R_metric, beta) -> tuple:
         Number of points whose successor leaves the state box.
     """
     xn, A, B = linearise_batch(model, X, U, R_plant)
-    box = model.state_box
-    keep = np.all((xn >= box[:, 0]) & (xn <= box[:, 1]), axis=1)
+    keep = in_state_box(model, xn)
     data = TrainingData(X[keep], xn[keep], A[keep], B[keep], R_metric[keep], R_plant[keep],
                         U[keep], np.full(int(keep.sum()), float(beta)))
     return data, int((~keep).sum())
-
-
-def _product(*blocks):
-    grids = np.meshgrid(*[np.arange(len(b)) for b in blocks], indexing="ij")
-    return [b[g.reshape(-1)] for b, g in zip(blocks, grids, strict=True)]
 
 
 def grid_data(model: Model, settings: TrainingSettings) -> tuple:
@@ -227,8 +227,9 @@ def grid_data(model: Model, settings: TrainingSettings) -> tuple:
         Points dropped because their successor leaves the state box.
     """
     s = settings
-    X, U, R = _product(box_grid(model.state_box, s.x_count), box_grid(model.input_box, s.u_count),
-                       box_grid(model.parameter_box, s.r_count))
+    X, U, R = grid_product(box_grid(model.state_box, s.x_count),
+                           box_grid(model.input_box, s.u_count),
+                           box_grid(model.parameter_box, s.r_count))
     data, dropped = points_data(model, X, U, R, R, s.beta + s.beta_margin)
     if s.beta_relaxed is not None:
         Rg = box_grid(model.parameter_box, s.robust_r_count)
@@ -236,7 +237,7 @@ def grid_data(model: Model, settings: TrainingSettings) -> tuple:
         Xg = box_grid(model.state_box, s.robust_x_count)
         Ug = box_grid(model.input_box, s.u_count)
         for r_hat, r in pairs:
-            X, U = _product(Xg, Ug)
+            X, U = grid_product(Xg, Ug)
             N = X.shape[0]
             more, d = points_data(model, X, U, np.tile(r, (N, 1)), np.tile(r_hat, (N, 1)),
                                   s.beta_relaxed + s.beta_margin)
@@ -517,7 +518,7 @@ def _check_points(model: Model, s: TrainingSettings, rng) -> list:
 
     N = s.check_points
     xb, ub, rb = model.state_box, model.input_box, model.parameter_box
-    lattice = _product(box_grid(xb, 2 * s.x_count - 1), box_grid(ub, 2 * s.u_count - 1),
+    lattice = grid_product(box_grid(xb, 2 * s.x_count - 1), box_grid(ub, 2 * s.u_count - 1),
                        box_grid(rb, 2 * s.r_count - 1))
     X = np.vstack([uniform(xb, N), uniform(xb, N, 0.3), lattice[0]])
     U = np.vstack([uniform(ub, N), uniform(ub, N, 0.3), lattice[1]])
@@ -527,7 +528,7 @@ def _check_points(model: Model, s: TrainingSettings, rng) -> list:
         Rg = box_grid(rb, s.robust_r_count + 3)
         pairs = [(a, b) for a in Rg for b in Rg if np.any(a != b)]
         x_check = s.robust_check_x_count or 2 * s.robust_x_count - 1
-        XU = _product(box_grid(xb, x_check), box_grid(ub, 2 * s.u_count - 1))
+        XU = grid_product(box_grid(xb, x_check), box_grid(ub, 2 * s.u_count - 1))
         Xr = np.vstack([uniform(xb, N), uniform(xb, N, 0.5)] + [XU[0]] * len(pairs))
         Ur = np.vstack([uniform(ub, N), uniform(ub, N, 0.5)] + [XU[1]] * len(pairs))
         Rp = np.vstack([uniform(rb, N), uniform(rb, N, 0.5)]
@@ -630,8 +631,7 @@ def train(model: Model, network: MetricNetwork, settings: TrainingSettings,
         n_checked = 0
         worst = np.inf
         for X, U, Rp, Rm, beta in check_sets:
-            xn, _, _ = linearise_batch(model, X, U, Rp)
-            inside = np.all((xn >= model.state_box[:, 0]) & (xn <= model.state_box[:, 1]), 1)
+            inside = successor_inside(model, X, U, Rp)
             Xi, Ui, Rpi, Rmi = X[inside], U[inside], Rp[inside], Rm[inside]
             n_checked += Xi.shape[0]
             margin = contraction_rates(batch, model, Xi, Ui, Rpi, Rmi) - beta
