@@ -136,7 +136,10 @@ def simulate(scenario: Scenario, controller, estimator_on: bool = True,
     if run_mhe and estimator is None:
         estimator = MovingHorizonEstimator(
             model, s.horizon, mhe_settings or MheSettings(
-                prior_weight=s.prior_weight, output_error=s.estimator_method == "output_error"))
+                prior_weight=s.prior_weight, output_error=s.estimator_method == "output_error",
+                arrival_cost=s.arrival_cost))
+    if run_mhe and hasattr(estimator, "reset"):
+        estimator.reset()
     if reference is None:
         reference = ReferenceGenerator(model, weights=s.reference_weights)
     reference.reset()

@@ -13,6 +13,17 @@ per-step weights (``forgetting ** age`` for the steps with data, 0 for the
 empty slots of a window that is not yet full) and the small prior ``ρ`` keeps
 the problem well posed when the data do not excite every parameter.
 
+With ``arrival_cost`` (output-error form only) the data that have left the
+window are not forgotten: an extended Kalman filter on the augmented state
+``(x, r̂)`` processes each measurement as it leaves the window (its mean
+propagated through the model, its covariance linearised at the estimator's own
+smoothed estimate of that time where there is one, in the manner of the EKF
+arrival-cost update of Rao, Rawlings and Mayne, 2003), and the window's first
+state and the parameter pay the
+quadratic arrival cost ``‖(S ξ, z) − m‖²_{P⁻¹}`` of its mean ``m`` and
+covariance ``P``. For a constant parameter this approximates the
+full-information estimate over the whole run at the cost of a fixed window.
+
 The decision variable is the parameter normalised to the unit box,
 ``z = (r̂ − r_min) / (r_max − r_min) ∈ [0, 1]^ℓ``. The IPOPT ``nlpsol`` is
 built once for the fixed horizon; each call only sets the parameter vector
@@ -30,7 +41,7 @@ import numpy as np
 from .errors import ModelError, ScenarioError
 from .model import Model
 
-__all__ = ["MheSettings", "EstimateResult", "MovingHorizonEstimator"]
+__all__ = ["MheSettings", "EstimateResult", "MovingHorizonEstimator", "cramer_rao_bound"]
 
 
 @dataclass(frozen=True)
@@ -63,6 +74,22 @@ class MheSettings:
         from ``ξ`` with ``r̂``; it is not biased by measurement noise in the
         regressor (the prediction-error form is: noise on ``x_i`` enters
         the prediction), at the price of ``n`` more decision variables.
+    arrival_cost : bool
+        Summarise the data that left the window in a quadratic arrival cost
+        on ``(ξ, r̂)`` (see the module docstring). Needs ``output_error`` and
+        ``forgetting = 1`` (it assumes a constant parameter). The estimator
+        then keeps state between calls: :meth:`MovingHorizonEstimator.reset`
+        starts a new run, and a history that does not extend the one already
+        summarised restarts the summary from that history.
+    arrival_state_noise : float
+        Variance of a fictitious process noise on the state in the arrival
+        cost's filter, relative to the (box-scaled) measurement noise. Without
+        it the filter's state becomes a deterministic function of the
+        parameter and its information matrix is singular to working precision
+        (measured on the CSTR: a negative eigenvalue and a condition number of
+        1e13 after 120 steps), which stalls IPOPT; 1e-2 keeps it invertible
+        and the estimates within about 1 % of the full-information ones
+        (measured on the CSTR with 1 % noise).
     tol : float
         IPOPT ``tol``.
     acceptable_tol : float
@@ -84,6 +111,13 @@ class MheSettings:
     print_level: int = 0
     ipopt_options: dict = field(default_factory=dict)
     output_error: bool = False
+    arrival_cost: bool = False
+    arrival_state_noise: float = 1e-2
+
+
+#: Initial covariance of the arrival cost's filter, in box-scaled units (std 100 box widths:
+#: no prior information).
+_PRIOR_COVARIANCE = 1e4
 
 
 @dataclass
@@ -148,6 +182,15 @@ class MovingHorizonEstimator:
             raise ScenarioError(f"MHE forgetting must be in (0, 1], got {s.forgetting}")
         if not (np.isfinite(s.prior_weight) and s.prior_weight >= 0):
             raise ScenarioError(f"MHE prior_weight must be >= 0, got {s.prior_weight}")
+        if not (np.isfinite(s.arrival_state_noise) and s.arrival_state_noise > 0):
+            raise ScenarioError("MHE arrival_state_noise must be > 0, got "
+                                f"{s.arrival_state_noise}")
+        if s.arrival_cost and not s.output_error:
+            raise ScenarioError("MHE arrival_cost needs the output-error form "
+                                "(method = 'output_error')")
+        if s.arrival_cost and s.forgetting != 1:
+            raise ScenarioError("MHE arrival_cost assumes a constant parameter: forgetting must "
+                                f"be 1, got {s.forgetting}")
         if not (1 <= s.min_steps <= N):
             raise ScenarioError(f"MHE min_steps must be in [1, {N}], got {s.min_steps}")
         n, m, l = model.n, model.m, model.l
@@ -177,6 +220,11 @@ class MovingHorizonEstimator:
             first = ca.mtimes(X, start - ca.vertcat(start[1:], 0))
             data += ca.sumsqr(scale * (first - xi)) * ca.fmax(ca.mmax(w), 0)
             decision = ca.vertcat(z, xi)
+            # arrival cost (s − m)ᵀ Λ (s − m) on s = (S ξ, z); Λ = 0 when unused
+            arrival_mean = ca.SX.sym("arrival_mean", n + l)
+            arrival_info = ca.SX.sym("arrival_info", n + l, n + l)
+            dev = ca.vertcat(scale * xi, z) - arrival_mean
+            data += ca.bilin(arrival_info, dev, dev)
         else:
             for i in range(N):
                 res = scale * (X[:, i + 1] - model.step(X[:, i], U[:, i], r))
@@ -185,6 +233,8 @@ class MovingHorizonEstimator:
         total = ca.fmax(ca.sum1(w), 1e-300)
         objective = data / total + s.prior_weight * ca.sumsqr(z - z_prev)
         p = ca.vertcat(ca.vec(X), ca.vec(U), w, z_prev, start)
+        if s.output_error:
+            p = ca.vertcat(p, arrival_mean, ca.vec(arrival_info))
         options = {"print_time": False, "error_on_fail": False,
                    "ipopt.print_level": s.print_level, "ipopt.sb": "yes",
                    "ipopt.max_iter": s.max_iter, "ipopt.tol": s.tol,
@@ -199,6 +249,74 @@ class MovingHorizonEstimator:
         self._age_weights = s.forgetting ** np.arange(N - 1, -1, -1, dtype=float)
         self._x_fill = model.state_box.mean(axis=1)
         self._u_fill = model.input_box.mean(axis=1)
+        # one step of the augmented state s = (S x, z) and its Jacobian, for the arrival cost
+        sx, u_sym = ca.SX.sym("sx", n + l), ca.SX.sym("u", m)
+        x_of = sx[:n] / scale
+        s_next = ca.vertcat(scale * model.step(x_of, u_sym, ca.DM(self._lo) + ca.DM(self._width)
+                                               * sx[n:]), sx[n:])
+        self._transition = ca.Function("augmented_step", [sx, u_sym],
+                                       [s_next, ca.jacobian(s_next, sx)])
+        self._scale = np.asarray(scale, float).ravel()
+        self.reset()
+
+    def reset(self):
+        """Forget the arrival cost's summary of past data (start a new run).
+
+        Only matters with ``arrival_cost``; the estimator is otherwise stateless.
+        """
+        # The summary covers the measurements before history index `_arrival_time`:
+        # mean and covariance of s = (S x, z) at that time; `_processed` keeps the
+        # summarised rows so that a different history is noticed.
+        self._arrival_time = 0
+        self._arrival_mean = None
+        self._arrival_cov = None
+        self._processed = (np.zeros((0, self.model.n)), np.zeros((0, self.model.m)))
+        self._smoothed = None  # (history index, s) of the last solution's window start
+
+    def _advance_arrival(self, X, U, first, z_prev):
+        """Move the arrival cost's summary forward to history index ``first``."""
+        n = self.model.n
+        t = self._arrival_time
+        seen_x, seen_u = self._processed
+        if t > first or not (np.array_equal(X[:t], seen_x, equal_nan=True)
+                             and np.array_equal(U[:t], seen_u)):
+            self.reset()
+            t = 0
+        if t == first:
+            return
+        if self._arrival_mean is None:
+            # the prior's mean only sets the first linearisation point (its covariance is
+            # huge): the smoothed estimate of the solve whose window started at 0 if there
+            # is one, else the previous estimate
+            mean0 = np.concatenate([self._scale * np.nan_to_num(X[0]), z_prev])
+            if self._smoothed is not None and self._smoothed[0] == 0:
+                mean0 = self._smoothed[1].copy()
+            self._arrival_mean = mean0
+            self._arrival_cov = _PRIOR_COVARIANCE * np.eye(n + self.model.l)
+        mean, P = self._arrival_mean, self._arrival_cov
+        for j in range(t, first):
+            # measurement update with y_j (H = [I 0], unit noise in scaled units);
+            # a measurement that is not finite carries no information
+            if np.all(np.isfinite(X[j])):
+                innovation = self._scale * X[j] - mean[:n]
+                gain = np.linalg.solve(P[:n, :n] + np.eye(n), P[:n, :]).T
+                mean = mean + gain @ innovation
+                P = P - gain @ P[:n, :]
+            # time update through u_j: the mean is propagated, the covariance linearised at
+            # the smoothed estimate of the solve whose window started at j when there is one
+            lin = mean
+            if self._smoothed is not None and self._smoothed[0] == j:
+                lin = self._smoothed[1]
+            lin = np.concatenate([lin[:n], np.clip(lin[n:], 0.0, 1.0)])
+            J = np.array(self._transition(lin, U[j])[1], float)
+            clipped = np.concatenate([mean[:n], np.clip(mean[n:], 0.0, 1.0)])
+            mean = np.array(self._transition(clipped, U[j])[0], float).ravel()
+            P = J @ P @ J.T
+            P[:n, :n] += self.settings.arrival_state_noise * np.eye(n)
+            P = 0.5 * (P + P.T)
+        self._arrival_mean, self._arrival_cov = mean, P
+        self._arrival_time = first
+        self._processed = (X[:first].copy(), U[:first].copy())
 
     def update(self, states, inputs, previous_estimate) -> EstimateResult:
         """Estimate ``r̂`` from the measured history, warm-started at the previous one.
@@ -266,6 +384,20 @@ class MovingHorizonEstimator:
         start_mask = np.zeros(N + 1)
         start_mask[:N - k + 1] = 1.0
         p = np.concatenate([X_full.reshape(-1), U_full.reshape(-1), w, z_prev, start_mask])
+        first = X.shape[0] - k - 1  # history index of the window's first state
+        if self.settings.output_error:
+            nl = n + l
+            mean, info = np.zeros(nl), np.zeros((nl, nl))
+            if self.settings.arrival_cost:
+                if not np.all(np.isfinite(U[:first])):
+                    return fail("non-finite input before the window: the arrival cost "
+                                "cannot summarise it", 0, k)
+                self._advance_arrival(X, U, first, z_prev)
+                if first > 0:
+                    mean = self._arrival_mean
+                    info = np.linalg.inv(self._arrival_cov)
+                    info = 0.5 * (info + info.T)
+            p = np.concatenate([p, mean, info.reshape(-1, order="F")])
         x0 = np.concatenate([z_prev, Xw[0]]) if self.settings.output_error else z_prev
         try:
             sol = self._solver(x0=x0, p=p, lbx=self._lbx, ubx=self._ubx)
@@ -281,5 +413,70 @@ class MovingHorizonEstimator:
         if not (np.all(np.isfinite(z)) and np.isfinite(cost)):
             return fail(f"IPOPT: {status} but the solution is not finite", iterations, k)
         estimate = self._lo + self._width * np.clip(z, 0.0, 1.0)
+        if self.settings.arrival_cost:
+            xi = np.array(sol["x"], dtype=float).reshape(-1)[l:]
+            self._smoothed = (first, np.concatenate([self._scale * xi, np.clip(z, 0.0, 1.0)]))
         return EstimateResult(estimate, True, iterations, time.perf_counter() - start, status,
                               cost, k)
+
+
+def cramer_rao_bound(model: Model, x_first, inputs, parameter, measurement_std) -> np.ndarray:
+    """Cramér–Rao bound of the parameter from noisy measurements of a run.
+
+    The measurements are ``y_i = x_i + v_i``, ``v_i ~ N(0, diag(σ²))``, for
+    ``i = 0 … k`` along the trajectory ``x_(i+1) = f(r, x_i) + g(r, x_i) u_i``
+    from ``x_0``; the unknowns are ``(x_0, r)`` and the inputs are taken as
+    known (conditional on the inputs that were applied, as in the output-error
+    estimator). The Fisher information ``Jᵀ Σ⁻¹ J`` of the stacked
+    predictions is evaluated at the given ``x_0`` and ``r``; its inverse bounds
+    the covariance of any unbiased estimator.
+
+    Parameters
+    ----------
+    model : Model
+        The plant model.
+    x_first : array_like, shape (n,)
+        The true first state ``x_0`` of the measured data.
+    inputs : array_like, shape (k, m)
+        The applied inputs ``u_0 … u_(k−1)``.
+    parameter : array_like, shape (l,)
+        The true parameter ``r``.
+    measurement_std : array_like, shape (n,)
+        Standard deviation ``σ`` of the measurement noise of each state (> 0).
+
+    Returns
+    -------
+    ndarray, shape (l, l)
+        The bound on the covariance of the parameter estimate (the ``r``
+        block of the inverse Fisher information).
+
+    Raises
+    ------
+    ModelError
+        If a shape is wrong, ``σ`` is not positive or the information matrix
+        is singular (the data do not determine ``r``).
+    """
+    n, m, l = model.n, model.m, model.l
+    x_first = np.asarray(x_first, float).reshape(-1)
+    U = np.asarray(inputs, float).reshape(-1, m)
+    r_true = np.asarray(parameter, float).reshape(-1)
+    std = np.asarray(measurement_std, float).reshape(-1)
+    if x_first.shape != (n,) or r_true.shape != (l,) or std.shape != (n,):
+        raise ModelError(f"cramer_rao_bound: x_first, parameter and measurement_std must have "
+                         f"{n}, {l} and {n} entries")
+    if not (np.all(np.isfinite(std)) and np.all(std > 0)):
+        raise ModelError(f"cramer_rao_bound: measurement_std must be positive, got {std}")
+    x0, r = ca.SX.sym("x0", n), ca.SX.sym("r", l)
+    x, outputs = x0, [x0 / ca.DM(std)]
+    for u in U:
+        x = model.step(x, ca.DM(u), r)
+        outputs.append(x / ca.DM(std))
+    y = ca.vertcat(*outputs)
+    jac = ca.Function("prediction_jacobian", [x0, r], [ca.jacobian(y, ca.vertcat(x0, r))])
+    J = np.array(jac(x_first, r_true), float)
+    fisher = J.T @ J
+    if np.linalg.cond(fisher) > 1e14:
+        raise ModelError("cramer_rao_bound: the Fisher information is singular: the data do "
+                         "not determine the parameter")
+    cov = np.linalg.inv(fisher)[n:, n:]
+    return 0.5 * (cov + cov.T)

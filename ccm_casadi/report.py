@@ -312,24 +312,55 @@ def _fig_comparison(path, scenario, loop, loop_common, x_true_ref):
     plt.close(fig)
 
 
-def _noise_block(scenario, loop, x_true_ref) -> dict:
-    """Tracking bound observed under measurement noise (second half of the run)."""
+def _noise_block(scenario, loop, x_true_ref, study=None) -> dict:
+    """Tracking bound under measurement noise (second half of the run), spread of the estimate."""
     K = loop.x.shape[0]
     start = K // 2
     err = np.linalg.norm(loop.x - x_true_ref, axis=1)
     r = np.asarray(scenario.true_parameter, float)
     rel = np.max(np.abs(loop.estimate[start:] - r) / np.abs(r), axis=1)
-    return {"measurement_std": np.asarray(scenario.noise_std).tolist(),
-            "noise_seed": scenario.noise_seed, "bound_window_start_step": int(start),
-            "tracking_bound": float(err[start:].max()),
-            "estimate_relative_error_max_in_window": float(rel.max()),
-            "estimate_relative_error_final": float(rel[-1])}
+    block = {"measurement_std": np.asarray(scenario.noise_std).tolist(),
+             "noise_seed": scenario.noise_seed, "bound_window_start_step": int(start),
+             "tracking_bound": float(err[start:].max()),
+             "estimate_relative_error_max_in_window": float(rel.max()),
+             "estimate_relative_error_final": float(rel[-1]),
+             "estimate_relative_error_final_per_parameter":
+                 (np.abs(loop.estimate[-1] - r) / np.abs(r)).tolist()}
+    all_rel = np.max(np.abs(loop.estimate - r) / np.abs(r), axis=1)
+    outside = np.flatnonzero(all_rel > 0.02)
+    block["estimate_within_2pct_from_step"] = (
+        0 if outside.size == 0 else int(outside[-1]) + 1 if outside[-1] + 1 < all_rel.size
+        else None)
+    if study is not None:
+        finals = np.asarray(study["final_estimates"], float)
+        worst = np.max(np.abs(finals - r) / np.abs(r), axis=1)
+        crb_std = np.sqrt(np.diag(study["cramer_rao_covariance"]))
+        full = np.asarray(study["full_information_estimate"], float)
+        block["realisations"] = {
+            "seeds": list(study["seeds"]), "final_estimates": finals.tolist(),
+            "final_relative_error": worst.tolist(),
+            "median_final_relative_error": float(np.median(worst)),
+            "within": {f"{p}%": float(np.mean(worst <= p / 100)) for p in (1, 2, 5)},
+            "estimator_failures": int(study["estimator_failures"]),
+            "rms_relative_error_per_parameter":
+                np.sqrt(np.mean(((finals - r) / r) ** 2, axis=0)).tolist()}
+        block["cramer_rao"] = {
+            "covariance": np.asarray(study["cramer_rao_covariance"]).tolist(),
+            "std_relative": (crb_std / np.abs(r)).tolist(),
+            "run_error_in_std": (np.abs(loop.estimate[-1] - r) / crb_std).tolist()}
+        block["full_information"] = {
+            "estimate": full.tolist(), "success": bool(study["full_information_success"]),
+            "relative_error": float(np.max(np.abs(full - r) / np.abs(r))),
+            "relative_difference_to_run": float(np.max(np.abs(full - loop.estimate[-1])
+                                                       / np.abs(r)))}
+    return block
 
 
 def _fig_noise(path, scenario, loop, x_true_ref, block):
     model = scenario.model
     t = np.arange(loop.x.shape[0]) * model.dt
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3))
+    spread = "realisations" in block and model.l == 2
+    fig, axes = plt.subplots(1, 3 if spread else 2, figsize=(15 if spread else 11, 3.4))
     err = np.linalg.norm(loop.x - x_true_ref, axis=1)
     axes[0].semilogy(t, np.maximum(err, 1e-12), label="‖x − x*_true‖ (true state)")
     axes[0].semilogy(t, np.maximum(np.linalg.norm(loop.y - x_true_ref, axis=1), 1e-12), ".",
@@ -344,9 +375,29 @@ def _fig_noise(path, scenario, loop, x_true_ref, block):
     for i in range(model.l):
         axes[1].plot(tk, 100 * (loop.estimate[:, i] - r[i]) / r[i], label=model.parameter_names[i])
     axes[1].axhspan(-2, 2, color="0.9", zorder=-1, label="±2 %")
-    axes[1].set_ylabel("estimate error [%]")
+    axes[1].set_ylim(-10, 10)  # the first steps' larger errors are in estimates.png
+    axes[1].set_ylabel("estimate error [%] (axis clipped at ±10)")
     axes[1].set_xlabel(f"time [{model.time_unit}]")
     axes[1].legend(fontsize=7)
+    if spread:
+        ax = axes[2]
+        finals = 100 * (np.asarray(block["realisations"]["final_estimates"]) - r) / r
+        ax.plot(finals[:, 0], finals[:, 1], "o", ms=4, mfc="none",
+                label=f"{len(finals)} further noise seeds")
+        this = 100 * (loop.estimate[-1] - r) / r
+        ax.plot(this[0], this[1], "r*", ms=9, label=f"this run (seed {scenario.noise_seed})")
+        cov = np.asarray(block["cramer_rao"]["covariance"]) * 1e4 / np.outer(r, r)
+        vals, vecs = np.linalg.eigh(cov)
+        phi = np.linspace(0, 2 * np.pi, 200)
+        circle = np.stack([np.cos(phi), np.sin(phi)])
+        for k, style in ((1, "k-"), (2, "k--")):
+            e = vecs @ (k * np.sqrt(np.maximum(vals, 0))[:, None] * circle)
+            ax.plot(e[0], e[1], style, lw=0.8, label=f"Cramér–Rao {k}σ")
+        ax.add_patch(plt.Rectangle((-2, -2), 4, 4, color="0.9", zorder=-1, label="±2 %"))
+        ax.set_xlabel(f"final error of {model.parameter_names[0]} [%]")
+        ax.set_ylabel(f"final error of {model.parameter_names[1]} [%]")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -382,7 +433,8 @@ def _fmt(v, spec=".4f"):
 
 def write_report(out: Path, *, scenario, cert, cert_true, robust, beta_certified, beta_run,
                  training_log, network, loop, loop_off, loop_common, common, true_ref,
-                 c_export, timings, command, batch, counts, robust_counts) -> dict:
+                 c_export, timings, command, batch, counts, robust_counts,
+                 noise_study=None) -> dict:
     """Write ``report.md``, the figures and ``summary.json`` into ``out``.
 
     Parameters
@@ -419,6 +471,9 @@ def write_report(out: Path, *, scenario, cert, cert_true, robust, beta_certified
         Batch evaluator of the learned pair.
     counts, robust_counts : dict
         Held-out grid sizes of the certificate and of the robust check.
+    noise_study : dict, optional
+        Final estimates over further noise realisations, the Cramér–Rao bound
+        of the run's data and the full-information estimate on them.
 
     Returns
     -------
@@ -528,7 +583,7 @@ def write_report(out: Path, *, scenario, cert, cert_true, robust, beta_certified
     if loop_common is not None:
         _fig_comparison(out / "comparison.png", scenario, loop, loop_common, x_true_ref)
     if np.any(np.asarray(scenario.noise_std) > 0):
-        summary["noise"] = _noise_block(scenario, loop, x_true_ref)
+        summary["noise"] = _noise_block(scenario, loop, x_true_ref, noise_study)
         _fig_noise(out / "noise.png", scenario, loop, x_true_ref, summary["noise"])
     timings["report_s"] = _time.perf_counter() - t_rep
     summary["versions"] = _versions()
@@ -728,8 +783,41 @@ def _markdown(scenario, s, cert, cert_true, robust, tlog, network, counts, robus
             f"**{nb['tracking_bound']:.2e}** (Euclidean) of the true setpoint equilibrium, and "
             f"the estimate within {100 * nb['estimate_relative_error_max_in_window']:.2f} % of "
             f"the true parameter ({100 * nb['estimate_relative_error_final']:.2f} % at the "
-            "end).\n")
+            "end" + ("" if nb["estimate_within_2pct_from_step"] is None else
+                     f"; within 2 % from step {nb['estimate_within_2pct_from_step']} on")
+            + ").\n")
         add("![noise](noise.png)\n")
+        rb, cr, fi = nb.get("realisations"), nb.get("cramer_rao"), nb.get("full_information")
+        if rb:
+            names = scenario.model.parameter_names
+            add(f"How much of that is this noise realisation: the same loop with "
+                f"{len(rb['seeds'])} further noise seeds ({rb['seeds'][0]}–{rb['seeds'][-1]}), "
+                "and the Cramér–Rao bound of this run's data (unknowns x₀ and r, inputs as "
+                "applied, at the truth; no unbiased estimator from these measurements can do "
+                "better):\n")
+            add("| quantity | " + " | ".join(names) + " |")
+            add("|---|" + "---|" * len(names))
+            add("| Cramér–Rao standard deviation | " + " | ".join(
+                f"{100 * v:.2f} %" for v in cr["std_relative"]) + " |")
+            add(f"| RMS final error over the {len(rb['seeds'])} seeds | " + " | ".join(
+                f"{100 * v:.2f} %" for v in rb["rms_relative_error_per_parameter"]) + " |")
+            add("| this run's final error | " + " | ".join(
+                f"{100 * v:.2f} % ({e:.2f} σ)" for v, e in zip(
+                    nb["estimate_relative_error_final_per_parameter"], cr["run_error_in_std"],
+                    strict=True)) + " |")
+            add("")
+            add(f"Largest final relative error of the two within 1 % / 2 % / 5 % in "
+                f"{100 * rb['within']['1%']:.0f} % / {100 * rb['within']['2%']:.0f} % / "
+                f"{100 * rb['within']['5%']:.0f} % of the seeds (median "
+                f"{100 * rb['median_final_relative_error']:.2f} %); estimator fallbacks over "
+                f"all seeds: {rb['estimator_failures']}."
+                + ("" if not fi else
+                   f" The full-information estimate (one output-error fit over the whole run, "
+                   f"no window) on this run's data is {np.round(fi['estimate'], 6).tolist()}, "
+                   f"{100 * fi['relative_difference_to_run']:.2f} % from the estimator's "
+                   "final estimate" + ("" if fi["success"] else " (IPOPT did not converge)")
+                   + "."))
+            add("")
     lb = s.get("lemma1_bound")
     if lb:
         add("The distance figure also shows, for the run with the estimator off (a fixed, "

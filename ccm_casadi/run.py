@@ -288,6 +288,11 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
         true_ref = ReferenceGenerator(model, weights=scenario.reference_weights).solve(
             scenario.setpoints[-1].x, scenario.true_parameter)
         timings["closed_loop_s"] = time.perf_counter() - t0
+        noise_study = None
+        if scenario.noise_realisations and loop.estimator_on:
+            t0 = time.perf_counter()
+            noise_study = _noise_stage(scenario, controller, reference, loop, progress)
+            timings["noise_realisations_s"] = time.perf_counter() - t0
 
         # ---- C export ----
         c_export = None
@@ -301,7 +306,8 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
             beta_certified=beta_certified, beta_run=beta_run, training_log=training_log,
             network=network, loop=loop, loop_off=loop_off, loop_common=loop_common,
             common=common, true_ref=true_ref, c_export=c_export, timings=timings,
-            command=command, batch=batch, counts=counts, robust_counts=robust_counts)
+            command=command, batch=batch, counts=counts, robust_counts=robust_counts,
+            noise_study=noise_study)
         if out.exists():
             shutil.rmtree(out)
         os.replace(tmp, out)
@@ -312,6 +318,35 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def _noise_stage(scenario, controller, reference, loop, progress):
+    """The estimate over further noise realisations, its Cramér–Rao bound, full information."""
+    from .mhe import MheSettings, MovingHorizonEstimator, cramer_rao_bound
+
+    s = scenario
+    settings = MheSettings(prior_weight=s.prior_weight,
+                           output_error=s.estimator_method == "output_error",
+                           arrival_cost=s.arrival_cost)
+    estimator = MovingHorizonEstimator(s.model, s.horizon, settings)
+    seeds = [s.noise_seed + i for i in range(1, s.noise_realisations + 1)]
+    _say(progress, f"closed loop over {len(seeds)} further noise realisations (seeds "
+                   f"{seeds[0]}–{seeds[-1]})")
+    finals, failures = [], 0
+    for seed in seeds:
+        run = simulate(replace(s, noise_seed=seed), controller, estimator=estimator,
+                       reference=reference)
+        finals.append(run.estimate[-1])
+        failures += int(run.estimator_failed.sum())
+    # the last estimate uses y_0 … y_(K−1) and u_0 … u_(K−2)
+    K = loop.u.shape[0]
+    bound = cramer_rao_bound(s.model, loop.x[0], loop.u[:K - 1], s.true_parameter, s.noise_std)
+    full = MovingHorizonEstimator(s.model, K - 1, replace(settings, arrival_cost=False))
+    full_result = full.update(loop.y[:K], loop.u[:K - 1], s.initial_estimate)
+    return {"seeds": seeds, "final_estimates": np.array(finals), "estimator_failures": failures,
+            "cramer_rao_covariance": bound,
+            "full_information_estimate": full_result.estimate,
+            "full_information_success": full_result.success}
 
 
 def _common_metric_stage(scenario, counts, progress):

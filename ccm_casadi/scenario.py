@@ -71,6 +71,9 @@ class Scenario:
         Weight of the last estimate in the estimator's cost.
     estimator_method : str
         ``"prediction_error"`` (the paper's form) or ``"output_error"``.
+    arrival_cost : bool
+        Whether the estimator keeps an arrival cost of the data that left its
+        window (output-error form only).
     steps : int
         Number of simulated steps.
     x0 : ndarray
@@ -95,6 +98,10 @@ class Scenario:
         Standard deviation of the measurement noise per state (zeros: none).
     noise_seed : int
         Seed of the measurement noise.
+    noise_realisations : int
+        Number of further noise realisations (seeds ``noise_seed + 1 …``) the
+        run repeats the estimator-on loop with, to measure the spread of the
+        estimate (0: none).
     """
 
     name: str
@@ -118,7 +125,9 @@ class Scenario:
     paper_steps: int = 10
     noise_std: np.ndarray = None
     noise_seed: int = 0
+    noise_realisations: int = 0
     estimator_method: str = "prediction_error"
+    arrival_cost: bool = False
 
     def setpoint_at(self, k: int) -> np.ndarray:
         """The setpoint in force at step ``k``.
@@ -150,13 +159,14 @@ _SCHEMA = {
     "plant": {"parameter": ("vector", True)},
     "estimator": {"initial_estimate": ("vector", True), "start_step": ("int_or_false", True),
                   "horizon": (int, True), "prior_weight": (float, False),
-                  "method": (str, False)},
+                  "method": (str, False), "arrival_cost": (bool, False)},
     "simulation": {"steps": (int, True), "x0": ("vector", True),
                    "setpoints": ("setpoints", True), "paper_steps": (int, False)},
     "design": {"beta": (float, True), "beta_relaxed": (float, True),
                "hidden_layers": ("int_list", True), "seed": (int, False)},
     "reference": {"weights": ("vector", False)},
-    "noise": {"measurement_std": ("vector", True), "seed": (int, False)},
+    "noise": {"measurement_std": ("vector", True), "seed": (int, False),
+              "realisations": (int, False)},
     "training": {"x_count": (int, False), "u_count": (int, False), "r_count": (int, False),
                  "rounds": (int, False), "max_iter": (int, False), "epsilon": (float, False),
                  "robust_r_count": (int, False), "robust_x_count": (int, False),
@@ -185,6 +195,10 @@ def _check_value(path, key, kind, v):
     if kind is str:
         if not isinstance(v, str):
             _fail(path, key, "a string", v)
+        return v
+    if kind is bool:
+        if not isinstance(v, bool):
+            _fail(path, key, "true or false", v)
         return v
     if kind is int:
         if isinstance(v, bool) or not isinstance(v, int):
@@ -345,6 +359,15 @@ def parse_scenario(data: dict, path) -> Scenario:
     method = v.get("estimator.method", "prediction_error")
     if method not in ("prediction_error", "output_error"):
         _fail(path, "estimator.method", "'prediction_error' or 'output_error'", method)
+    realisations = v.get("noise.realisations", 0)
+    if realisations < 0:
+        _fail(path, "noise.realisations", "a non-negative integer", realisations)
+    if realisations and not np.any(noise > 0):
+        _fail(path, "noise.realisations", "0 when measurement_std is all zeros", realisations)
+    arrival = v.get("estimator.arrival_cost", False)
+    if arrival and method != "output_error":
+        _fail(path, "estimator.arrival_cost", "false unless method = 'output_error' (the "
+              "arrival cost summarises the output-error form's window)", arrival)
     prior = v.get("estimator.prior_weight", 1e-8)
     if prior < 0:
         _fail(path, "estimator.prior_weight", "a non-negative number", prior)
@@ -355,7 +378,8 @@ def parse_scenario(data: dict, path) -> Scenario:
         steps=steps, x0=v["simulation.x0"], setpoints=setpoints, reference_weights=weights,
         beta=beta, beta_relaxed=beta_l, hidden_layers=v["design.hidden_layers"],
         seed=v.get("design.seed", 0), training=training, paper_steps=paper_steps,
-        noise_std=noise, noise_seed=v.get("noise.seed", 0), estimator_method=method)
+        noise_std=noise, noise_seed=v.get("noise.seed", 0), estimator_method=method,
+        arrival_cost=arrival, noise_realisations=realisations)
 
 
 def load_scenario(path) -> Scenario:

@@ -146,3 +146,114 @@ def test_output_error_form_is_less_biased_by_measurement_noise(cstr, data):
         assert res.success, res.message
         errors[output_error] = np.max(np.abs(res.estimate / TRUE_DA - 1.0))
     assert errors[True] < errors[False]
+
+
+@pytest.fixture(scope="module")
+def long_noisy(cstr):
+    """A 120-step excited history at the true Da and its measurements with 1 % noise."""
+    rng = np.random.default_rng(7)
+    xs, us = [np.array([0.6, 0.01])], []
+    for _ in range(120):
+        u = cstr.clip_input(0.5 * (0.3 - xs[-1][1:]) + rng.uniform(-0.1, 0.1, 1))
+        us.append(u)
+        xs.append(np.array(cstr.step(xs[-1], u, TRUE_DA)).ravel())
+    X, U = np.array(xs), np.array(us)
+    Y = X + np.random.default_rng(3).normal(0.0, [0.01, 0.012], X.shape)
+    return X, Y, U
+
+
+def _run_sequentially(estimator, Y, U, until=None):
+    prev = WRONG_DA.copy()
+    for k in range(1, (until or U.shape[0]) + 1):
+        res = estimator.update(Y[:k + 1], U[:k], prev)
+        assert res.success, (k, res.message)
+        prev = res.estimate
+    return prev
+
+
+def test_arrival_cost_approaches_the_full_information_estimate(cstr, long_noisy):
+    _, Y, U = long_noisy
+    full = MovingHorizonEstimator(cstr, horizon=120, settings=MheSettings(output_error=True))
+    reference = full.update(Y, U, WRONG_DA).estimate
+    window = _run_sequentially(
+        MovingHorizonEstimator(cstr, 20, MheSettings(output_error=True)), Y, U)
+    arrival = _run_sequentially(
+        MovingHorizonEstimator(cstr, 20, MheSettings(output_error=True, arrival_cost=True)),
+        Y, U)
+    gap_window = np.max(np.abs(window - reference) / TRUE_DA)
+    gap_arrival = np.max(np.abs(arrival - reference) / TRUE_DA)
+    assert gap_arrival < 0.01 and gap_arrival < 0.25 * gap_window, (gap_arrival, gap_window)
+
+
+def test_arrival_cost_is_exact_on_noise_free_data(cstr, long_noisy):
+    X, _, U = long_noisy
+    est = MovingHorizonEstimator(cstr, 10, MheSettings(output_error=True, arrival_cost=True))
+    assert np.max(np.abs(_run_sequentially(est, X, U) / TRUE_DA - 1.0)) < 1e-6
+
+
+def test_arrival_cost_restarts_on_a_different_history(cstr, long_noisy):
+    X, Y, U = long_noisy
+    settings = MheSettings(output_error=True, arrival_cost=True)
+    used = MovingHorizonEstimator(cstr, 10, settings)
+    _run_sequentially(used, Y, U, until=60)
+    fresh = MovingHorizonEstimator(cstr, 10, settings)
+    # a new run (noise-free history) after the noisy one: summarised from scratch
+    a = used.update(X[:41], U[:40], WRONG_DA)
+    b = fresh.update(X[:41], U[:40], WRONG_DA)
+    assert a.success and b.success
+    np.testing.assert_array_equal(a.estimate, b.estimate)
+    used.reset()
+    np.testing.assert_array_equal(used.update(X[:41], U[:40], WRONG_DA).estimate, b.estimate)
+
+
+def test_arrival_cost_skips_a_non_finite_measurement_that_left_the_window(cstr, long_noisy):
+    X, _, U = long_noisy
+    X = X.copy()
+    X[5, 0] = np.nan
+    est = MovingHorizonEstimator(cstr, 10, MheSettings(output_error=True, arrival_cost=True))
+    prev = WRONG_DA.copy()
+    for k in range(1, 41):
+        res = est.update(X[:k + 1], U[:k], prev)
+        if 5 <= k <= 15:  # the window holds the bad sample
+            assert not res.success
+        else:
+            assert res.success, (k, res.message)
+            prev = res.estimate
+    assert np.max(np.abs(prev / TRUE_DA - 1.0)) < 1e-6
+
+
+@pytest.mark.parametrize("settings", [
+    MheSettings(arrival_cost=True),  # needs the output-error form
+    MheSettings(output_error=True, arrival_cost=True, forgetting=0.9),
+    MheSettings(output_error=True, arrival_cost=True, arrival_state_noise=0.0),
+])
+def test_arrival_cost_settings_are_checked(cstr, settings):
+    with pytest.raises(ScenarioError):
+        MovingHorizonEstimator(cstr, horizon=5, settings=settings)
+
+
+def test_cramer_rao_bound_matches_the_spread_of_the_full_information_estimate(cstr, data):
+    from ccm_casadi.mhe import cramer_rao_bound
+    X, U = data
+    std = np.array([0.01, 0.012])
+    bound = cramer_rao_bound(cstr, X[0], U, TRUE_DA, std)
+    np.testing.assert_allclose(cramer_rao_bound(cstr, X[0], U, TRUE_DA, 0.5 * std), bound / 4)
+    est = MovingHorizonEstimator(cstr, horizon=40, settings=MheSettings(output_error=True))
+    rng = np.random.default_rng(11)
+    errors = []
+    for _ in range(40):
+        res = est.update(X + rng.normal(0.0, std, X.shape), U, TRUE_DA)
+        assert res.success
+        errors.append(res.estimate - TRUE_DA)
+    spread = np.sqrt(np.mean(np.square(errors), axis=0))
+    ratio = spread / np.sqrt(np.diag(bound))
+    assert np.all((ratio > 0.6) & (ratio < 1.5)), ratio
+
+
+def test_cramer_rao_bound_refuses_data_that_do_not_determine_the_parameter(cstr, data):
+    from ccm_casadi.mhe import cramer_rao_bound
+    X, U = data
+    with pytest.raises(ModelError, match="singular"):
+        cramer_rao_bound(cstr, X[0], U[:0], TRUE_DA, [0.01, 0.012])
+    with pytest.raises(ModelError, match="positive"):
+        cramer_rao_bound(cstr, X[0], U, TRUE_DA, [0.0, 0.012])

@@ -94,6 +94,20 @@ def test_run_writes_report_then_reuses_and_refuses_foreign_cache(tmp_path):
     summary3, _ = _run(path, tmp_path / "sibling")
     assert summary3["training"]["reused"] is True
     assert summary3["beta_certified"] == summary["beta_certified"]
+    # the same design with noise, the arrival-cost estimator and further noise realisations
+    noisy = tmp_path / "tiny_noisy.toml"
+    noisy.write_text(path.read_text().replace(
+        "horizon = 10", 'horizon = 10\nmethod = "output_error"\narrival_cost = true')
+        + "[noise]\nmeasurement_std = [0.01, 0.012]\nseed = 4\nrealisations = 2\n")
+    summary4, _ = _run(noisy, tmp_path / "noisy")
+    assert summary4["training"]["reused"] is True
+    nb = summary4["noise"]
+    assert nb["realisations"]["seeds"] == [5, 6]
+    assert len(nb["realisations"]["final_estimates"]) == 2
+    assert all(v > 0 for v in nb["cramer_rao"]["std_relative"])
+    assert nb["full_information"]["success"]
+    assert (tmp_path / "noisy" / "noise.png").is_file()
+    assert "Cramér–Rao" in (tmp_path / "noisy" / "report.md").read_text()
     # a different design must not silently use it
     other = _scenario(tmp_path, beta=0.12, name="tiny")
     with pytest.raises(CacheError, match="--retrain"):

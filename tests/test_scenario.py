@@ -146,6 +146,16 @@ CASES = {
     "negative horizon": ("horizon = 10", "horizon = -1", "estimator.horizon"),
     "beta outside (0, 1)": ("beta = 0.26", "beta = 1.5", "design.beta"),
     "model file that does not exist": ('model = "cstr"', 'model = "no_such_plant"', "model"),
+    "arrival cost that is not a bool": ("horizon = 10\n", "horizon = 10\narrival_cost = 1\n",
+                                        "estimator.arrival_cost"),
+    "arrival cost with the prediction-error form": (
+        "horizon = 10\n", "horizon = 10\narrival_cost = true\n", "estimator.arrival_cost"),
+    "negative noise realisations": (
+        "hidden_layers = [15, 15, 15]\n", "hidden_layers = [15, 15, 15]\n[noise]\n"
+        "measurement_std = [0.01, 0.012]\nrealisations = -1\n", "noise.realisations"),
+    "noise realisations without noise": (
+        "hidden_layers = [15, 15, 15]\n", "hidden_layers = [15, 15, 15]\n[noise]\n"
+        "measurement_std = [0.0, 0.0]\nrealisations = 3\n", "noise.realisations"),
 }
 
 
