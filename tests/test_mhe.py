@@ -19,12 +19,11 @@ def cstr():
     return load_model(ROOT / "problems" / "cstr.py")
 
 
-@pytest.fixture(scope="module")
-def data(cstr):
+def _history(cstr, steps):
     """Noise-free closed-loop-like history from x0 = (0.6, 0.01) at the true Da."""
     rng = np.random.default_rng(7)
     xs, us = [np.array([0.6, 0.01])], []
-    for _ in range(40):
+    for _ in range(steps):
         # a proportional pull on the temperature plus random excitation, saturated
         u = cstr.clip_input(0.5 * (0.3 - xs[-1][1:]) + rng.uniform(-0.1, 0.1, 1))
         us.append(u)
@@ -32,6 +31,11 @@ def data(cstr):
     X, U = np.array(xs), np.array(us)
     assert all(cstr.contains_state(x) for x in X)
     return X, U
+
+
+@pytest.fixture(scope="module")
+def data(cstr):
+    return _history(cstr, 40)
 
 
 @pytest.fixture(scope="module")
@@ -151,13 +155,7 @@ def test_output_error_form_is_less_biased_by_measurement_noise(cstr, data):
 @pytest.fixture(scope="module")
 def long_noisy(cstr):
     """A 120-step excited history at the true Da and its measurements with 1 % noise."""
-    rng = np.random.default_rng(7)
-    xs, us = [np.array([0.6, 0.01])], []
-    for _ in range(120):
-        u = cstr.clip_input(0.5 * (0.3 - xs[-1][1:]) + rng.uniform(-0.1, 0.1, 1))
-        us.append(u)
-        xs.append(np.array(cstr.step(xs[-1], u, TRUE_DA)).ravel())
-    X, U = np.array(xs), np.array(us)
+    X, U = _history(cstr, 120)
     Y = X + np.random.default_rng(3).normal(0.0, [0.01, 0.012], X.shape)
     return X, Y, U
 
