@@ -153,7 +153,7 @@ def _rates_from(M, M_next, A, B, K) -> np.ndarray:
 
 
 def contraction_rates(metric: MetricBatch, model: Model, X, U, R_plant, R_metric=None,
-                      chunk: int = 200_000) -> np.ndarray:
+                      chunk: int = 200_000, linearisation=None) -> np.ndarray:
     """Contraction rate achieved at each point.
 
     Parameters
@@ -171,6 +171,9 @@ def contraction_rates(metric: MetricBatch, model: Model, X, U, R_plant, R_metric
         ``r̂``); defaults to ``R_plant`` (nominal condition).
     chunk : int
         Points evaluated at once, to bound memory.
+    linearisation : tuple of ndarray, optional
+        ``(x_next, A, B)`` of :func:`linearise_batch` at ``(X, U, R_plant)``
+        when the caller has them already.
 
     Returns
     -------
@@ -183,7 +186,8 @@ def contraction_rates(metric: MetricBatch, model: Model, X, U, R_plant, R_metric
     out = np.empty(X.shape[0])
     for s in range(0, X.shape[0], chunk):
         sl = slice(s, s + chunk)
-        xn, A, B = linearise_batch(model, X[sl], U[sl], R_plant[sl])
+        xn, A, B = (linearise_batch(model, X[sl], U[sl], R_plant[sl]) if linearisation is None
+                    else (v[sl] for v in linearisation))
         M, K = metric(X[sl], R_metric[sl])
         M_next, _ = metric(xn, R_metric[sl])
         out[sl] = _rates_from(M, M_next, A, B, K)
@@ -319,18 +323,20 @@ def certify(metric: MetricBatch, model: Model, beta: float, x_count, u_count: in
     Rg = (box_grid(model.parameter_box, r_count) if parameters is None
           else np.atleast_2d(np.asarray(parameters, dtype=float)))
     X, U, R = grid_product(Xg, Ug, Rg)
+    lin = linearise_batch(model, X, U, R)
     excluded = 0
     if successor_in_box:
-        keep = successor_inside(model, X, U, R)
+        keep = in_state_box(model, lin[0])
         excluded = int((~keep).sum())
         X, U, R = X[keep], U[keep], R[keep]
+        lin = tuple(v[keep] for v in lin)
     if X.shape[0] == 0:
         return Certificate(beta=float(beta), points=0, held=0, fraction=float("nan"),
                            worst_rate=float("nan"), worst_point={},
                            failures=np.zeros((0, model.n + model.m + model.l)), counts={},
                            excluded=excluded, rates=np.zeros(0),
                            points_xur=np.zeros((0, model.n + model.m + model.l)))
-    rates = contraction_rates(metric, model, X, U, R)
+    rates = contraction_rates(metric, model, X, U, R, linearisation=lin)
     order = np.argsort(rates)
     fail = order[rates[order] <= beta][:50]
     w = order[0]
@@ -393,21 +399,25 @@ def robust_rate(metric: MetricBatch, model: Model, x_count, u_count: int,
     Xg = box_grid(model.state_box, x_count)
     Ug = box_grid(model.input_box, u_count)
     Rg = box_grid(model.parameter_box, r_count)
-    XU = grid_product(Xg, Ug)
+    X0, U0 = grid_product(Xg, Ug)
+    N0 = X0.shape[0]
     rows, worst, worst_point, total = [], np.inf, {}, 0
-    N0 = XU[0].shape[0]
-    inside = {tuple(r): successor_inside(model, XU[0], XU[1], np.tile(r, (N0, 1))) for r in Rg}
+    # the plant's transitions depend on r only, the metric and gain at x on r̂ only
+    plant = {}
+    for r in Rg:
+        xn, A, B = linearise_batch(model, X0, U0, np.tile(r, (N0, 1)))
+        keep = in_state_box(model, xn) if successor_in_box else np.ones(N0, dtype=bool)
+        plant[tuple(r)] = (keep, xn[keep], A[keep], B[keep])
     for r_hat in Rg:
+        M0, K0 = metric(X0, np.tile(r_hat, (N0, 1)))
         for r in Rg:
-            X, U = XU
-            if successor_in_box:
-                keep = inside[tuple(r)]
-                X, U = X[keep], U[keep]
+            keep, xn, A, B = plant[tuple(r)]
+            X, U = X0[keep], U0[keep]
             N = X.shape[0]
             if N == 0:
                 continue
-            rates = contraction_rates(metric, model, X, U, np.tile(r, (N, 1)),
-                                      np.tile(r_hat, (N, 1)))
+            M_next, _ = metric(xn, np.tile(r_hat, (N, 1)))
+            rates = _rates_from(M0[keep], M_next, A, B, K0[keep])
             total += N
             i = int(np.argmin(rates))
             rows.append(np.concatenate([r_hat, r, [rates[i]]]))
