@@ -28,7 +28,7 @@ from .mhe import MheSettings, MovingHorizonEstimator
 from .reference import ReferenceGenerator
 from .scenario import Scenario
 
-__all__ = ["ClosedLoopResult", "simulate"]
+__all__ = ["ClosedLoopResult", "estimator_settings", "simulate"]
 
 
 _FAULTS = ("geodesic_fallback", "estimator_failed", "reference_failed", "measurement_invalid",
@@ -96,6 +96,23 @@ class ClosedLoopResult:
         return {name: np.flatnonzero(getattr(self, name)).tolist() for name in _FAULTS}
 
 
+def estimator_settings(scenario: Scenario) -> MheSettings:
+    """The moving-horizon estimator's settings of a scenario's ``[estimator]`` table.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The scenario.
+
+    Returns
+    -------
+    MheSettings
+    """
+    return MheSettings(prior_weight=scenario.prior_weight,
+                       output_error=scenario.estimator_method == "output_error",
+                       arrival_cost=scenario.arrival_cost)
+
+
 def simulate(scenario: Scenario, controller, estimator_on: bool = True,
              mhe_settings: MheSettings | None = None, estimator=None,
              reference=None, measurement=None) -> ClosedLoopResult:
@@ -114,7 +131,7 @@ def simulate(scenario: Scenario, controller, estimator_on: bool = True,
         Run the moving-horizon estimator from ``scenario.estimator_start``
         (``False``: hold the initial estimate for the whole run).
     mhe_settings : MheSettings, optional
-        Settings of the estimator (default: the scenario's prior weight).
+        Settings of the estimator (default: :func:`estimator_settings`).
     estimator : MovingHorizonEstimator, optional
         A prebuilt estimator (built once, reused across runs).
     reference : ReferenceGenerator, optional
@@ -134,10 +151,8 @@ def simulate(scenario: Scenario, controller, estimator_on: bool = True,
     n, m, l, K = model.n, model.m, model.l, s.steps
     run_mhe = estimator_on and s.estimator_start is not None
     if run_mhe and estimator is None:
-        estimator = MovingHorizonEstimator(
-            model, s.horizon, mhe_settings or MheSettings(
-                prior_weight=s.prior_weight, output_error=s.estimator_method == "output_error",
-                arrival_cost=s.arrival_cost))
+        estimator = MovingHorizonEstimator(model, s.horizon,
+                                           mhe_settings or estimator_settings(s))
     if run_mhe and hasattr(estimator, "reset"):
         estimator.reset()
     if reference is None:

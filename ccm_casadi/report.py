@@ -328,9 +328,9 @@ def _noise_block(scenario, loop, x_true_ref, study=None) -> dict:
                  (np.abs(loop.estimate[-1] - r) / np.abs(r)).tolist()}
     all_rel = np.max(np.abs(loop.estimate - r) / np.abs(r), axis=1)
     outside = np.flatnonzero(all_rel > 0.02)
-    block["estimate_within_2pct_from_step"] = (
-        0 if outside.size == 0 else int(outside[-1]) + 1 if outside[-1] + 1 < all_rel.size
-        else None)
+    last_outside = int(outside[-1]) if outside.size else -1
+    block["estimate_within_2pct_from_step"] = (last_outside + 1 if last_outside + 1 < all_rel.size
+                                               else None)
     if study is not None:
         finals = np.asarray(study["final_estimates"], float)
         worst = np.max(np.abs(finals - r) / np.abs(r), axis=1)

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .certificate import certify, heldout_axis, robust_rate
-from .closed_loop import simulate
+from .closed_loop import estimator_settings, simulate
 from .errors import CacheError, CcmError, ScenarioError
 from .geodesic import GeodesicController, GeodesicSettings
 from .network import MetricNetwork
@@ -322,12 +322,10 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
 
 def _noise_stage(scenario, controller, reference, loop, progress):
     """The estimate over further noise realisations, its Cramér–Rao bound, full information."""
-    from .mhe import MheSettings, MovingHorizonEstimator, cramer_rao_bound
+    from .mhe import MovingHorizonEstimator, cramer_rao_bound
 
     s = scenario
-    settings = MheSettings(prior_weight=s.prior_weight,
-                           output_error=s.estimator_method == "output_error",
-                           arrival_cost=s.arrival_cost)
+    settings = estimator_settings(s)
     estimator = MovingHorizonEstimator(s.model, s.horizon, settings)
     seeds = [s.noise_seed + i for i in range(1, s.noise_realisations + 1)]
     _say(progress, f"closed loop over {len(seeds)} further noise realisations (seeds "
