@@ -153,8 +153,8 @@ def simulate(scenario: Scenario, controller, estimator_on: bool = True,
     if run_mhe and estimator is None:
         estimator = MovingHorizonEstimator(model, s.horizon,
                                            mhe_settings or estimator_settings(s))
-    if run_mhe and hasattr(estimator, "reset"):
-        estimator.reset()
+    if run_mhe:
+        estimator.reset()  # a prebuilt estimator may hold the arrival cost of a previous run
     if reference is None:
         reference = ReferenceGenerator(model, weights=s.reference_weights)
     reference.reset()
