@@ -30,11 +30,11 @@ import numpy as np
 
 from .certificate import certify, heldout_axis, robust_rate
 from .closed_loop import estimator_settings, simulate
-from .errors import CacheError, CcmError, ScenarioError
+from .errors import CacheError, CcmError
 from .geodesic import GeodesicController, GeodesicSettings
 from .network import MetricNetwork
 from .reference import ReferenceGenerator
-from .scenario import Scenario, load_scenario
+from .scenario import Scenario, load_scenario, resolve_scenario  # noqa: F401 (old import path)
 from .training import TrainingSettings, train
 
 __all__ = ["main", "resolve_scenario", "design_key", "training_settings", "run_scenario"]
@@ -43,29 +43,6 @@ _ROOT = Path(__file__).resolve().parent.parent
 
 #: Part of the cache key: bump when the training code changes what a design produces.
 TRAINING_FORMAT = 2
-
-
-def resolve_scenario(name: str) -> Path:
-    """The scenario file for a name or a path.
-
-    Parameters
-    ----------
-    name : str
-        A path to a ``.toml`` file, or a name ``NAME`` for ``problems/NAME.toml``
-        (looked up in the working directory, then beside the package).
-
-    Returns
-    -------
-    Path
-    """
-    p = Path(name)
-    if p.suffix == ".toml" or p.is_file():
-        return p
-    for base in (Path.cwd(), _ROOT):
-        candidate = base / "problems" / f"{name}.toml"
-        if candidate.is_file():
-            return candidate
-    raise ScenarioError(f"no scenario named {name!r}: problems/{name}.toml does not exist")
 
 
 def training_settings(scenario: Scenario) -> TrainingSettings:

@@ -25,7 +25,9 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["Setpoint", "Scenario", "load_scenario", "parse_scenario"]
+__all__ = ["Setpoint", "Scenario", "load_scenario", "parse_scenario", "resolve_scenario"]
+
+_ROOT = Path(__file__).resolve().parent.parent
 
 
 @dataclass(frozen=True)
@@ -407,3 +409,26 @@ def load_scenario(path) -> Scenario:
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from exc
     return parse_scenario(data, path)
+
+
+def resolve_scenario(name: str) -> Path:
+    """The scenario file for a name or a path.
+
+    Parameters
+    ----------
+    name : str
+        A path to a ``.toml`` file, or a name ``NAME`` for ``problems/NAME.toml``
+        (looked up in the working directory, then beside the package).
+
+    Returns
+    -------
+    Path
+    """
+    p = Path(name)
+    if p.suffix == ".toml" or p.is_file():
+        return p
+    for base in (Path.cwd(), _ROOT):
+        candidate = base / "problems" / f"{name}.toml"
+        if candidate.is_file():
+            return candidate
+    raise ScenarioError(f"no scenario named {name!r}: problems/{name}.toml does not exist")
