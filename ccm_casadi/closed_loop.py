@@ -32,7 +32,7 @@ __all__ = ["ClosedLoopResult", "estimator_settings", "simulate"]
 
 
 _FAULTS = ("geodesic_fallback", "estimator_failed", "reference_failed", "measurement_invalid",
-           "saturated")
+           "saturated", "outside_box")
 
 
 @dataclass
@@ -60,6 +60,10 @@ class ClosedLoopResult:
         Per-step flags.
     measurement_invalid : ndarray of bool
         Steps whose measurement was not finite (input held).
+    outside_box : ndarray of bool
+        Steps at which the controller was called outside its certified boxes
+        (measured state or ``x*`` outside the state box, ``r̂`` outside the
+        parameter box); the input is still finite and saturated.
     timing_ms : dict of ndarray
         Wall time per step of ``geodesic`` (the controller call), ``mhe`` (NaN
         when not run), ``reference`` and ``control_step`` (all three).
@@ -83,17 +87,22 @@ class ClosedLoopResult:
     reference_failed: np.ndarray
     measurement_invalid: np.ndarray = None
     timing_ms: dict = field(default_factory=dict)
+    outside_box: np.ndarray = None
     true_parameter: np.ndarray = None
     estimator_on: bool = True
 
     @property
     def faults(self) -> dict:
         """Counts of the fallbacks used (the ``faults`` block of ``summary.json``)."""
-        return {name: int(getattr(self, name).sum()) for name in _FAULTS}
+        return {name: int(np.sum(self._flag(name))) for name in _FAULTS}
 
     def fault_steps(self) -> dict:
         """Steps at which each fallback was used."""
-        return {name: np.flatnonzero(getattr(self, name)).tolist() for name in _FAULTS}
+        return {name: np.flatnonzero(self._flag(name)).tolist() for name in _FAULTS}
+
+    def _flag(self, name) -> np.ndarray:
+        v = getattr(self, name)
+        return np.zeros(self.u.shape[0], dtype=bool) if v is None else v
 
 
 def estimator_settings(scenario: Scenario) -> MheSettings:
@@ -215,6 +224,7 @@ def simulate(scenario: Scenario, controller, estimator_on: bool = True,
         dist[k] = ctrl.distance
         flags["saturated"][k] = bool(ctrl.saturated)
         flags["geodesic_fallback"][k] = bool(ctrl.fallback)
+        flags["outside_box"][k] = bool(getattr(ctrl, "outside_box", False))
         x[k + 1] = np.array(model.step(x[k], u[k], s.true_parameter)).ravel()
     y[K] = x[K] + noise_std * rng.standard_normal(n)
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -173,6 +173,10 @@ class GeodesicResult:
     status : str
         IPOPT's return status of the last attempt (``"x_equals_reference"`` when
         no solve was needed).
+    outside_box : bool
+        Whether ``x`` or ``x_ref`` lay outside the state box or ``r_hat``
+        outside the parameter box, where the metric is not certified (the
+        control is still computed, finite and saturated).
     """
 
     u: np.ndarray
@@ -186,6 +190,7 @@ class GeodesicResult:
     iterations: int
     fallback: bool
     status: str
+    outside_box: bool = False
 
 
 def quadrature_rule(nodes: int, kind: str = "gauss-legendre") -> tuple[np.ndarray, np.ndarray]:
@@ -493,12 +498,14 @@ class GeodesicController:
             fallback = True
         box = self.model.input_box
         saturated = bool(np.any(u_raw < box[:, 0]) or np.any(u_raw > box[:, 1]))
+        outside = not (self.model.contains_state(x) and self.model.contains_state(x_ref)
+                       and self.model.contains_parameter(r_hat))
         return GeodesicResult(
             u=u, u_unsaturated=u_raw, saturated=saturated, energy=ev.energy,
             distance=ev.distance,
             coefficients=_full_coefficients(z, x, x_ref, self.settings.degree),
             interior=np.array(z, dtype=float), success=success, iterations=iterations,
-            fallback=fallback, status=status)
+            fallback=fallback, status=status, outside_box=outside)
 
 
 def _vec(v) -> np.ndarray:

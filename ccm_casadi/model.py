@@ -96,6 +96,7 @@ class Model:
         if g.shape != (n, m):
             raise ModelError(f"model {self.name!r}: g has shape {g.shape}, expected ({n}, {m})")
         x_next = f + ca.mtimes(g, u)
+        put(self, "_fg", ca.Function("fg", [x, r], [f, g], ["x", "r"], ["f", "g"]))
         put(self, "_step", ca.Function("step", [x, u, r], [x_next], ["x", "u", "r"], ["x_next"]))
         put(self, "_linear", ca.Function(
             "linearisation", [x, u, r],
@@ -150,6 +151,53 @@ class Model:
         expr = ca.vertcat(*[ca.vec(p) for p in parts])
         second = ca.jacobian(ca.jacobian(expr, r), r)
         return second.nnz() == 0 or _zero_everywhere(second, (x, u, r), self)
+
+    def check_finite(self, X, U, R, where: str = "", chunk: int = 100_000) -> None:
+        """Refuse dynamics that are not finite at some point of a grid.
+
+        ``f``, ``g``, ``A = ∂x+/∂x`` and ``B = ∂x+/∂u`` are evaluated at every
+        row of ``(X, U, R)``; a NaN or an infinity in any of them is an error
+        naming the first such point (in row order).
+
+        Parameters
+        ----------
+        X : array_like, shape (N, n)
+            States.
+        U : array_like, shape (N, m)
+            Inputs.
+        R : array_like, shape (N, l)
+            Parameter values.
+        where : str
+            Name of the grid, for the message (e.g. ``"the training grid"``).
+        chunk : int
+            Points evaluated at once, to bound memory.
+
+        Raises
+        ------
+        ModelError
+            If any of ``f``, ``g``, ``A``, ``B`` is not finite at a point.
+        """
+        X, U, R = (np.atleast_2d(np.asarray(v, dtype=float)) for v in (X, U, R))
+        n, m = self.n, self.m
+        for s in range(0, X.shape[0], chunk):
+            Xs, Us, Rs = X[s:s + chunk], U[s:s + chunk], R[s:s + chunk]
+            N = Xs.shape[0]
+            f, g = self._fg.map(N)(Xs.T, Rs.T)
+            _, A, B = self._linear.map(N)(Xs.T, Us.T, Rs.T)
+            # map stacks matrix outputs horizontally: (rows, cols*N) -> (N, rows*cols)
+            parts = {"f": np.array(f).T,
+                     "g": np.array(g).reshape(n, N, m).transpose(1, 0, 2).reshape(N, -1),
+                     "A = ∂x+/∂x": np.array(A).reshape(n, N, n).transpose(1, 0, 2).reshape(N, -1),
+                     "B = ∂x+/∂u": np.array(B).reshape(n, N, m).transpose(1, 0, 2).reshape(N, -1)}
+            bad = {name: ~np.all(np.isfinite(v), axis=1) for name, v in parts.items()}
+            rows = np.flatnonzero(np.any(np.stack(list(bad.values())), axis=0))
+            if rows.size:
+                i = rows[0]
+                names = [name for name, b in bad.items() if b[i]]
+                raise ModelError(
+                    f"model {self.name!r}: {' and '.join(names)} not finite at x = "
+                    f"{Xs[i].tolist()}, u = {Us[i].tolist()}, r = {Rs[i].tolist()}"
+                    + (f" (point {s + i + 1} of {X.shape[0]} of {where})" if where else ""))
 
     def contains_state(self, x, tol: float = 0.0) -> bool:
         """Whether ``x`` lies in the state box.
@@ -238,6 +286,9 @@ def load_model(path) -> Model:
         spec.loader.exec_module(module)
     except ModelError:
         raise
+    except SystemExit as exc:  # sys.exit() in the model file must not end the program silently
+        raise ModelError(f"model file {path} called sys.exit({exc.code!r}) while loading; "
+                         "it must define `model = Model(...)` instead") from None
     except Exception as exc:
         raise ModelError(f"model file {path} failed to load: {exc}") from exc
     model = getattr(module, "model", None)

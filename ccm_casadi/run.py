@@ -16,21 +16,26 @@ output. Errors in the input give one line on stderr and exit status 2.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
+import inspect
 import json
 import os
 import shutil
+import signal
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 
-from .certificate import certify, heldout_axis, robust_rate
+from . import __version__, storage
+from .certificate import box_grid, certify, grid_product, heldout_axis, robust_rate
 from .closed_loop import estimator_settings, simulate
-from .errors import CacheError, CcmError
+from .errors import CacheError, CcmError, ModelError, SolverError
 from .geodesic import GeodesicController, GeodesicSettings
 from .network import MetricNetwork
 from .reference import ReferenceGenerator
@@ -92,44 +97,214 @@ def design_key(scenario: Scenario, network: MetricNetwork, settings: TrainingSet
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
-def _load_cached(out: Path, key: str, network: MetricNetwork):
-    """Weights saved in ``out`` for this key; None if absent; error if foreign."""
-    path = out / "weights.npz"
-    if not path.is_file():
-        return None
-    with np.load(path, allow_pickle=False) as z:
-        saved_key = str(z["key"])
-        weights = np.array(z["weights"])
-    if saved_key != key or weights.shape != (network.n_weights,):
-        raise CacheError(
-            f"{path} holds a metric trained for another problem or design "
-            f"(key {saved_key[:12]}… ≠ {key[:12]}…); rerun with --retrain to replace it")
-    return weights
+class _ForeignPair(CacheError):
+    """A readable pair trained for another problem or design."""
 
 
-def _find_cached(out: Path, key: str, network: MetricNetwork):
-    """Folder holding the saved pair to reuse.
+# what report.py reads from a training log (key -> accepted types)
+_LOG_KEYS = {"rounds": list, "seconds": (int, float), "points": int, "dropped": int,
+             "converged": bool, "solver_status": str, "settings": dict}
+_ROUND_KEYS = ("round", "points", "iterations", "seconds", "loss", "fraction_satisfied",
+               "status", "check_points", "violations", "worst_check_rate", "added")
+_SETTINGS_KEYS = ("epsilon", "beta_margin", "x_count", "u_count", "r_count")
 
-    ``out`` itself or a sibling report folder whose pair has this key; failing
-    both, ``out`` if it holds a pair at all (which :func:`_load_cached` then
-    refuses as foreign), else ``None``.
+
+def _read_training_log(path: Path) -> dict:
+    """The training log saved with a pair; CacheError unless it has what the report needs."""
+    log = storage.read_json(path)
+    for k, kind in _LOG_KEYS.items():
+        if k not in log:
+            raise CacheError(f"{path} has no {k!r}")
+        if not isinstance(log[k], kind) or (kind is int and isinstance(log[k], bool)):
+            raise CacheError(f"{path}: {k!r} is a {type(log[k]).__name__}")
+    for i, r in enumerate(log["rounds"]):
+        if not isinstance(r, dict) or any(k not in r for k in _ROUND_KEYS):
+            raise CacheError(f"{path}: rounds[{i}] lacks the keys {list(_ROUND_KEYS)}")
+    if not log["rounds"] or any(k not in log["settings"] for k in _SETTINGS_KEYS):
+        raise CacheError(f"{path}: no rounds, or settings lack the keys {list(_SETTINGS_KEYS)}")
+    return log
+
+
+def _load_pair(folder: Path, key: str, network: MetricNetwork):
+    """``(weights, training log)`` saved in ``folder`` for ``key``.
+
+    Raises :class:`_ForeignPair` for a readable pair of another key and
+    :class:`CacheError` for anything unreadable, of the wrong size, not finite
+    or not matching the SHA-256 stored with its key.
     """
-    candidates = [out / "weights.npz"] + sorted(
-        p for p in out.parent.glob("*/weights.npz") if p.parent != out)
-    for path in candidates:
-        if not path.is_file():
+    path = folder / "weights.npz"
+    z = storage.read_npz(path, {"weights": "f", "key": "U"})
+    saved = str(z["key"])
+    if saved != key:
+        raise _ForeignPair(
+            f"{path} holds a metric trained for another problem or design (its key "
+            f"{saved[:12]}… ≠ this design's key {key[:12]}…); rerun with --retrain to replace it")
+    weights = z["weights"]
+    if weights.shape != (network.n_weights,):
+        raise CacheError(f"{path} holds {weights.size} weights (shape {weights.shape}) but the "
+                         f"network {network.sizes} has {network.n_weights}")
+    if not np.all(np.isfinite(weights)):
+        raise CacheError(f"{path} holds non-finite weights")
+    if "weights_sha256" in z:  # pairs saved before the hash existed have none
+        if str(z["weights_sha256"]) != storage.weights_digest(weights, key):
+            raise CacheError(f"{path}: the weights do not match the SHA-256 stored with their "
+                             "key (edited or corrupt)")
+    return weights, _read_training_log(folder / "training_log.json")
+
+
+def _cache_sources(out: Path):
+    """``out``, then the finished report folders beside it (never hidden or temporary ones)."""
+    yield out
+    try:
+        siblings = sorted(out.parent.iterdir())
+    except OSError:
+        return
+    for d in siblings:
+        if (d == out or d.name.startswith(".") or d.is_symlink() or not d.is_dir()
+                or not (d / "weights.npz").is_file()):
+            continue
+        if storage.is_report_folder(d):
+            yield d
+
+
+def _find_pair(out: Path, key: str, network: MetricNetwork, warn):
+    """``(folder, weights, training log)`` of the saved pair to reuse, or ``(None,) * 3``.
+
+    ``out`` itself or a finished report folder beside it whose pair has this
+    key; an unreadable pair is skipped with a warning; a pair of another key
+    in ``out`` is refused (:class:`CacheError`) if nothing else matches.
+    """
+    foreign = None
+    for folder in _cache_sources(out):
+        if not os.path.lexists(folder / "weights.npz"):
             continue
         try:
-            with np.load(path, allow_pickle=False) as z:
-                if str(z["key"]) == key:
-                    return path.parent
-        except (OSError, KeyError, ValueError):
+            weights, log = _load_pair(folder, key, network)
+        except _ForeignPair as exc:
+            if folder == out:
+                foreign = exc
             continue
-    return out if (out / "weights.npz").is_file() else None
+        except CacheError as exc:
+            warn(f"{exc}; not reused")
+            continue
+        return folder, weights, log
+    if foreign is not None:
+        raise foreign
+    return None, None, None
 
 
 def _checkpoint_path(out: Path) -> Path:
     return out.parent / f".{out.name}.checkpoint.npz"
+
+
+def _write_checkpoint(path: Path, key: str, state: dict) -> None:
+    """Save the training state atomically with the key and the weights' SHA-256."""
+    weights = np.asarray(state["weights"], dtype=float)
+    arrays = {"key": np.array(key), "format": np.array(1),
+              "weights_sha256": np.array(storage.weights_digest(weights, key))}
+    for name, value in state.items():
+        a = None if isinstance(value, (dict, list, tuple)) or value is None else np.asarray(value)
+        if a is None or a.dtype == object:
+            arrays[f"json.{name}"] = np.array(storage.json_text(value))
+        else:
+            arrays[f"state.{name}"] = a
+    storage.write_npz(path, **arrays)
+
+
+def _read_checkpoint(path: Path, key: str):
+    """The training state saved in ``path`` for ``key``; None for another key."""
+    z = storage.read_npz(path, {"key": "U", "weights_sha256": "U", "state.weights": "f"})
+    if str(z["key"]) != key:
+        return None
+    state = {}
+    for name, a in z.items():
+        if name.startswith("state."):
+            state[name[6:]] = a.item() if a.ndim == 0 else a
+        elif name.startswith("json."):
+            try:
+                state[name[5:]] = json.loads(str(a))
+            except ValueError as exc:
+                raise CacheError(f"{path}: entry {name!r} is not JSON ({exc})") from exc
+    w = state["weights"]
+    if w.ndim != 1 or not np.all(np.isfinite(w)):
+        raise CacheError(f"{path} holds weights of shape {w.shape} or non-finite ones")
+    if str(z["weights_sha256"]) != storage.weights_digest(w, key):
+        raise CacheError(f"{path}: the weights do not match the SHA-256 stored with them")
+    return state
+
+
+def _grids(model, tset: TrainingSettings, factor: int) -> list:
+    """``(name, X, U, R)`` of the grids the run evaluates the dynamics on."""
+    xb, ub, rb = model.state_box, model.input_box, model.parameter_box
+    ux, uu, ur = (heldout_axis(c, factor) for c in (tset.x_count, tset.u_count, tset.r_count))
+    specs = [("the training grid", tset.x_count, tset.u_count, tset.r_count),
+             ("the robust training grid", tset.robust_x_count, tset.u_count,
+              tset.robust_r_count),
+             ("the held-out certificate grid", ux, uu, ur),
+             ("the robust-rate grid", ux, uu, max(3, tset.robust_r_count + 2))]
+    return [(name, *grid_product(box_grid(xb, cx), box_grid(ub, cu), box_grid(rb, cr)))
+            for name, cx, cu, cr in specs]
+
+
+def _check_dynamics(scenario: Scenario, tset: TrainingSettings) -> None:
+    """ModelError naming the first grid point where f, g, A or B is not finite."""
+    factor = int(scenario.training.get("certify_factor", 3))
+    for name, X, U, R in _grids(scenario.model, tset, factor):
+        try:
+            scenario.model.check_finite(X, U, R, where=name)
+        except ModelError as exc:
+            raise ModelError(f"{scenario.model_path}: {exc}") from None
+
+
+#: Signals received by the handlers :func:`main` installs (SIGINT, SIGTERM).
+_SIGNALLED = []
+
+
+def _on_signal(signum, frame):
+    _SIGNALLED.append(signum)
+    raise KeyboardInterrupt
+
+
+def _raise_if_signalled():
+    """Stop if a signal arrived whose KeyboardInterrupt something swallowed."""
+    if _SIGNALLED:
+        raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def _signals_deferred():
+    """Hold SIGINT and SIGTERM until the block has finished (a file write, a cleanup)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending = []
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    for s in old:
+        signal.signal(s, lambda signum, frame: pending.append(signum))
+    try:
+        yield
+    finally:
+        for s, handler in old.items():
+            signal.signal(s, handler)
+        if pending:
+            handler = old[pending[0]]
+            if callable(handler):
+                handler(pending[0], None)
+            elif handler == signal.SIG_DFL:
+                signal.raise_signal(pending[0])
+
+
+def _warn(line):
+    print(f"warning: {line}", file=sys.stderr)
+
+
+def _train_kwargs(state):
+    """How to hand a checkpoint's state to :func:`train` (whole state if it takes one)."""
+    if state is None:
+        return {}
+    if "initial_state" in inspect.signature(train).parameters:
+        return {"initial_state": state}
+    return {"initial_weights": state["weights"]}
 
 
 def _say(progress, line):
@@ -139,7 +314,7 @@ def _say(progress, line):
 
 def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c: bool = True,
                  benchmark: bool = True, common_metric: bool = True, progress=print,
-                 command: str = "") -> dict:
+                 command: str = "", warn=None) -> dict:
     """Run every stage of a scenario and write its report folder.
 
     Parameters
@@ -160,62 +335,94 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
         Receives progress lines.
     command : str
         The command line, recorded in the report.
+    warn : callable, optional
+        Receives a warning line (an unreadable cached file that is skipped);
+        default: printed to stderr.
 
     Returns
     -------
     dict
         The summary written to ``summary.json``.
+
+    Raises
+    ------
+    OutputError
+        Before any work, if ``out`` must not be replaced (it holds files this
+        package did not write, it is the working directory, a file, a
+        symbolic link or read-only) or another run is writing it.
+    ModelError
+        If ``f``, ``g``, ``A`` or ``B`` is not finite at a point of a grid.
+    CacheError
+        If ``out`` holds a readable pair of another design (``retrain`` replaces it).
     """
     from . import report as rep
 
-    out = Path(out)
+    warn = _warn if warn is None else warn
+    storage.check_output(out)  # before any work: never replace what this package did not write
+    out = Path(os.path.abspath(out))
     out.parent.mkdir(parents=True, exist_ok=True)
     timings = {}
     model = scenario.model
     tset = training_settings(scenario)
     network = MetricNetwork.for_model(model, scenario.hidden_layers)
     key = design_key(scenario, network, tset)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    lock = storage.OutputLock(out).acquire()
+    try:
+        storage.remove_stale_temporaries(out, lock.acquired, warn)
+        storage.check_output(out)  # again, now that no other run of ours can change it
+        _check_dynamics(scenario, tset)
+        tmp = storage.make_temporary(out)
+    except BaseException:
+        lock.release()
+        raise
     try:
         # ---- offline: training (or the saved pair) ----
         t0 = time.perf_counter()
-        source = None if retrain else _find_cached(out, key, network)
-        weights = None if source is None else _load_cached(source, key, network)
-        training_log = None
+        source, weights, training_log = ((None, None, None) if retrain
+                                         else _find_pair(out, key, network, warn))
         if weights is not None:
             _say(progress, f"reusing the trained metric saved in {source} (key {key[:12]}…)")
-            log_path = source / "training_log.json"
-            if log_path.is_file():
-                training_log = json.loads(log_path.read_text())
-                training_log["reused"] = True
+            training_log["reused"] = True
         else:
             ck = _checkpoint_path(out)
-            start = None
-            if ck.is_file():
-                with np.load(ck, allow_pickle=False) as z:
-                    if str(z["key"]) == key:
-                        start = np.array(z["weights"])
-                        _say(progress, f"resuming training from the checkpoint {ck}")
+            state = None
+            if os.path.lexists(ck):
+                try:
+                    state = _read_checkpoint(ck, key)
+                except CacheError as exc:
+                    warn(f"{exc}; ignoring the checkpoint")
+                if state is not None:
+                    _say(progress, f"resuming training from the checkpoint {ck}")
 
-            def save_checkpoint(theta, rounds, ck=ck):
-                np.savez(ck, weights=theta, key=key)
+            def save_checkpoint(first, rounds=None, ck=ck):
+                # the whole training state as a dict, or (weights, rounds) of older train()
+                saved = dict(first) if isinstance(first, dict) else {
+                    "weights": np.asarray(first, dtype=float),
+                    "round": len(rounds) if rounds is not None else 0}
+                with _signals_deferred():
+                    _write_checkpoint(ck, key, saved)
+                _raise_if_signalled()
 
             _say(progress, f"training the metric network ({network.n_weights} weights, "
                            f"β = {tset.beta}, β_ℓ = {tset.beta_relaxed})")
-            result = train(model, network, tset, initial_weights=start, progress=progress,
-                           checkpoint=save_checkpoint)
-            weights = result.weights
+            result = train(model, network, tset, progress=progress, checkpoint=save_checkpoint,
+                           **_train_kwargs(state))
+            _raise_if_signalled()
+            weights = np.asarray(result.weights, dtype=float)
+            if not np.all(np.isfinite(weights)):
+                raise SolverError("training produced non-finite weights; nothing written")
             training_log = {"rounds": [asdict(r) for r in result.rounds],
                             "seconds": result.seconds, "points": result.points,
                             "dropped": result.dropped, "converged": result.converged,
                             "solver_status": result.solver_status, "settings": result.settings,
-                            "resumed_from_checkpoint": start is not None, "reused": False}
+                            "resumed_from_checkpoint": state is not None, "reused": False}
         timings["training_s"] = time.perf_counter() - t0
         metric = network.casadi_function(weights)
         metric.save(str(tmp / "metric.casadi"))
-        np.savez(tmp / "weights.npz", weights=weights, key=key,
-                 sizes=np.array(network.sizes), m_floor=network.m_floor)
-        (tmp / "training_log.json").write_text(json.dumps(training_log, indent=1))
+        storage.write_npz(tmp / "weights.npz", weights=weights, key=np.array(key),
+                          weights_sha256=np.array(storage.weights_digest(weights, key)),
+                          sizes=np.array(network.sizes), m_floor=np.array(network.m_floor))
+        storage.write_json(tmp / "training_log.json", training_log)
         batch = network.batch(weights)
 
         # ---- certificate on a held-out grid ----
@@ -285,16 +492,20 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
             common=common, true_ref=true_ref, c_export=c_export, timings=timings,
             command=command, batch=batch, counts=counts, robust_counts=robust_counts,
             noise_study=noise_study)
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-        ck = _checkpoint_path(out)
-        if ck.exists():
-            ck.unlink()
+        _raise_if_signalled()
+        with _signals_deferred():
+            storage.write_report_marker(tmp, __version__)
+            storage.install_report(tmp, out, warn)
+            ck = _checkpoint_path(out)
+            if os.path.lexists(ck):
+                ck.unlink()
         return summary
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        with _signals_deferred():
+            shutil.rmtree(tmp, ignore_errors=True)
         raise
+    finally:
+        lock.release()
 
 
 def _noise_stage(scenario, controller, reference, loop, progress):
@@ -361,7 +572,7 @@ def _common_metric_stage(scenario, counts, progress):
 
 def _export_stage(scenario, metric, geo, loop, tmp, benchmark, progress):
     """Export the controller as C, check it against Python on the run, time it."""
-    from .export_c import CController, ExportSettings, build_shared_library, export_controller
+    from .codegen import CController, ExportSettings, build_shared_library, export_controller
     model = scenario.model
     _say(progress, "exporting the controller as C")
     exported = export_controller(model, metric, ExportSettings(geodesic=geo), tmp / "c")
@@ -405,7 +616,8 @@ def main(argv=None) -> int:
     Returns
     -------
     int
-        0 on success, 2 on invalid input or a refused cache, 1 on other errors.
+        0 on success, 2 on invalid input, a refused output folder or a refused
+        cache, 130 after Ctrl-C (SIGINT), 143 after SIGTERM, 1 on other errors.
     """
     parser = argparse.ArgumentParser(
         prog="python -m ccm_casadi.run",
@@ -423,10 +635,16 @@ def main(argv=None) -> int:
                         help="skip the common-metric baseline")
     parser.add_argument("--quiet", action="store_true", help="print only errors")
     args = parser.parse_args(argv)
+    out = None
+    _SIGNALLED.clear()
+    handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        handlers = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         path = resolve_scenario(args.scenario)
+        out = Path(args.out) if args.out else Path("reports") / path.stem
+        storage.check_output(out)  # before loading the scenario (which runs its model file)
         scenario = load_scenario(path)
-        out = Path(args.out) if args.out else Path("reports") / scenario.name
         t0 = time.perf_counter()
         summary = run_scenario(scenario, out, retrain=args.retrain, export_c=not args.no_c,
                                benchmark=not (args.no_c or args.no_benchmark),
@@ -435,17 +653,35 @@ def main(argv=None) -> int:
                                command="python -m ccm_casadi.run " + " ".join(
                                    argv if argv is not None else sys.argv[1:]))
     except CcmError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("interrupted: nothing written; a training checkpoint is kept for the next run",
-              file=sys.stderr)
-        return 130
+        return _interrupted(out)
+    except Exception:
+        if _SIGNALLED:  # a solver turned the interrupt into its own error
+            return _interrupted(out)
+        raise
+    finally:
+        for s, handler in handlers.items():
+            signal.signal(s, handler)
     if not args.quiet:
         print(f"wrote {out}/ in {time.perf_counter() - t0:.0f} s "
               f"(β certified {summary['beta_certified']}, final error "
               f"{summary['closed_loop']['final_error_to_true_setpoint']:.2e})")
     return 0
+
+
+def _interrupted(out) -> int:
+    """One line on stderr after SIGINT or SIGTERM; the exit status."""
+    signum = _SIGNALLED[0] if _SIGNALLED else signal.SIGINT
+    what = "interrupted" if signum == signal.SIGINT else "terminated"
+    line = f"{what}: nothing written" + (f" to {out}" if out is not None else "")
+    if out is not None:
+        ck = _checkpoint_path(Path(os.path.abspath(out)))
+        if ck.is_file():
+            line += f"; the training checkpoint {ck} is kept and the next run resumes from it"
+    print(line, file=sys.stderr)
+    return 128 + int(signum)
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ parameter outside its box or a state outside the state box raises
 from __future__ import annotations
 
 import math
+import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -305,7 +306,14 @@ def parse_scenario(data: dict, path) -> Scenario:
     """
     path = Path(path)
     v = _validate(path, data)
-    model_path = (path.parent / f"{v['model']}.py").resolve()
+    name = v["model"]
+    if (not name or name in (".", "..") or ".." in name or name.startswith(".")
+            or "/" in name or "\\" in name or (os.altsep and os.altsep in name)
+            or "\0" in name or Path(name).is_absolute() or Path(name).name != name):
+        _fail(path, "model", "the plain name of a model file beside the scenario (no folder, "
+                             "no '..', no absolute path: a scenario runs only the Python file "
+                             "next to it)", name)
+    model_path = (path.parent / f"{name}.py").resolve()
     if not model_path.is_file():
         _fail(path, "model", f"the name of a model file beside the scenario "
                              f"({model_path} does not exist)", v["model"])
