@@ -39,7 +39,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from ccm_casadi.export_c import (
+from ccm_casadi.codegen import (
     CController,
     ExportSettings,
     build_shared_library,

@@ -24,3 +24,7 @@ class SolverError(CcmError, RuntimeError):
 
 class CacheError(CcmError, ValueError):
     """A saved metric does not belong to the problem and design asked for."""
+
+
+class BuildError(CcmError, RuntimeError):
+    """The C compiler is missing or fails on the generated controller."""

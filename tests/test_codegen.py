@@ -1,39 +1,49 @@
-"""Tests of the code-generated C controller (ccm_casadi.export_c, issue 5).
+"""Tests of the code-generated C controller (ccm_casadi.codegen, issues 5, 11 and 12).
 
 The C code is compiled with the system ``cc``; without a C compiler the tests
-are skipped.
+that compile are skipped. The library most tests use is compiled once per
+module (fixture ``c_controller``).
 """
 
+import ast
+import hashlib
+import json
 import math
 import os
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 import pytest
 
+import ccm_casadi.codegen
 from ccm_casadi.closed_loop import simulate
-from ccm_casadi.export_c import (
+from ccm_casadi.codegen import (
+    OUTSIDE_BOX_FLAG,
     RETURN_CODES,
     CClosedLoopController,
     CController,
     ExportSettings,
     build_shared_library,
     export_controller,
+    generate_sources,
     main,
 )
+from ccm_casadi.errors import BuildError, CacheError, CcmError
 from ccm_casadi.geodesic import GeodesicController, GeodesicSettings, random_mlp_metric
 from ccm_casadi.mhe import MheSettings, MovingHorizonEstimator
-from ccm_casadi.model import load_model
+from ccm_casadi.model import Model, load_model
 from ccm_casadi.reference import ReferenceGenerator
 from ccm_casadi.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "problems" / "paper_example.toml"
+FIXTURES = Path(__file__).resolve().parent / "fixtures" / "codegen_reference"
 CC = shutil.which("cc")
-pytestmark = pytest.mark.skipif(CC is None, reason="no C compiler `cc` on PATH")
+needs_cc = pytest.mark.skipif(CC is None, reason="no C compiler `cc` on PATH")
 
 R_TRUE = np.array([1.25, 1.375])  # the paper's true Damköhler numbers
 # minus the LQR gain of the CSTR at the reference below: makes the random
@@ -61,6 +71,8 @@ def exported(cstr, metric, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def c_controller(cstr, exported):
+    if CC is None:
+        pytest.skip("no C compiler `cc` on PATH")
     lib = build_shared_library(exported, cflags=("-std=c99", "-O2", "-Wall", "-Werror",
                                                  "-pedantic"))
     return CController(lib, cstr, n_interior=cstr.n * (GeodesicSettings().degree - 1))
@@ -94,6 +106,7 @@ def test_files_are_written(exported):
     assert "#include <math.h>" in source and "malloc" not in source
 
 
+@needs_cc
 def test_c_agrees_with_python_on_random_points(cstr, c_controller, python_controller):
     rng = np.random.default_rng(2024)
     worst_u = worst_z = worst_e = 0.0
@@ -115,12 +128,14 @@ def test_c_agrees_with_python_on_random_points(cstr, c_controller, python_contro
     assert max(steps) <= ExportSettings().max_newton_steps // 2
 
 
+@needs_cc
 def test_x_equal_to_reference_is_exact(cstr, c_controller):
     x_ref, u_ref = reference_point(cstr)
     c = c_controller.control(x_ref, x_ref.copy(), u_ref, R_TRUE)
     assert c.code == 0 and np.array_equal(c.u, u_ref) and c.energy == 0.0
 
 
+@needs_cc
 def test_closed_loop_trajectories_agree(cstr, c_controller, python_controller):
     x_ref, u_ref = reference_point(cstr)
     x_py = x_c = np.array([0.6, 0.01])  # the paper's initial state
@@ -153,6 +168,7 @@ class _Recorder:
         return res
 
 
+@needs_cc
 def test_paper_scenario_closed_loop_with_c_controller(c_controller, python_controller):
     # the paper scenario through closed_loop.simulate, estimator (MHE) on, once
     # with the Python controller and once with the C one; estimator and
@@ -183,6 +199,7 @@ def test_paper_scenario_closed_loop_with_c_controller(c_controller, python_contr
     assert np.abs(loop_c.x[-1] - loop_c.x_ref[-1]).max() < 1e-3
 
 
+@needs_cc
 def test_closed_loop_adapter_flags(cstr, exported, c_controller, python_controller):
     adapter = CClosedLoopController(c_controller)
     lo, hi = cstr.input_box[:, 0], cstr.input_box[:, 1]
@@ -207,13 +224,15 @@ def test_closed_loop_adapter_flags(cstr, exported, c_controller, python_controll
     assert bad.code == RETURN_CODES["CCM_ERR_NONFINITE_INPUT"] and not bad.fallback
     assert np.isnan(bad.distance) and np.all((bad.u >= lo) & (bad.u <= hi))
     overflow = adapter.control([1e308, 1e308], [-1e308, -1e308], u_ref, R_TRUE)
-    assert overflow.fallback and overflow.code in (2, 3)
+    assert overflow.fallback and overflow.code & ~OUTSIDE_BOX_FLAG in (2, 3)
+    assert overflow.outside_box and overflow.code & OUTSIDE_BOX_FLAG
     assert np.all(np.isfinite(overflow.u)) and np.all((overflow.u >= lo) & (overflow.u <= hi))
     adapter.reset()  # a no-op, for simulate
     with pytest.raises(ValueError, match="diagnostics"):
         CClosedLoopController(CController(exported.directory / "libccm_controller.so", cstr))
 
 
+@needs_cc
 def test_closed_loop_adapter_build(cstr, tmp_path):
     x, r = ca.SX.sym("x", 2), ca.SX.sym("r", 2)
     M = ca.vertcat(ca.horzcat(1 + 0.5 * ca.tanh(x[0]) ** 2 + 0.1 * r[0], 0.2 * ca.sin(x[1])),
@@ -232,6 +251,7 @@ def test_closed_loop_adapter_build(cstr, tmp_path):
     assert temporary.control([0.8, 0.3], x_ref, u_ref, R_TRUE).code == 0
 
 
+@needs_cc
 def test_command_line_with_scenario(metric, tmp_path, monkeypatch, capsys):
     metric_file = tmp_path / "metric.casadi"
     metric.save(str(metric_file))
@@ -263,6 +283,17 @@ def test_command_line_with_scenario(metric, tmp_path, monkeypatch, capsys):
     assert main([str(PAPER), "--model", str(ROOT / "problems" / "cstr.py"), "--metric",
                  str(metric_file), "--out", str(out)]) == 2
     assert main(["no_such_scenario", "--out", str(out)]) == 2
+
+
+def _outside_boxes(model, row):
+    """Whether x, x_ref (state box) or r_hat (parameter box) of an input row leaves its box."""
+    n, m = model.n, model.m
+    sx, rp = model.state_box, model.parameter_box
+    x, x_ref, r_hat = row[:n], row[n:2 * n], row[2 * n + m:]
+    inside = (np.all((x >= sx[:, 0]) & (x <= sx[:, 1]))
+              and np.all((x_ref >= sx[:, 0]) & (x_ref <= sx[:, 1]))
+              and np.all((r_hat >= rp[:, 0]) & (r_hat <= rp[:, 1])))
+    return not inside
 
 
 def _sanitizer_inputs(model, rng):
@@ -301,6 +332,7 @@ def _sanitizer_inputs(model, rng):
     return np.array(rows), kinds
 
 
+@needs_cc
 def test_sanitizer_build_survives_bad_inputs(cstr, exported, tmp_path):
     exe = tmp_path / "example_asan"
     cmd = [CC, "-std=c99", "-O1", "-g", "-fno-omit-frame-pointer",
@@ -321,11 +353,13 @@ def test_sanitizer_build_survives_bad_inputs(cstr, exported, tmp_path):
     assert len(lines) == len(rows)
     lo, hi = cstr.input_box[:, 0], cstr.input_box[:, 1]
     n, m = cstr.n, cstr.m
+    flagged = 0
     for row, kind, line in zip(rows, kinds, lines, strict=True):
         code, *u = line.split()
         code, u = int(code), np.array([float(v) for v in u])
         assert u.size == m and np.all(np.isfinite(u)) and np.all((u >= lo) & (u <= hi)), line
-        assert code in RETURN_CODES.values()
+        assert code in (0, 1, 2, 3, 4, 6, 7)
+        solve = code & ~OUTSIDE_BOX_FLAG
         if kind == "inside":
             assert code == 0
         elif kind == "same":
@@ -333,10 +367,15 @@ def test_sanitizer_build_survives_bad_inputs(cstr, exported, tmp_path):
         elif kind == "nonfinite":
             assert code == RETURN_CODES["CCM_ERR_NONFINITE_INPUT"]
         elif kind == "overflow":
-            assert code in (RETURN_CODES["CCM_ERR_NOT_CONVERGED"],
-                            RETURN_CODES["CCM_ERR_NONFINITE_CONTROL"])
+            assert solve in (RETURN_CODES["CCM_ERR_NOT_CONVERGED"],
+                             RETURN_CODES["CCM_ERR_NONFINITE_CONTROL"])
+        if kind != "nonfinite":  # the flag is set exactly for an input outside its box
+            assert bool(code & OUTSIDE_BOX_FLAG) == _outside_boxes(cstr, row), (row, code)
+            flagged += bool(code & OUTSIDE_BOX_FLAG)
+    assert flagged >= 50  # most of the extreme rows leave a box
 
 
+@needs_cc
 def test_command_line_and_makefile(cstr, metric, tmp_path):
     metric_file = tmp_path / "metric.casadi"
     metric.save(str(metric_file))
@@ -362,6 +401,7 @@ def test_command_line_and_makefile(cstr, metric, tmp_path):
     assert int(code) == 0 and abs(float(u) - py.u[0]) <= 1e-8
 
 
+@needs_cc
 def test_libm_tanh_build_agrees_too(cstr, metric, python_controller, tmp_path):
     exported = export_controller(cstr, metric, ExportSettings(fast_tanh=False), tmp_path)
     assert "ccm_tanh" not in exported.source.read_text()
@@ -376,8 +416,6 @@ def test_libm_tanh_build_agrees_too(cstr, metric, python_controller, tmp_path):
 
 
 def test_mx_metric_and_settings_validation(cstr):
-    from ccm_casadi.export_c import generate_sources
-
     x, r = ca.MX.sym("x", 2), ca.MX.sym("r", 2)
     M = ca.vertcat(ca.horzcat(1 + 0.5 * ca.tanh(x[0]) ** 2 + 0.1 * r[0], 0.2 * ca.sin(x[1])),
                    ca.horzcat(0.2 * ca.sin(x[1]), 2 + ca.cos(x[0])))
@@ -388,3 +426,218 @@ def test_mx_metric_and_settings_validation(cstr):
     for bad in (dict(max_newton_steps=0), dict(solution_tol=0.0), dict(armijo=0.7)):
         with pytest.raises(ValueError):
             ExportSettings(**bad)
+
+
+# ---------------------------------------------------------------- the refactoring
+def _mx_metric():
+    x, r = ca.MX.sym("x", 2), ca.MX.sym("r", 2)
+    M = ca.vertcat(ca.horzcat(1 + 0.5 * ca.tanh(x[0]) ** 2 + 0.1 * r[0], 0.2 * ca.sin(x[1])),
+                   ca.horzcat(0.2 * ca.sin(x[1]), 2 + ca.cos(x[0])))
+    return ca.Function("metric", [x, r], [M, ca.horzcat(-0.5 * r[1], -1.0 + 0 * x[0])])
+
+
+def _three_state_model():
+    def dynamics(x, r):
+        f = ca.vertcat(x[0] + 0.1 * x[1], x[1] - 0.1 * r[0] * ca.sin(x[0]), 0.9 * x[2])
+        g = ca.vertcat(ca.horzcat(0, 0), ca.horzcat(0.1, 0), ca.horzcat(0, 0.1 * (1 + x[0] ** 2)))
+        return f, g
+    return Model(dynamics, [[-1, 1], [-2, 2], [-1, 1]], [[-1, 1], [-0.5, 2]], [[0.5, 1.5]],
+                 0.1, name="three_state")
+
+
+def reference_cases(cstr):
+    """The cases whose output of the former ``export_c.py`` is recorded in tests/fixtures.
+
+    ``manifest.json`` holds the SHA-256 of each file the one-module generator
+    (before the split into ``ccm_casadi.codegen``) wrote for these cases, with
+    the box check off (it did not exist then); ``cstr_mx_d3/`` holds its files.
+    """
+    old = dict(check_boxes=False)
+    return {
+        "cstr_default": (cstr, random_mlp_metric(2, 1, 2, seed=1, k_offset=K_OFFSET),
+                         ExportSettings(**old)),
+        "cstr_libm_tanh": (cstr, random_mlp_metric(2, 1, 2, seed=4, hidden=(5, 5)),
+                           ExportSettings(fast_tanh=False, max_newton_steps=7,
+                                          solution_tol=1e-9, chord_tol=0.0, grad_tol=1e-12,
+                                          max_backtracks=5, armijo=0.25, cflags="-O3", **old)),
+        "cstr_mx_d3": (cstr, _mx_metric(),
+                       ExportSettings(geodesic=GeodesicSettings(degree=3, nodes=3), **old)),
+        "three_state_cc": (_three_state_model(), random_mlp_metric(3, 2, 1, seed=3, hidden=(4,)),
+                           ExportSettings(geodesic=GeodesicSettings(
+                               degree=3, nodes=5, quadrature="clenshaw-curtis"), **old)),
+    }
+
+
+def _sha(text):
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _without_kernels(files, model, metric):
+    """The C source with CasADi's kernels (and its version) cut out, for another CasADi."""
+    from ccm_casadi.codegen.kernels import node_kernels
+
+    m = metric.expand() if metric.is_a("MXFunction") else metric
+    kernels = node_kernels(m, model.n, model.l)[1]
+    source = files["ccm_controller.c"]
+    assert source.count(kernels) == 1
+    source = source.replace(kernels, "").replace(f"(CasADi {ca.__version__})", "(CasADi)")
+    return {**files, "ccm_controller.c": source}
+
+
+def test_output_is_byte_identical_to_the_former_generator(cstr):
+    manifest = json.loads((FIXTURES / "manifest.json").read_text())
+    same_casadi = manifest["casadi"] == ca.__version__
+    cases = reference_cases(cstr)
+    assert set(cases) == set(manifest["exact"])
+    for name, (model, metric, settings) in cases.items():
+        files = generate_sources(model, metric, settings)
+        if same_casadi:  # the whole files, CasADi's kernels included
+            assert {f: _sha(t) for f, t in files.items()} == manifest["exact"][name], name
+        stripped = _without_kernels(files, model, metric)
+        assert {f: _sha(t) for f, t in stripped.items()} == manifest["without_kernels"][name]
+        if name == "cstr_mx_d3" and same_casadi:
+            for f, text in files.items():
+                assert text == (FIXTURES / name / f).read_text(), f
+
+
+def test_box_check_only_adds_code(cstr, metric):
+    on = generate_sources(cstr, metric, ExportSettings())
+    off = generate_sources(cstr, metric, ExportSettings(check_boxes=False))
+    assert on["example_main.c"] == off["example_main.c"] and on["Makefile"] == off["Makefile"]
+    assert "#define CCM_FLAG_OUTSIDE_BOX 4" in on["ccm_controller.h"]
+    assert "x1 in [0.1, 1.1], x2 in [-0.1, 1.1]" in on["ccm_controller.h"]
+    assert "CCM_FLAG_OUTSIDE_BOX" not in off["ccm_controller.h"] + off["ccm_controller.c"]
+    old_lines = off["ccm_controller.c"].splitlines()
+    old_set = set(old_lines)
+    kept = [line for line in on["ccm_controller.c"].splitlines() if line in old_set]
+    assert len(kept) >= len(old_lines) - 2  # two return lines replaced, the rest added
+
+
+def test_templates_are_package_data():
+    from importlib import resources
+
+    templates = resources.files("ccm_casadi.codegen").joinpath("templates")
+    names = {p.name for p in templates.iterdir()}
+    assert {"ccm_controller.h.in", "ccm_controller.c.in", "driver.c.in",
+            "example_main.c.in", "Makefile.in"} <= names
+    assert not any("{{" in templates.joinpath(n).read_text() for n in names)
+    pyproject = (ROOT / "pyproject.toml").read_text()
+    assert '"ccm_casadi.codegen"' in pyproject and "templates/*.in" in pyproject
+
+
+def test_codegen_imports_no_command_line_module():
+    code = ("import sys, ccm_casadi.codegen, ccm_casadi.export_c; "
+            "print(sorted(m for m in sys.modules if m in ('ccm_casadi.run', 'ccm_casadi.report')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, cwd=ROOT)
+    assert out.stdout.strip() == "[]"
+
+
+def test_codegen_functions_are_short():
+    package = Path(ccm_casadi.codegen.__file__).parent
+    for path in package.glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                length = node.end_lineno - node.lineno + 1
+                assert length <= 80, f"{path.name}:{node.name} has {length} lines"
+
+
+# ------------------------------------------------------------------- build errors
+def test_compiler_failure_raises_build_error(cstr, metric, tmp_path):
+    exported = export_controller(cstr, metric, ExportSettings(), tmp_path)
+    if CC is not None:
+        exported.source.write_text(exported.source.read_text() + "\nint broken( {\n")
+        with pytest.raises(BuildError) as info:
+            build_shared_library(exported)
+        message = str(info.value)
+        assert "\n" not in message and "error" in message and "ccm_controller.c" in message
+        assert isinstance(info.value, CcmError) and "broken" in info.value.stderr
+    with pytest.raises(BuildError, match="not found"):
+        build_shared_library(exported, cc="no-such-compiler-ccm")
+
+
+# --------------------------------------------------------- inputs outside the boxes
+@needs_cc
+def test_inputs_outside_the_boxes_are_flagged(cstr, c_controller, python_controller, exported):
+    lo, hi = cstr.input_box[:, 0], cstr.input_box[:, 1]
+    sx, rp = cstr.state_box, cstr.parameter_box
+    x_ref, u_ref = reference_point(cstr)
+    x, r = np.array([0.8, 0.3]), R_TRUE.copy()
+    assert c_controller.control(x, x_ref, u_ref, r).code == RETURN_CODES["CCM_OK"]
+    corner = c_controller.control(sx[:, 1], sx[:, 0], u_ref, rp[:, 0])  # bounds are inside
+    assert corner.code == 0 and not corner.outside_box
+    plain = CController(exported.directory / "libccm_controller.so", cstr)  # no diagnostics
+    cases = []
+    for far in (1e-9, 0.05, 1e3, 1e300):
+        for sign, side in ((1.0, 1), (-1.0, 0)):
+            value = sx[0, side] + sign * far
+            cases.append(([value, x[1]], x_ref, r))
+            cases.append((x, [x_ref[0], sx[1, side] + sign * far], r))
+            cases.append((x, x_ref, [rp[0, side] + sign * far, r[1]]))
+    for args in cases:
+        res = c_controller.control(args[0], args[1], u_ref, args[2])
+        assert res.code & OUTSIDE_BOX_FLAG and res.outside_box, (args, res.code)
+        assert res.solve_code in (0, 2, 3)
+        assert np.all(np.isfinite(res.u)) and np.all((res.u >= lo) & (res.u <= hi))
+        assert plain.control(args[0], args[1], u_ref, args[2]).code == res.code
+        if res.solve_code == 0 and max(np.abs(np.concatenate(args)).max(), 0) < 2:
+            # slightly outside: the control is the one computed without the flag
+            py = python_controller.control(args[0], args[1], u_ref, args[2])
+            assert np.abs(res.u - py.u).max() <= 1e-8
+    nan = c_controller.control([np.nan, 0.3], x_ref, u_ref, r)
+    assert nan.code == RETURN_CODES["CCM_ERR_NONFINITE_INPUT"] and not nan.outside_box
+    assert np.all(np.isfinite(nan.u)) and np.all((nan.u >= lo) & (nan.u <= hi))
+    adapter = CClosedLoopController(c_controller)
+    step = adapter.control([1e300, 0.3], x_ref, u_ref, r)
+    assert step.outside_box and np.all(np.isfinite(step.u))
+    assert not adapter.control(x, x_ref, u_ref, r).outside_box
+
+
+@needs_cc
+def test_box_check_can_be_switched_off(cstr, metric, tmp_path):
+    exported = export_controller(cstr, metric, ExportSettings(check_boxes=False), tmp_path)
+    c = CController(build_shared_library(exported, diagnostics=False), cstr)
+    x_ref, u_ref = reference_point(cstr)
+    assert c.control([1.5, 0.3], x_ref, u_ref, R_TRUE).code == 0
+
+
+# ------------------------------------------------------------- corrupt metric file
+def test_corrupt_metric_file_gives_one_line(metric, tmp_path, capsys):
+    good = tmp_path / "good.casadi"
+    metric.save(str(good))
+    data = good.read_bytes()
+    out = tmp_path / "c"
+    for name, content in (("empty", b""), ("garbage", b"not a casadi file\x00\x01\x02"),
+                          ("truncated", data[:len(data) // 2]), ("head", data[:10])):
+        path = tmp_path / f"{name}.casadi"
+        path.write_bytes(content)
+        with pytest.raises(CacheError, match=name):
+            ccm_casadi.codegen.load_metric(path)
+        capsys.readouterr()
+        assert main([str(PAPER), "--metric", str(path), "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and str(path) in err, err
+        assert "Assertion" not in err and ".cpp" not in err and "casadi/core" not in err
+    wrong = tmp_path / "wrong_shape.casadi"
+    random_mlp_metric(3, 1, 2, seed=0).save(str(wrong))
+    assert main([str(PAPER), "--metric", str(wrong), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(wrong) in err and "does not fit" in err
+    assert not out.exists()
+
+
+def test_module_commands(metric, tmp_path):
+    bad = tmp_path / "bad.casadi"
+    bad.write_bytes(b"\x00" * 64)
+    run = subprocess.run([sys.executable, "-m", "ccm_casadi.export_c", str(PAPER), "--metric",
+                          str(bad), "--out", str(tmp_path / "c")], capture_output=True,
+                         text=True, cwd=ROOT)
+    assert run.returncode == 2 and len(run.stderr.strip().splitlines()) == 1, run.stderr
+    assert str(bad) in run.stderr and "Assertion" not in run.stderr
+    good = tmp_path / "metric.casadi"
+    metric.save(str(good))
+    run = subprocess.run([sys.executable, "-m", "ccm_casadi.codegen", str(PAPER), "--metric",
+                          str(good), "--out", str(tmp_path / "c")], capture_output=True,
+                         text=True, cwd=ROOT)
+    assert run.returncode == 0, run.stderr
+    assert (tmp_path / "c" / "ccm_controller.c").is_file()
