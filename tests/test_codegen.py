@@ -584,6 +584,7 @@ def test_inputs_outside_the_boxes_are_flagged(cstr, c_controller, python_control
             # slightly outside: the control is the one computed without the flag
             py = python_controller.control(args[0], args[1], u_ref, args[2])
             assert np.abs(res.u - py.u).max() <= 1e-8
+            assert getattr(py, "outside_box", True)  # the Python controller flags it too
     nan = c_controller.control([np.nan, 0.3], x_ref, u_ref, r)
     assert nan.code == RETURN_CODES["CCM_ERR_NONFINITE_INPUT"] and not nan.outside_box
     assert np.all(np.isfinite(nan.u)) and np.all((nan.u >= lo) & (nan.u <= hi))
