@@ -182,3 +182,44 @@ def test_contains_and_clip(cstr):
     assert not cstr.contains_parameter([1.0, 1.375])
     np.testing.assert_array_equal(cstr.clip_input([2.5]), [1.0])
     np.testing.assert_array_equal(cstr.clip_input([-0.3]), [-0.3])
+
+
+def _plant(f_extra="0", g_extra="0"):
+    """The CSTR box with a term added to f[1] and to g[1] (CasADi expressions in x, r)."""
+    def dynamics(x, r):
+        f = ca.vertcat(0.9 * x[0] + 0.01 * r[0], 0.9 * x[1] + eval(f_extra))
+        g = ca.vertcat(0, 1 + eval(g_extra))
+        return f, g
+    return Model(dynamics=dynamics, state_box=[[0.1, 1.1], [-0.1, 1.1]], input_box=[[-1, 1]],
+                 parameter_box=[[1.15, 3.125], [1.275, 3.438]], dt=0.1, name="toy")
+
+
+def _grid(model, count=3):
+    from ccm_casadi.certificate import box_grid, grid_product
+    return grid_product(box_grid(model.state_box, count), box_grid(model.input_box, count),
+                        box_grid(model.parameter_box, count))
+
+
+@pytest.mark.parametrize("f_extra, g_extra, names, x", [
+    ("ca.if_else(x[0] > 1.05, ca.inf, 0)", "0", "f", [1.1, -0.1]),
+    ("0", "ca.if_else(x[1] > 1.0, np.nan, 0)", "g and B = ∂x+/∂u", [0.1, 1.1]),
+    ("ca.sqrt(ca.fabs(x[0] - 0.6))", "0", "A = ∂x+/∂x", [0.6, -0.1]),
+])
+def test_check_finite_names_the_first_non_finite_point(f_extra, g_extra, names, x):
+    model = _plant(f_extra, g_extra)
+    X, U, R = _grid(model)
+    with pytest.raises(ModelError) as info:
+        model.check_finite(X, U, R, where="the training grid")
+    msg = str(info.value)
+    assert f"{names} not finite at x = {x}" in msg, msg
+    assert "of the training grid" in msg and "\n" not in msg
+    _plant().check_finite(X, U, R)          # finite dynamics pass
+    load_model(CSTR).check_finite(*_grid(load_model(CSTR), 5), chunk=100)
+
+
+def test_sys_exit_in_a_model_file_is_a_model_error(tmp_path):
+    path = tmp_path / "quits.py"
+    path.write_text("import sys\nsys.exit(3)\n")
+    with pytest.raises(ModelError, match=r"sys.exit\(3\)") as info:
+        load_model(path)
+    assert str(path) in str(info.value)

@@ -194,3 +194,18 @@ def test_setpoint_errors_name_the_entry_as_written(folder):
 def test_setpoint_of_the_wrong_dimension_is_refused(folder):
     refused(write(folder, edited("x = [0.940, 0.3]", "x = [0.940]")),
             "'simulation.setpoints[1].x'", "2 numbers")
+
+
+@pytest.mark.parametrize("name", ["../cstr", "sub/cstr", "/abs/evil", "..", ".hidden",
+                                  "a\\\\b", ""])
+def test_model_must_be_a_plain_name_beside_the_scenario(folder, name):
+    """A scenario runs only the model file next to it: no folders, no '..', no absolute path."""
+    scen = folder / "scen"
+    (scen / "sub").mkdir(parents=True)
+    shutil.copy(folder / "cstr.py", scen / "sub" / "cstr.py")   # both exist: refused by name
+    evil = folder / "evil.py"
+    evil.write_text("raise SystemExit('ran a file outside the scenario folder')\n")
+    if name == "/abs/evil":
+        name = str(evil.with_suffix(""))
+    refused(write(scen, VALID.replace('model = "cstr"', f'model = "{name}"', 1)), "'model'",
+            "plain name")
