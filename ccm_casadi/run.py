@@ -235,6 +235,8 @@ def _read_checkpoint(path: Path, key: str):
 
 def _grids(model, tset: TrainingSettings, factor: int) -> list:
     """``(name, X, U, R)`` of the grids the run evaluates the dynamics on."""
+    if hasattr(tset, "resolved"):  # sizes left at None are derived from the plant
+        tset = tset.resolved(model)
     xb, ub, rb = model.state_box, model.input_box, model.parameter_box
     ux, uu, ur = (heldout_axis(c, factor) for c in (tset.x_count, tset.u_count, tset.r_count))
     specs = [("the training grid", tset.x_count, tset.u_count, tset.r_count),
