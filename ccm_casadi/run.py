@@ -233,6 +233,17 @@ def _read_checkpoint(path: Path, key: str):
     return state
 
 
+def _check_state_format(path: Path, state) -> None:
+    """CacheError if the saved state is of another format than :func:`train` reads."""
+    from . import training
+    expected = getattr(training, "STATE_FORMAT", None)
+    if state is None or expected is None or "format" not in state:
+        return
+    if int(np.asarray(state["format"])) != expected:
+        raise CacheError(f"{path} holds a training state of format {state['format']}, "
+                         f"expected {expected}")
+
+
 def _grids(model, tset: TrainingSettings, factor: int) -> list:
     """``(name, X, U, R)`` of the grids the run evaluates the dynamics on."""
     if hasattr(tset, "resolved"):  # sizes left at None are derived from the plant
@@ -391,7 +402,9 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
             if os.path.lexists(ck):
                 try:
                     state = _read_checkpoint(ck, key)
+                    _check_state_format(ck, state)
                 except CacheError as exc:
+                    state = None
                     warn(f"{exc}; ignoring the checkpoint")
                 if state is not None:
                     _say(progress, f"resuming training from the checkpoint {ck}")
