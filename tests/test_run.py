@@ -569,3 +569,24 @@ def test_ctrl_c_after_a_round_keeps_the_checkpoint_and_a_rerun_resumes(tmp_path)
     assert any("resuming training from the checkpoint" in x for x in out_lines)
     assert summary["training"]["reused"] is False
     assert not ck.exists() and _hidden(tmp_path) == []
+
+
+def test_resumed_training_gives_the_uninterrupted_weights(tmp_path):
+    """The checkpoint holds the whole training state: resuming changes nothing, bit for bit."""
+    path = _scenario(tmp_path)
+    _run(path, tmp_path / "ref")
+    out = tmp_path / "out"
+
+    def interrupt(line):
+        if line.startswith("round 1:"):
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        _run(path, out, progress=interrupt, retrain=True)
+    summary, lines = _run(path, out, retrain=True)
+    assert any("resuming training from the checkpoint" in line for line in lines)
+    ref = json.loads((tmp_path / "ref" / "training_log.json").read_text())
+    got = json.loads((out / "training_log.json").read_text())
+    assert len(got["rounds"]) == len(ref["rounds"]) and got["points"] == ref["points"]
+    np.testing.assert_array_equal(np.load(out / "weights.npz")["weights"],
+                                  np.load(tmp_path / "ref" / "weights.npz")["weights"])
