@@ -31,6 +31,9 @@ _FALLBACK_CODES = (RETURN_CODES["CCM_ERR_NOT_CONVERGED"], RETURN_CODES["CCM_ERR_
 class CControlResult:
     """Outcome of one call of the compiled controller.
 
+    "Codes 1 and 3" below are :attr:`solve_code` values: a code with the
+    outside-the-box flag (6, 7) has the meaning of its code without it.
+
     Parameters
     ----------
     code : int
@@ -166,6 +169,8 @@ class CController:
 @dataclass(frozen=True)
 class CClosedLoopResult:
     """One step of :class:`CClosedLoopController`, shaped like a ``GeodesicResult``.
+
+    Codes are meant without the outside-the-box flag (see :class:`CControlResult`).
 
     Parameters
     ----------
