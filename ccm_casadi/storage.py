@@ -25,6 +25,7 @@ import glob
 import hashlib
 import json
 import os
+import re
 import secrets
 import shutil
 import stat
@@ -593,9 +594,10 @@ def remove_stale_temporaries(out, before: float, warn=None) -> list:
     out = Path(out)
     removed = []
     pattern = glob.escape(f".{out.name}") + ".tmp-*"
+    own = re.compile(re.escape(f".{out.name}.tmp-") + r"(old-)?[A-Za-z0-9_]+")
     for d in sorted(out.parent.glob(pattern)):
-        if d.is_symlink() or not d.is_dir():
-            continue
+        if not own.fullmatch(d.name) or d.is_symlink() or not d.is_dir():
+            continue  # e.g. the temporary folder of an output named "NAME.tmp-x"
         m = _marker(d)
         if m is None:
             continue

@@ -201,6 +201,8 @@ def test_stale_temporaries_are_removed_but_nothing_else(tmp_path):
     other = storage.make_temporary(tmp_path / "other")   # another output's temporary
     os.utime(other / storage.REPORT_MARKER, (old, old))
     fresh = storage.make_temporary(out)         # made after the lock was taken: live
+    lookalike = storage.make_temporary(tmp_path / "out.tmp-x")   # another output's
+    os.utime(lookalike / storage.REPORT_MARKER, (old, old))
     part = tmp_path / ".out.checkpoint.npz.abc.part"
     part.write_bytes(b"x")
     os.utime(part, (old, old))
@@ -208,3 +210,4 @@ def test_stale_temporaries_are_removed_but_nothing_else(tmp_path):
     assert removed == [stale]
     assert not stale.exists() and not part.exists()
     assert (user / "keep.txt").is_file() and other.is_dir() and fresh.is_dir()
+    assert lookalike.is_dir() and lookalike.name.startswith(".out.tmp-x.tmp-")
