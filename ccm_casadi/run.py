@@ -671,14 +671,15 @@ def main(argv=None) -> int:
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        return _interrupted(out)
+        return _interrupted(out, list(_SIGNALLED))
     except Exception:
         if _SIGNALLED:  # a solver turned the interrupt into its own error
-            return _interrupted(out)
+            return _interrupted(out, list(_SIGNALLED))
         raise
     finally:
         for s, handler in handlers.items():
             signal.signal(s, handler)
+        _SIGNALLED.clear()
     if not args.quiet:
         print(f"wrote {out}/ in {time.perf_counter() - t0:.0f} s "
               f"(β certified {summary['beta_certified']}, final error "
@@ -686,9 +687,12 @@ def main(argv=None) -> int:
     return 0
 
 
-def _interrupted(out) -> int:
+def _interrupted(out, signals) -> int:
     """One line on stderr after SIGINT or SIGTERM; the exit status."""
-    signum = _SIGNALLED[0] if _SIGNALLED else signal.SIGINT
+    if threading.current_thread() is threading.main_thread():
+        for s in (signal.SIGINT, signal.SIGTERM):  # a second Ctrl-C must not cut the line
+            signal.signal(s, signal.SIG_IGN)
+    signum = signals[0] if signals else signal.SIGINT
     what = "interrupted" if signum == signal.SIGINT else "terminated"
     line = f"{what}: nothing written" + (f" to {out}" if out is not None else "")
     if out is not None:
