@@ -11,6 +11,13 @@ controller as C; write ``report.md``, the figures and ``summary.json``.
 Everything is written into a temporary folder beside the output folder and
 moved into place at the end, so an interrupted or failed run leaves no partial
 output. Errors in the input give one line on stderr and exit status 2.
+
+Files (see :mod:`ccm_casadi.storage`): an existing output folder is replaced
+only if it is a report folder this package wrote and holds nothing else, and
+that is checked before any work; a lock file beside it refuses a second run
+on it; cached files are written atomically and an unreadable one is skipped
+with a warning; Ctrl-C and SIGTERM keep the training checkpoint (the whole
+training state), remove the temporary folder and exit with 130 and 143.
 """
 
 from __future__ import annotations
