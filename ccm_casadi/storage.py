@@ -518,7 +518,10 @@ def remove_report_folder(folder, warn=None) -> list:
             except OSError:
                 pass
         elif plain and allowed(rel):
-            p.unlink()
+            try:
+                p.unlink()
+            except OSError:  # e.g. a read-only subfolder: leave it, say so
+                left.append(rel)
         else:
             left.append(rel)
     marker = folder / REPORT_MARKER
