@@ -26,5 +26,9 @@ class CacheError(CcmError, ValueError):
     """A saved metric does not belong to the problem and design asked for."""
 
 
+class VerificationError(CcmError, ValueError):
+    """A model or metric cannot be bounded by the verifier (e.g. an unsupported operation)."""
+
+
 class BuildError(CcmError, RuntimeError):
     """The C compiler is missing or fails on the generated controller."""

@@ -1,0 +1,331 @@
+"""Affine arithmetic with rigorous rounding, batched over boxes.
+
+An affine form ``x̂ = c + Σ_i G_i ε_i + e η`` stands for every value it can
+take as the noise symbols ``ε_i`` range over ``[−1, 1]`` and ``η`` over
+``[−1, 1]``; ``e ≥ 0`` collects everything that is not linear in the
+``ε_i`` (approximation errors of nonlinear operations and rounding errors).
+A box ``[lo, hi]`` of the verifier's variables becomes one noise symbol per
+coordinate, so quantities computed from the same coordinates keep their
+correlation (interval arithmetic loses it: through a three-layer ``tanh``
+network it overestimates a metric entry fifty-fold on a box of width 0.06,
+where affine forms are within a few per cent).
+
+Why the bounds are sound
+------------------------
+* Linear operations (``+``, ``−``, scaling) are exact in real arithmetic; the
+  rounding error of each computed coefficient is at most ``u`` times its
+  magnitude (``u = 2⁻⁵³``), and ``8 u`` times the magnitudes of all terms is
+  added to ``e`` (rounded up), which covers up to eight roundings per entry.
+* A product ``x̂ ŷ`` is ``c_x c_y + c_x Gy ε + c_y Gx ε`` plus a remainder
+  whose magnitude is at most ``|c_x| e_y + |c_y| e_x + R_x R_y`` with
+  ``R = Σ |G_i| + e`` the total radius.
+* A square is ``c² + 2 c G ε`` plus ``(G ε + e η)² ∈ [0, R²]`` plus
+  ``2 |c| e``, so the centre moves by ``R²/2`` and ``e`` grows by ``R²/2``.
+* A nonlinear function ``f`` is linearised on the interval hull
+  ``[lo, hi] = c ∓ R`` of its argument with the secant slope ``α`` (a double;
+  any value would be sound, the secant makes the error small). The remainder
+  ``g(t) = f(t) − α t`` is smooth, so its extrema on ``[lo, hi]`` lie at the
+  end points or where ``f′(t) = α``. Those critical points have closed forms
+  (``±atanh √(1 − α)`` for ``tanh``, ``log α`` for ``exp``, ``1/α`` for
+  ``log``, ``1/(4α²)`` for ``sqrt``, ``±√(−1/α)`` for ``1/t``), which are
+  enclosed with interval arithmetic; ``g`` is bounded with interval
+  arithmetic (:mod:`ccm_casadi.interval`, widened for each function's rounding
+  error) at both end points and on each critical enclosure inside the hull.
+  The hull of these bounds is ``ζ ± δ``, and ``f(x̂) = α x̂ + ζ ± δ``.
+* Operations without an affine rule (``|t|``, ``min``, ``max``) bound the
+  result with interval arithmetic and keep it as a centre plus an error.
+* A non-finite value anywhere (overflow, division by an interval containing
+  zero, a logarithm of a non-positive number) makes the form NaN, which the
+  verifier counts as "not proved".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .interval import Interval, round_down, round_up
+
+__all__ = ["Affine"]
+
+_U = np.finfo(float).eps / 2
+_TINY = np.finfo(float).smallest_subnormal
+
+
+@dataclass
+class Affine:
+    """A batch of affine forms ``c + G ε + e η``.
+
+    Parameters
+    ----------
+    c : ndarray, shape (N, ...)
+        Centres.
+    G : ndarray, shape (N, ..., k)
+        Coefficients of the ``k`` noise symbols.
+    e : ndarray, shape (N, ...)
+        Non-negative error radii.
+    """
+
+    c: np.ndarray
+    G: np.ndarray
+    e: np.ndarray
+
+    @classmethod
+    def from_box(cls, lo, hi, slots, k: int):
+        """One form per coordinate of a batch of boxes, each on its own noise symbol.
+
+        Parameters
+        ----------
+        lo, hi : ndarray, shape (N, d)
+            The boxes.
+        slots : sequence of int
+            Noise symbol of each of the ``d`` coordinates.
+        k : int
+            Total number of noise symbols.
+
+        Returns
+        -------
+        list of Affine
+            ``d`` scalar forms (shape ``(N,)`` each).
+        """
+        iv = Interval(np.asarray(lo, float), np.asarray(hi, float))
+        c, rad = iv.mid_rad()
+        out = []
+        for j, s in enumerate(slots):
+            G = np.zeros((c.shape[0], k))
+            G[:, s] = rad[:, j]
+            out.append(cls(c[:, j].copy(), G, np.zeros(c.shape[0])))
+        return out
+
+    @classmethod
+    def from_interval(cls, iv: Interval, k: int):
+        """An interval as a form with no noise symbols (centre plus error).
+
+        Parameters
+        ----------
+        iv : Interval
+            Bounds.
+        k : int
+            Number of noise symbols.
+
+        Returns
+        -------
+        Affine
+        """
+        c, rad = iv.mid_rad()
+        return cls(c, np.zeros(c.shape + (k,)), rad)
+
+    @property
+    def k(self) -> int:
+        """Number of noise symbols."""
+        return self.G.shape[-1]
+
+    def radius(self) -> np.ndarray:
+        """Total radius ``Σ |G_i| + e`` (rounded up)."""
+        return _sum_up(np.abs(self.G), self.e)
+
+    def interval(self) -> Interval:
+        """The interval hull ``[c − R, c + R]`` of the form."""
+        R = self.radius()
+        return Interval(round_down(self.c - R), round_up(self.c + R))
+
+    def _rounded(self, c, G, e, scale):
+        """A form with ``8 u · scale`` added to its error (``scale`` ≥ magnitudes of terms)."""
+        e = round_up(e + round_up(8 * _U * scale) + _TINY)
+        return Affine(c, G, e)
+
+    # ---- linear operations -------------------------------------------------
+    def __add__(self, other):
+        o = _lift(other, self)
+        c, G = self.c + o.c, self.G + o.G
+        scale = np.abs(self.c) + np.abs(o.c) + _sum(np.abs(self.G) + np.abs(o.G))
+        return self._rounded(c, G, round_up(self.e + o.e), scale)
+
+    __radd__ = __add__
+
+    def __neg__(self):
+        return Affine(-self.c, -self.G, self.e)
+
+    def __sub__(self, other):
+        return self + (-_lift(other, self))
+
+    def __rsub__(self, other):
+        return _lift(other, self) + (-self)
+
+    def twice(self):
+        """``2 x̂`` (exact)."""
+        return Affine(2.0 * self.c, 2.0 * self.G, 2.0 * self.e)
+
+    def scale(self, s):
+        """``s x̂`` for point values ``s`` (broadcast to the centres)."""
+        s = np.asarray(s, float)
+        c, G = s * self.c, (s * self.G if s.ndim == 0 else s[..., None] * self.G)
+        scale = np.abs(c) + _sum(np.abs(G))
+        return self._rounded(c, G, round_up(np.abs(s) * self.e), scale)
+
+    def shift(self, s: float):
+        """``x̂ + s`` for a constant ``s``."""
+        c = self.c + s
+        return self._rounded(c, self.G, self.e, np.abs(c))
+
+    # ---- products ----------------------------------------------------------
+    def __mul__(self, other):
+        if isinstance(other, (int, float)):
+            return self.scale(float(other))
+        o = _lift(other, self)
+        c = self.c * o.c
+        G = self.c[..., None] * o.G + o.c[..., None] * self.G
+        Ra, Rb = self.radius(), o.radius()
+        e = round_up(np.abs(self.c) * o.e + np.abs(o.c) * self.e + Ra * Rb)
+        scale = np.abs(c) + _sum(np.abs(self.c[..., None] * o.G) + np.abs(o.c[..., None] * self.G))
+        return self._rounded(c, G, e, scale + np.abs(e))
+
+    __rmul__ = __mul__
+
+    def sq(self):
+        """``x̂²`` (the quadratic remainder is non-negative, so the centre moves up)."""
+        R = self.radius()
+        half = round_up(0.5 * R * R)
+        c = self.c * self.c + half
+        G = 2.0 * self.c[..., None] * self.G
+        e = round_up(2.0 * np.abs(self.c) * self.e + half)
+        return self._rounded(c, G, e, np.abs(c) + _sum(np.abs(G)) + half)
+
+    def __truediv__(self, other):
+        return self * _lift(other, self).reciprocal()
+
+    def __rtruediv__(self, other):
+        return _lift(other, self) * self.reciprocal()
+
+    # ---- nonlinear functions (secant linearisation) ------------------------
+    def _linearise(self, fn, slope, critical):
+        """``f(x̂) = α x̂ + ζ ± δ`` with ``α`` the secant slope of ``f`` on the hull.
+
+        ``ζ ± δ`` encloses ``g(t) = f(t) − α t`` on the hull ``[lo, hi]``: its
+        extrema lie at the end points or where ``f′(t) = α``; ``critical(α)``
+        returns rigorous enclosures of those points, and ``g`` is bounded on
+        each (intersected with the hull) by interval arithmetic.
+        """
+        box = self.interval()
+        lo, hi = box.lo, box.hi
+        with np.errstate(all="ignore"):
+            width = hi - lo
+            alpha = np.where(width > 0, (fn(Interval.point(hi)).hi - fn(Interval.point(lo)).lo)
+                             / np.where(width > 0, width, 1.0), 0.0)
+        alpha = np.where(np.isfinite(alpha), alpha, 0.0) if slope is None else slope(alpha)
+        a = Interval.point(alpha)
+
+        def g(t: Interval) -> Interval:
+            return fn(t) - a * t
+
+        parts = [g(Interval.point(lo)), g(Interval.point(hi))]
+        for t in critical(a):
+            t = Interval(np.maximum(t.lo, lo), np.minimum(t.hi, hi))
+            inside = t.lo <= t.hi
+            t = Interval(np.where(inside, t.lo, lo), np.where(inside, t.hi, lo))
+            parts.append(g(t))
+        hull = Interval(np.minimum.reduce([p.lo for p in parts]),
+                        np.maximum.reduce([p.hi for p in parts]))
+        zeta, delta = hull.mid_rad()
+        out = self.scale(alpha)
+        out = Affine(out.c + zeta, out.G, round_up(out.e + delta))
+        return out._rounded(out.c, out.G, out.e, np.abs(out.c))
+
+    def tanh(self):
+        """``tanh(x̂)``: critical points ``±atanh(√(1 − α))``."""
+        def critical(a):
+            root = (1.0 - a).sqrt()
+            root = Interval(np.minimum(root.lo, 1.0), np.minimum(root.hi, 1.0))
+            t = root.monotone(np.arctanh)
+            return [t, -t]
+        with np.errstate(all="ignore"):
+            return self._narrower(self._linearise(Interval.tanh, None, critical), Interval.tanh)
+
+    def _narrower(self, form, fn_interval):
+        """Per entry, ``form`` or the interval bound of ``fn`` on the hull, whichever is narrower.
+
+        On wide boxes a linearisation can be far wider than the function's range
+        (``tanh`` is in ``[−1, 1]``); both are sound. The form keeps correlations, so it is
+        kept unless it is more than twice as wide.
+        """
+        iv = fn_interval(self.interval())
+        c, rad = iv.mid_rad()
+        use_iv = ~(form.radius() <= 2.0 * rad)
+        if not np.any(use_iv):
+            return form
+        return Affine(np.where(use_iv, c, form.c), np.where(use_iv[..., None], 0.0, form.G),
+                      np.where(use_iv, rad, form.e))
+
+    def exp(self):
+        """``exp(x̂)``: critical point ``log α``."""
+        with np.errstate(all="ignore"):
+            return self._linearise(Interval.exp, None, lambda a: [a.log()])
+
+    def log(self):
+        """``log(x̂)``: critical point ``1/α``; NaN where the hull reaches zero or below."""
+        with np.errstate(all="ignore"):
+            out = self._linearise(Interval.log, None, lambda a: [a.reciprocal()])
+        return _nan_where(out, self.interval().lo <= 0)
+
+    def sqrt(self):
+        """``sqrt(x̂)``: critical point ``1/(4α²)``; NaN where the hull reaches below zero."""
+        with np.errstate(all="ignore"):
+            out = self._linearise(Interval.sqrt, None,
+                                  lambda a: [(a.sq() * 4.0).reciprocal()])
+        return _nan_where(out, self.interval().lo < 0)
+
+    def reciprocal(self):
+        """``1 / x̂``: critical points ``±√(−1/α)``; NaN where the hull contains zero."""
+        box = self.interval()
+        bad = ~((box.lo > 0) | (box.hi < 0))
+
+        def critical(a):
+            t = (-a).reciprocal().sqrt()
+            return [t, -t]
+        with np.errstate(all="ignore"):
+            return _nan_where(self._linearise(Interval.reciprocal, None, critical), bad)
+
+    def _via_interval(self, fn):
+        return Affine.from_interval(fn(self.interval()), self.k)
+
+    def fabs(self):
+        """``|x̂|`` (interval bound)."""
+        return self._via_interval(Interval.fabs)
+
+    def fmin(self, other):
+        """Element-wise minimum (interval bound)."""
+        return Affine.from_interval(self.interval().fmin(_lift(other, self).interval()), self.k)
+
+    def fmax(self, other):
+        """Element-wise maximum (interval bound)."""
+        return Affine.from_interval(self.interval().fmax(_lift(other, self).interval()), self.k)
+
+
+def _sum(a):
+    return np.sum(a, axis=-1)
+
+
+def _sum_up(absG, e):
+    k = absG.shape[-1]
+    return round_up((np.sum(absG, axis=-1) + e) * (1 + (k + 2) * 2 * _U) + (k + 1) * _TINY)
+
+
+def _lift(v, like: Affine) -> Affine:
+    """A float, an Interval or an Affine as an Affine with ``like``'s noise symbols."""
+    if isinstance(v, Affine):
+        return v
+    if isinstance(v, Interval):
+        iv = v
+    else:
+        iv = Interval.point(v)
+    shape = np.broadcast_shapes(iv.lo.shape, like.c.shape)
+    iv = Interval(np.broadcast_to(iv.lo, shape), np.broadcast_to(iv.hi, shape))
+    return Affine.from_interval(iv, like.k)
+
+
+def _nan_where(a: Affine, bad) -> Affine:
+    if not np.any(bad):
+        return a
+    return Affine(np.where(bad, np.nan, a.c), np.where(bad[..., None], np.nan, a.G),
+                  np.where(bad, np.nan, a.e))

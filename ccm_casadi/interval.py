@@ -1,0 +1,397 @@
+"""Interval arithmetic with outward rounding, batched over boxes, and an evaluator of CasADi graphs.
+
+An :class:`Interval` holds two arrays ``lo`` and ``hi`` of the same shape; the
+first axis is usually the batch of boxes. Every operation returns an interval
+that contains the exact (real-number) result for every choice of the operands
+inside their intervals. This is what makes :mod:`ccm_casadi.verify` sound.
+
+Why the bounds are sound
+------------------------
+1. IEEE-754 double arithmetic rounds ``+ − × ÷ √`` to nearest, so the error of
+   one operation is at most half a unit in the last place (ulp). Each lower
+   bound is moved one ulp down and each upper bound one ulp up with
+   ``numpy.nextafter`` after every such operation, which more than covers it.
+2. ``exp``, ``log``, ``tanh`` and the other monotone functions are evaluated
+   at the end points and widened by :data:`TRANSCENDENTAL_ULPS` ulps (plus
+   the smallest subnormal). NumPy's and glibc's float64 kernels of these
+   functions are documented to be accurate to a few ulps; the margin is 16.
+   Their known ranges are enforced as well (``tanh`` stays in ``[−1, 1]``,
+   ``exp`` is positive).
+3. A product of a point matrix with an interval vector or matrix
+   (:func:`point_matmul`) is computed in midpoint–radius form. The rounding
+   error of a dot product of length ``k`` is bounded by
+   ``γ_k Σ |terms|`` with ``γ_k = k u / (1 − k u)`` and ``u = 2⁻⁵³``
+   (Higham, *Accuracy and Stability of Numerical Algorithms*, Thm 3.1); this
+   bound holds for every order of summation and with or without fused
+   multiply–add, so BLAS may compute the products as it likes.
+4. Anything that is not finite (an overflow, a division by an interval that
+   contains zero, a logarithm of a non-positive number) becomes the interval
+   ``[−inf, inf]`` or NaN, which :mod:`ccm_casadi.verify` treats as "not
+   proved", never as a proof.
+
+The same operations exist for affine forms in :mod:`ccm_casadi.affine`, and
+:mod:`ccm_casadi.graph` applies either kind to a CasADi graph.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from .errors import VerificationError
+
+__all__ = ["Interval", "point_matmul", "interval_matmul", "TRANSCENDENTAL_ULPS", "gamma",
+           "round_down", "round_up", "up_sum"]
+
+TRANSCENDENTAL_ULPS = 16
+_EPS = np.finfo(float).eps          # 2⁻⁵², one ulp at 1
+_U = _EPS / 2                       # unit roundoff
+_TINY = np.finfo(float).smallest_subnormal
+
+
+def gamma(k: int) -> float:
+    """Higham's ``γ_k = k u / (1 − k u)``, rounded up, for a dot product of length ``k``.
+
+    Parameters
+    ----------
+    k : int
+        Number of terms.
+
+    Returns
+    -------
+    float
+    """
+    return float(np.nextafter(k * _U / (1 - k * _U), np.inf)) * (1 + 4 * _EPS)
+
+
+def _down(v):
+    return np.nextafter(v, -np.inf)
+
+
+def _up(v):
+    return np.nextafter(v, np.inf)
+
+
+def round_down(v):
+    """``v`` moved one ulp towards −inf (covers one rounding to nearest).
+
+    Parameters
+    ----------
+    v : array_like
+
+    Returns
+    -------
+    ndarray
+    """
+    return _down(v)
+
+
+def round_up(v):
+    """``v`` moved one ulp towards +inf (covers one rounding to nearest).
+
+    Parameters
+    ----------
+    v : array_like
+
+    Returns
+    -------
+    ndarray
+    """
+    return _up(v)
+
+
+def up_sum(a, axis):
+    """An upper bound of the exact sum of non-negative terms along ``axis``.
+
+    Parameters
+    ----------
+    a : ndarray
+        Non-negative terms.
+    axis : int or tuple of int
+        Axes summed.
+
+    Returns
+    -------
+    ndarray
+    """
+    a = np.asarray(a)
+    k = a.size // max(1, np.sum(a, axis=axis).size)
+    return _up(np.sum(a, axis=axis) * (1 + gamma(k)) + k * _TINY)
+
+
+def _widen(lo, hi, ulps):
+    """Widen by ``ulps`` relative ulps plus the smallest subnormal."""
+    return (lo - (np.abs(lo) * (ulps * _EPS) + _TINY),
+            hi + (np.abs(hi) * (ulps * _EPS) + _TINY))
+
+
+@dataclass
+class Interval:
+    """A batch of closed intervals ``[lo, hi]`` (element-wise).
+
+    Parameters
+    ----------
+    lo, hi : ndarray
+        Lower and upper bounds, same shape.
+    """
+
+    lo: np.ndarray
+    hi: np.ndarray
+
+    @classmethod
+    def point(cls, v):
+        """The degenerate interval ``[v, v]``.
+
+        Parameters
+        ----------
+        v : array_like
+            Values.
+
+        Returns
+        -------
+        Interval
+        """
+        v = np.asarray(v, dtype=float)
+        return cls(v.copy(), v.copy())
+
+    @property
+    def shape(self):
+        """Shape of the bound arrays."""
+        return self.lo.shape
+
+    def mid_rad(self):
+        """Midpoint ``c`` and a radius ``ρ`` with ``[lo, hi] ⊆ [c − ρ, c + ρ]``.
+
+        Returns
+        -------
+        c, rad : ndarray
+        """
+        c = 0.5 * self.lo + 0.5 * self.hi
+        rad = _up(np.maximum(_up(self.hi - c), _up(c - self.lo)))
+        return c, rad
+
+    def mag(self) -> np.ndarray:
+        """``max(|lo|, |hi|)``, the largest absolute value in the interval."""
+        return np.maximum(np.abs(self.lo), np.abs(self.hi))
+
+    def __getitem__(self, idx):
+        return Interval(self.lo[idx], self.hi[idx])
+
+    def __add__(self, other):
+        o = _as_interval(other)
+        return Interval(_down(self.lo + o.lo), _up(self.hi + o.hi))
+
+    __radd__ = __add__
+
+    def __sub__(self, other):
+        o = _as_interval(other)
+        return Interval(_down(self.lo - o.hi), _up(self.hi - o.lo))
+
+    def __rsub__(self, other):
+        return _as_interval(other) - self
+
+    def __neg__(self):
+        return Interval(-self.hi, -self.lo)
+
+    def __mul__(self, other):
+        o = _as_interval(other)
+        p = (self.lo * o.lo, self.lo * o.hi, self.hi * o.lo, self.hi * o.hi)
+        lo = np.minimum(np.minimum(p[0], p[1]), np.minimum(p[2], p[3]))
+        hi = np.maximum(np.maximum(p[0], p[1]), np.maximum(p[2], p[3]))
+        return Interval(_down(lo), _up(hi))
+
+    __rmul__ = __mul__
+
+    def __truediv__(self, other):
+        return self * _as_interval(other).reciprocal()
+
+    def reciprocal(self):
+        """``1 / [lo, hi]``; ``[−inf, inf]`` where the interval contains zero."""
+        bad = (self.lo <= 0) & (self.hi >= 0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lo, hi = _down(1.0 / self.hi), _up(1.0 / self.lo)
+        return Interval(np.where(bad, -np.inf, lo), np.where(bad, np.inf, hi))
+
+    def sq(self):
+        """``[lo, hi]²`` (tight: zero is the minimum when the interval contains it)."""
+        a, b = self.lo * self.lo, self.hi * self.hi
+        zero = (self.lo <= 0) & (self.hi >= 0)
+        lo = np.where(zero, 0.0, _down(np.minimum(a, b)))
+        return Interval(lo, _up(np.maximum(a, b)))
+
+    def monotone(self, fn, increasing=True, lower=-np.inf, upper=np.inf):
+        """Image under a monotone function, widened for its rounding error.
+
+        Parameters
+        ----------
+        fn : callable
+            NumPy ufunc, monotone on the interval.
+        increasing : bool
+            Whether ``fn`` increases.
+        lower, upper : float
+            Known range of ``fn`` to clip the widened bounds to.
+
+        Returns
+        -------
+        Interval
+        """
+        with np.errstate(all="ignore"):
+            a, b = fn(self.lo), fn(self.hi)
+        lo, hi = (a, b) if increasing else (b, a)
+        lo, hi = _widen(lo, hi, TRANSCENDENTAL_ULPS)
+        return Interval(np.maximum(lo, lower), np.minimum(hi, upper))
+
+    def twice(self):
+        """``2 [lo, hi]`` (exact)."""
+        return Interval(2.0 * self.lo, 2.0 * self.hi)
+
+    def exp(self):
+        """``exp`` of the interval."""
+        return self.monotone(np.exp, lower=0.0)
+
+    def log(self):
+        """``log`` of the interval; NaN where it reaches zero or below."""
+        return _log(self)
+
+    def sqrt(self):
+        """``sqrt`` of the interval; NaN where it reaches below zero."""
+        return _sqrt(self)
+
+    def tanh(self):
+        """``tanh`` of the interval."""
+        return self.monotone(np.tanh, lower=-1.0, upper=1.0)
+
+    def fabs(self):
+        """``|x|`` over the interval."""
+        return _fabs(self)
+
+    def fmin(self, other):
+        """Element-wise minimum."""
+        o = _as_interval(other)
+        return Interval(np.minimum(self.lo, o.lo), np.minimum(self.hi, o.hi))
+
+    def fmax(self, other):
+        """Element-wise maximum."""
+        o = _as_interval(other)
+        return Interval(np.maximum(self.lo, o.lo), np.maximum(self.hi, o.hi))
+
+    def intersect(self, other):
+        """Intersection (may be empty: ``lo > hi``)."""
+        return Interval(np.maximum(self.lo, other.lo), np.minimum(self.hi, other.hi))
+
+
+def _as_interval(v) -> Interval:
+    return v if isinstance(v, Interval) else Interval.point(v)
+
+
+def _round_up_radius(rad, mid_abs, k):
+    """Radius of a computed dot product of length ``k`` (see module docstring, item 3)."""
+    g = gamma(k + 2)
+    return _up((rad + g * mid_abs) * (1 + g) + k * _TINY)
+
+
+def point_matmul(P: np.ndarray, x: Interval, right: np.ndarray | None = None) -> Interval:
+    """Enclosure of ``P @ x`` (and of ``P @ x @ right`` if ``right`` is given).
+
+    Parameters
+    ----------
+    P : ndarray, shape (..., p, q)
+        Point matrices (broadcast over the batch).
+    x : Interval, shape (..., q, r)
+        Interval matrices.
+    right : ndarray, shape (..., r, s), optional
+        Point matrices multiplied on the right.
+
+    Returns
+    -------
+    Interval
+        Contains ``P X (right)`` for every ``X`` in ``x``.
+    """
+    c, rad = x.mid_rad()
+    mid = P @ c
+    radius = _round_up_radius(np.abs(P) @ rad, np.abs(P) @ np.abs(c), P.shape[-1])
+    out = Interval(_down(mid - radius), _up(mid + radius))
+    if right is None:
+        return out
+    c, rad = out.mid_rad()
+    mid = c @ right
+    radius = _round_up_radius(rad @ np.abs(right), np.abs(c) @ np.abs(right), right.shape[-2])
+    return Interval(_down(mid - radius), _up(mid + radius))
+
+
+def interval_matmul(a: Interval, b: Interval) -> Interval:
+    """Enclosure of ``A @ B`` for interval matrices (midpoint–radius, Rump's product).
+
+    Parameters
+    ----------
+    a : Interval, shape (..., p, q)
+    b : Interval, shape (..., q, r)
+
+    Returns
+    -------
+    Interval
+        Contains ``A B`` for every ``A`` in ``a`` and ``B`` in ``b``.
+    """
+    ac, ar = a.mid_rad()
+    bc, br = b.mid_rad()
+    mid = ac @ bc
+    spread = np.abs(ac) @ br + ar @ (np.abs(bc) + br)
+    radius = _round_up_radius(spread, np.abs(ac) @ np.abs(bc), a.shape[-1])
+    return Interval(_down(mid - radius), _up(mid + radius))
+
+
+def _const_exponent(b) -> int:
+    """The integer exponent of a CasADi ``pow``/``constpow`` node (it must be constant)."""
+    lo, hi = (b.lo, b.hi) if isinstance(b, Interval) else (b.c, b.c)
+    e = np.unique(np.concatenate([np.ravel(lo), np.ravel(hi)]))
+    radius = 0.0 if isinstance(b, Interval) else float(np.max(b.radius(), initial=0.0))
+    if e.size != 1 or radius != 0.0 or e[0] != np.round(e[0]):
+        raise VerificationError("pow with a non-constant or non-integer exponent is not "
+                                "supported by the verifier")
+    return int(e[0])
+
+
+def _int_pow(a, b):
+    """``a ** k`` for a constant integer ``k`` by repeated products (squares where even)."""
+    k = _const_exponent(b)
+    base = a if k >= 0 else a.reciprocal()
+    k = abs(k)
+    if k == 0:
+        return base * 0.0 + 1.0
+    out = None
+    while k:
+        if k % 2:
+            out = base if out is None else out * base
+        k //= 2
+        if k:
+            base = base.sq()
+    return out
+
+
+# CasADi operation code -> method name of Interval and Affine.
+_UNARY_NAMES = {ca.OP_NEG: "__neg__", ca.OP_SQ: "sq", ca.OP_TWICE: "twice",
+                ca.OP_INV: "reciprocal", ca.OP_EXP: "exp", ca.OP_LOG: "log",
+                ca.OP_SQRT: "sqrt", ca.OP_TANH: "tanh", ca.OP_FABS: "fabs"}
+_BINARY_NAMES = {ca.OP_ADD: "__add__", ca.OP_SUB: "__sub__", ca.OP_MUL: "__mul__",
+                 ca.OP_DIV: "__truediv__", ca.OP_FMIN: "fmin", ca.OP_FMAX: "fmax"}
+_POW = (ca.OP_POW, ca.OP_CONSTPOW)
+
+
+def _log(a):
+    out = a.monotone(np.log)
+    bad = a.lo <= 0
+    return Interval(np.where(bad, np.nan, out.lo), np.where(bad, np.nan, out.hi))
+
+
+def _sqrt(a):
+    out = Interval(_down(np.sqrt(np.maximum(a.lo, 0.0))), _up(np.sqrt(np.maximum(a.hi, 0.0))))
+    bad = a.lo < 0
+    return Interval(np.where(bad, np.nan, np.maximum(out.lo, 0.0)), np.where(bad, np.nan, out.hi))
+
+
+def _fabs(a):
+    zero = (a.lo <= 0) & (a.hi >= 0)
+    lo = np.where(zero, 0.0, np.minimum(np.abs(a.lo), np.abs(a.hi)))
+    return Interval(lo, a.mag())

@@ -1,0 +1,126 @@
+"""Affine enclosures of the metric network ``(M, K)`` computed layer by layer.
+
+The same bounds as walking the network's CasADi graph
+(:class:`ccm_casadi.graph.GraphProgram`), but each layer is one matrix
+product on arrays of affine forms instead of hundreds of scalar instructions.
+A test checks that both enclose the same values.
+
+Soundness of a layer ``W h + b``: the centre and each noise coefficient are
+dot products of length ``w`` (the layer's input width), whose rounding error
+is at most ``γ_{w+1}`` times the sum of the absolute terms (Higham, Thm 3.1,
+for any summation order, so BLAS may order them as it likes); that bound and
+``|W| e`` are added to the error radius, rounded up. The ``tanh`` of each unit
+uses :meth:`ccm_casadi.affine.Affine.tanh`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .affine import Affine
+from .interval import gamma, round_up
+
+__all__ = ["NetworkProgram"]
+
+
+@dataclass(frozen=True)
+class NetworkProgram:
+    """The metric network as plain data, evaluated on affine forms.
+
+    Parameters
+    ----------
+    layers : tuple of (ndarray, ndarray)
+        ``(W, b)`` of each layer, input to output; ``tanh`` after all but the last.
+    lo, hi : ndarray
+        Normalisation box of the inputs ``(x, r)``.
+    n, m : int
+        State and input dimensions.
+    m_floor : float
+        ``m`` of ``M = m I + L Lᵀ``.
+    """
+
+    layers: tuple
+    lo: np.ndarray
+    hi: np.ndarray
+    n: int
+    m: int
+    m_floor: float
+
+    @classmethod
+    def from_network(cls, network, weights) -> "NetworkProgram":
+        """The program of a :class:`~ccm_casadi.network.MetricNetwork` with its weights.
+
+        Parameters
+        ----------
+        network : MetricNetwork
+            Architecture.
+        weights : array_like
+            Flat weights.
+
+        Returns
+        -------
+        NetworkProgram
+        """
+        theta = np.asarray(weights, dtype=float)
+        layers = tuple((np.array(W).reshape(o, a, order="F"), np.array(b))
+                       for W, b, a, o in network._layers(theta))
+        lo = np.concatenate([network.x_box[:, 0], network.r_box[:, 0]])
+        hi = np.concatenate([network.x_box[:, 1], network.r_box[:, 1]])
+        return cls(layers, lo, hi, network.n, network.m, float(network.m_floor))
+
+    def __call__(self, x: list, r: list) -> tuple:
+        """Enclosures of ``M`` and ``K`` (column-major entry lists, like a graph's outputs).
+
+        Parameters
+        ----------
+        x, r : list of Affine
+            Scalar forms of the state and parameter entries.
+
+        Returns
+        -------
+        tuple of list of Affine
+            ``M`` (n·n entries) and ``K`` (m·n entries), column-major.
+        """
+        inputs = list(x) + list(r)
+        scaled = [v.shift(-lo).scale(2.0 / (hi - lo)).shift(-1.0)
+                  for v, lo, hi in zip(inputs, self.lo, self.hi, strict=True)]
+        h = Affine(np.stack([v.c for v in scaled], axis=1), np.stack([v.G for v in scaled], axis=1),
+                   np.stack([v.e for v in scaled], axis=1))
+        for i, (W, b) in enumerate(self.layers):
+            h = _linear(h, W, b)
+            if i < len(self.layers) - 1:
+                h = h.tanh()
+        return self._matrices(h)
+
+    def _matrices(self, h: Affine) -> tuple:
+        n, m = self.n, self.m
+        entry = [Affine(h.c[:, j], h.G[:, j], h.e[:, j]) for j in range(h.c.shape[1])]
+        L, k = [[0.0] * n for _ in range(n)], 0
+        for i in range(n):
+            for j in range(i + 1):
+                L[i][j] = entry[k]
+                k += 1
+        M = []
+        for j in range(n):          # column-major
+            for i in range(n):
+                acc = None
+                for q in range(min(i, j) + 1):
+                    term = L[i][q] * L[j][q]
+                    acc = term if acc is None else acc + term
+                M.append(acc.shift(self.m_floor) if i == j else acc)
+        K = [entry[k + a + b * n] for a in range(n) for b in range(m)]  # K[b][a], column-major
+        return M, K
+
+
+def _linear(h: Affine, W: np.ndarray, b: np.ndarray) -> Affine:
+    """``W h + b`` on a batch of affine vectors, with rounding bounded (module docstring)."""
+    absW = np.abs(W)
+    width = W.shape[1]
+    c = h.c @ W.T + b
+    G = np.matmul(W, h.G)
+    g = gamma(width + 1)
+    mags = np.abs(h.c) @ absW.T + np.abs(b) + np.sum(np.abs(h.G), axis=2) @ absW.T
+    e = round_up((h.e @ absW.T) * (1 + g) + g * mags + width * 1e-300)
+    return Affine(c, G, e)

@@ -1,0 +1,721 @@
+"""A verified lower bound on the contraction rate over the continuous domain.
+
+The pair ``(M, K)`` contracts the plant at rate ``β`` at a point when
+
+    Ω = (1 − β) M(x, r̂) − Φᵀ M(x+, r̂) Φ ≻ 0,   Φ = A(x, u, r) + B(x, u, r) K(x, r̂),
+
+i.e. when ``β < ρ(z) = 1 − λ_max(Φᵀ M(x+) Φ, M(x))`` (a generalised
+eigenvalue). The *nominal* domain is ``z = (x, u, r) ∈ X × U × R`` with
+``r̂ = r`` and ``x+ = f(r, x) + g(r, x) u ∈ X``; the *robust* domain of
+Proposition 1 adds ``r̂ ∈ R`` independent of ``r``. :func:`verify` returns
+``β_verified ≤ min ρ`` over the whole continuous domain, the smallest rate
+seen at a concrete point (an upper bound on the minimum), and the gap.
+
+Why the bound is sound, step by step
+------------------------------------
+1. **Boxes.** Branch and bound keeps a list of boxes whose union is the whole
+   box ``X × U × R (× R)``; splitting a box into two halves keeps the union.
+   The verified rate is the smallest lower bound over the boxes that are
+   left, so it is a lower bound of ``ρ`` at every point of the domain.
+2. **Affine forms.** In a box each coordinate becomes an affine form on its
+   own noise symbol (:mod:`ccm_casadi.affine`). The plant's successor and
+   exact Jacobians ``(x+, A, B)`` and the metric's ``(M, K)`` are evaluated by
+   walking their CasADi graphs (:mod:`ccm_casadi.graph`) with rigorous
+   affine operations, so each computed form contains the true value at every
+   point of the box, rounding included.
+3. **The face x+ ∈ ∂X.** If the interval hull of ``x+`` misses ``X`` the box
+   holds no point of the domain and is discharged. If it lies inside ``X``
+   the form of ``x+`` is used as it is (keeping its correlation with ``x``,
+   ``u``, ``r``). Otherwise the box is cut by the face: ``x+`` is replaced by
+   an independent form covering ``hull(x+) ∩ X`` on noise symbols of its own.
+   Every domain point of the box has its successor in that set, so the bound
+   covers the part of the box inside the domain (and no more is claimed).
+4. **From matrices to a rate.** With affine forms of ``S = Φᵀ M(x+) Φ`` and
+   ``M = M(x)``, choose any invertible ``P`` (computed in floating point from
+   the centres: ``P M_c Pᵀ ≈ I`` and ``P S_c Pᵀ`` nearly diagonal). Since
+   ``λ_max(S, M) = λ_max(P S Pᵀ, P M Pᵀ)`` for every invertible ``P``, and
+   for any symmetric ``C`` in an affine family ``C_0 + Σ ε_i C_i ± E``
+   Gershgorin's theorem and Weyl's inequality give
+   ``λ_max(C) ≤ max_i (C_0,ii + Σ_{j≠i} |C_0,ij|) + ρ̄(Σ_i |C_i| + E)``
+   with ``ρ̄`` the smaller of the largest row sum and the Frobenius norm
+   (both bound the spectral radius of a non-negative matrix), we get
+   ``λ_max(S, M) ≤ max(0, λ̄(PSPᵀ)) / λ̲(PMPᵀ)`` whenever ``λ̲ > 0``. The
+   products ``P S Pᵀ`` are formed with their rounding error bounded by
+   Higham's ``γ_k`` (:func:`ccm_casadi.interval.gamma`) and every sum is
+   rounded up. The box's bound is ``1 − that`` (rounded down).
+5. **Not proved is never proved.** A NaN or infinite value anywhere, a
+   metric centre that is not positive definite, or ``λ̲ ≤ 0`` gives the box
+   the bound ``−inf``; it can only be split, never counted as proved.
+
+Search
+------
+The box with the smallest bound is split first (best first), along the
+coordinate whose noise symbol contributes most to the bound's radius. At the
+centre of every evaluated box whose successor lies in ``X`` the rate is
+computed in floating point (independently, with CasADi's compiled
+Functions); the smallest is the *sampled* worst rate, an upper bound of the
+minimum. The search stops when every box's bound is within ``tol`` of that
+upper bound, when every box proves ``target`` (if given), when a concrete
+point falls below ``target`` (the target cannot be proved), or when the box
+budget is spent.
+
+Scale-out
+---------
+Boxes are evaluated in chunks of a fixed size (the last one padded), so a
+box's bound never depends on which worker evaluated it or on its neighbours;
+the chunks are independent tasks on a Dask cluster
+(:func:`ccm_casadi.engine.dask_client`). The result does not depend on the
+number of workers.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from .affine import Affine
+from .graph import GraphProgram
+from .interval import Interval, gamma, round_down, round_up
+from .model import Model
+
+_U_ = np.finfo(float).eps / 2
+
+__all__ = ["RateProblem", "box_bounds", "VerificationResult", "verify", "rate_problem"]
+
+
+@dataclass
+class RateProblem:
+    """What the verifier bounds: a plant, a metric and the domain (plain, picklable data).
+
+    Parameters
+    ----------
+    plant : GraphProgram
+        ``(x, u, r) -> (x+, A, B)``.
+    metric : GraphProgram or NetworkProgram
+        ``(x, r̂) -> (M, K)``.
+    state_box, input_box, parameter_box : ndarray
+        The boxes ``X``, ``U`` and ``R``.
+    robust : bool
+        Robust domain (``r̂`` independent of ``r``) instead of nominal.
+    plant_serialized, metric_serialized : str
+        The same Functions serialised, for the floating-point rates at box centres.
+    """
+
+    plant: GraphProgram
+    metric: object
+    state_box: np.ndarray
+    input_box: np.ndarray
+    parameter_box: np.ndarray
+    robust: bool = False
+    plant_serialized: str = ""
+    metric_serialized: str = ""
+    _functions: dict = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def n(self) -> int:
+        """Number of states."""
+        return self.state_box.shape[0]
+
+    @property
+    def m(self) -> int:
+        """Number of inputs."""
+        return self.input_box.shape[0]
+
+    @property
+    def l(self) -> int:  # noqa: E743 - the paper's symbol
+        """Number of parameters."""
+        return self.parameter_box.shape[0]
+
+    @property
+    def domain_box(self) -> np.ndarray:
+        """The box of ``z = (x, u, r[, r̂])`` searched, shape (d, 2)."""
+        parts = [self.state_box, self.input_box, self.parameter_box]
+        if self.robust:
+            parts.append(self.parameter_box)
+        return np.vstack(parts)
+
+    def function(self, which: str) -> ca.Function:
+        """The deserialised CasADi Function ``"plant"`` or ``"metric"`` (cached)."""
+        if which not in self._functions:
+            text = self.plant_serialized if which == "plant" else self.metric_serialized
+            self._functions[which] = ca.Function.deserialize(text)
+        return self._functions[which]
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_functions"] = {}
+        return state
+
+
+def rate_problem(model: Model, metric: ca.Function, robust: bool = False, network=None,
+                 weights=None) -> RateProblem:
+    """The verification problem of a plant and a metric Function ``(x, r) -> (M, K)``.
+
+    Parameters
+    ----------
+    model : Model
+        The plant.
+    metric : casadi.Function
+        The metric and gain (the trained pair's ``metric.casadi`` or a common metric).
+    robust : bool
+        Bound the robust rate of Proposition 1 instead of the nominal one.
+    network : MetricNetwork, optional
+        When ``metric`` is this network with ``weights``, its layers are bounded
+        directly (:mod:`ccm_casadi.network_bounds`, same bounds, faster).
+    weights : array_like, optional
+        The network's flat weights.
+
+    Returns
+    -------
+    RateProblem
+    """
+    from .network_bounds import NetworkProgram
+
+    if not metric.is_a("SXFunction"):
+        metric = metric.expand()
+    lin = model.linearisation
+    program = (NetworkProgram.from_network(network, weights) if network is not None
+               else GraphProgram.from_function(metric))
+    return RateProblem(GraphProgram.from_function(lin), program,
+                       model.state_box.copy(), model.input_box.copy(),
+                       model.parameter_box.copy(), bool(robust), lin.serialize(),
+                       metric.serialize())
+
+
+# ---------------------------------------------------------------- matrices of forms
+def _matmul(A, B):
+    """Product of two matrices given as nested lists of scalar forms (or 0.0)."""
+    rows, inner, cols = len(A), len(B), len(B[0])
+    out = []
+    for i in range(rows):
+        row = []
+        for j in range(cols):
+            acc = 0.0
+            for k in range(inner):
+                a, b = A[i][k], B[k][j]
+                if isinstance(a, float) and a == 0.0 or isinstance(b, float) and b == 0.0:
+                    continue
+                term = a * b if not isinstance(a, float) else b * a
+                acc = term if isinstance(acc, float) and acc == 0.0 else acc + term
+            row.append(acc)
+        out.append(row)
+    return out
+
+
+def _add(A, B):
+    return [[b if isinstance(a, float) and a == 0.0 else (a if isinstance(b, float) and b == 0.0
+             else a + b) for a, b in zip(ra, rb, strict=True)] for ra, rb in zip(A, B, strict=True)]
+
+
+def _transpose(A):
+    return [list(col) for col in zip(*A, strict=True)]
+
+
+def _as_matrix(entries, shape, N: int, k: int):
+    """Column-major entries of a graph output -> nested list of forms (rows of columns).
+
+    Constant entries (floats, or intervals from constant folding) become forms
+    without noise symbols, so every later product is rounded rigorously.
+    """
+    r, c = shape
+    return [[_as_form(entries[i + j * r], N, k) for j in range(c)] for i in range(r)]
+
+
+def _as_form(v, N: int, k: int):
+    if isinstance(v, Affine):
+        return v
+    if isinstance(v, float) and v == 0.0:
+        return 0.0
+    iv = v if isinstance(v, Interval) else Interval.point(np.float64(v))
+    iv = Interval(np.broadcast_to(iv.lo, (N,)).copy(), np.broadcast_to(iv.hi, (N,)).copy())
+    return Affine.from_interval(iv, k)
+
+
+def _stack(A, N, k):
+    """Nested list of forms -> arrays ``c (N, r, c)``, ``G (N, r, c, k)``, ``e (N, r, c)``."""
+    r, cols = len(A), len(A[0])
+    C, G, E = np.zeros((N, r, cols)), np.zeros((N, r, cols, k)), np.zeros((N, r, cols))
+    for i in range(r):
+        for j in range(cols):
+            a = A[i][j]
+            if isinstance(a, Affine):
+                C[:, i, j], G[:, i, j], E[:, i, j] = a.c, a.G, a.e
+    return C, G, E
+
+
+# ---------------------------------------------------------------- the bound of a box
+def _slots(problem: RateProblem):
+    """Noise symbol of each coordinate: x, u, r, [r̂], then the lifted successor."""
+    n, m, l = problem.n, problem.m, problem.l
+    d = n + m + l + (l if problem.robust else 0)
+    return d, list(range(d)), list(range(d, d + n)), d + n
+
+
+def _successor(problem, xn, N, k, y_slots):
+    """Forms of ``x+`` restricted to X, and the masks of discharged and cut boxes."""
+    X = problem.state_box
+    hull_lo = np.stack([v.interval().lo for v in xn], axis=1)
+    hull_hi = np.stack([v.interval().hi for v in xn], axis=1)
+    bad = ~(np.all(np.isfinite(hull_lo), axis=1) & np.all(np.isfinite(hull_hi), axis=1))
+    empty = np.any((hull_hi < X[:, 0]) | (hull_lo > X[:, 1]), axis=1) & ~bad
+    inside = np.all((hull_lo >= X[:, 0]) & (hull_hi <= X[:, 1]), axis=1)
+    cut = ~inside & ~empty
+    if not np.any(cut):
+        return xn, empty, cut, bad
+    lo = np.clip(hull_lo, X[:, 0], X[:, 1])
+    hi = np.clip(hull_hi, X[:, 0], X[:, 1])
+    hi = np.maximum(hi, lo)
+    lifted = Affine.from_box(lo, hi, y_slots, k)
+    out = []
+    for v, w in zip(xn, lifted, strict=True):
+        out.append(Affine(np.where(cut, w.c, v.c), np.where(cut[:, None], w.G, v.G),
+                          np.where(cut, w.e, v.e)))
+    return out, empty, cut, bad
+
+
+def _congruence(Mc, Sc):
+    """A float ``P`` with ``P Mc Pᵀ ≈ I`` and ``P Sc Pᵀ`` nearly diagonal (NaN where Mc ⊁ 0)."""
+    n = Mc.shape[-1]
+    ok = np.all(np.isfinite(Mc), axis=(1, 2)) & np.all(np.isfinite(Sc), axis=(1, 2))
+    Mc = np.where(ok[:, None, None], 0.5 * (Mc + np.swapaxes(Mc, 1, 2)), np.eye(n))
+    d, V = np.linalg.eigh(Mc)
+    pd = ok & (d[:, 0] > 0)
+    d = np.where(pd[:, None], d, 1.0)
+    P = np.swapaxes(V, 1, 2) / np.sqrt(d)[:, :, None]
+    C = P @ np.where(ok[:, None, None], Sc, 0.0) @ np.swapaxes(P, 1, 2)
+    _, Q = np.linalg.eigh(0.5 * (C + np.swapaxes(C, 1, 2)))
+    P = np.swapaxes(Q, 1, 2) @ P
+    return np.where(pd[:, None, None], P, np.nan)
+
+
+def _spectral_bound(R):
+    """Upper bound of the spectral radius of non-negative matrices ``R`` (row sum, Frobenius)."""
+    n = R.shape[-1]
+    rows = np.max(np.sum(R, axis=2), axis=1)
+    frob = np.sqrt(np.sum(R * R, axis=(1, 2)))
+    return round_up(np.minimum(rows, frob) * (1 + gamma(n * n + 2)))
+
+
+def _gershgorin(C, R, upper: bool):
+    """Gershgorin bound of the largest (``upper``) or smallest eigenvalue of every ``C ± R``."""
+    n = C.shape[-1]
+    off_mask = 1.0 - np.eye(n)
+    diag = np.diagonal(C, axis1=1, axis2=2)
+    diag_r = np.diagonal(R, axis1=1, axis2=2)
+    off = round_up(np.sum(off_mask * (np.abs(C) + R), axis=2) * (1 + gamma(2 * n)))
+    if upper:
+        return np.max(round_up(round_up(diag + diag_r) + off), axis=1)
+    return np.min(round_down(round_down(diag - diag_r) - off), axis=1)
+
+
+def _eig_bounds(C2, rad, frob, err, upper: bool):
+    """λ̄ (``upper``) or λ̲ of every matrix in the affine family; the better of two bounds.
+
+    Weyl: the centre's Gershgorin bound plus a bound of the spread's spectral
+    radius. Gershgorin of the whole family: the centre's entries widened by
+    the spread.
+    """
+    zero = np.zeros_like(C2)
+    g0 = _gershgorin(C2, zero, upper)
+    spread = np.minimum(_spectral_bound(round_up(rad + err)),
+                        round_up(frob + _spectral_bound(err)))
+    whole = _gershgorin(C2, round_up(rad + err), upper)
+    if upper:
+        return np.minimum(round_up(g0 + spread), whole)
+    return np.maximum(round_down(g0 - spread), whole)
+
+
+def _transform_forms(P, C, G, E):
+    """``P (C + Σ ε_i G_i ± E) Pᵀ`` as an affine matrix ``(C2, G2, E2)``, rounding included."""
+    Pt = np.swapaxes(P, 1, 2)
+    absP, absPt = np.abs(P), np.abs(Pt)
+    n = P.shape[-1]
+    Gk = np.moveaxis(G, 3, 1)                                 # (N, k, n, n)
+    C2 = P @ C @ Pt
+    G2 = np.moveaxis(P[:, None] @ Gk @ Pt[:, None], 1, 3)     # (N, n, n, k)
+    mags = absP @ (np.abs(C) + np.sum(np.abs(Gk), axis=1)) @ absPt
+    E2 = round_up((absP @ E @ absPt + gamma(2 * n + 2) * mags) * (1 + 4 * gamma(n)))
+    return C2, G2, E2
+
+
+def _ldl_positive(C, G, E) -> np.ndarray:
+    """Whether every matrix of the affine family ``C + Σ ε_i G_i ± E`` is positive definite.
+
+    An LDLᵀ factorisation in affine arithmetic: all pivots positive for every
+    member means positive definite. The last pivot (the direction of the
+    largest eigenvalue of ``S``) feels the off-diagonal spread only at second
+    order, unlike Gershgorin's bound.
+    """
+    n = C.shape[-1]
+    F = [[Affine(C[:, i, j], G[:, i, j], E[:, i, j]) for j in range(n)] for i in range(n)]
+    ok = np.ones(C.shape[0], dtype=bool)
+    Lmat = [[None] * n for _ in range(n)]
+    pivots = []
+    for j in range(n):
+        d = F[j][j]
+        for k in range(j):
+            d = d - Lmat[j][k].sq() * pivots[k]
+        lo = d.interval().lo
+        ok &= np.isfinite(lo) & (lo > 0)
+        pivots.append(d)
+        for i in range(j + 1, n):
+            a = F[i][j]
+            for k in range(j):
+                a = a - Lmat[i][k] * Lmat[j][k] * pivots[k]
+            Lmat[i][j] = a / d
+    return ok
+
+
+def _family_positive(t, N2, NG, NE, C2, CG, CE):
+    """Whether ``t N − C ≻ 0`` for every member of both affine families (per box)."""
+    with np.errstate(all="ignore"):
+        return _ldl_positive(t[:, None, None] * N2 - C2, t[:, None, None, None] * NG - CG,
+                             round_up(np.abs(t)[:, None, None] * NE + CE) * (1 + 4 * _U_))
+
+
+def _rate_bound(M0, S, N, k, steps: int = 16):
+    """Lower bound of ``1 − λ_max(S, M0)`` over each box, and each noise symbol's weight.
+
+    ``t`` is a proved upper bound of ``λ_max(S, M0)`` when ``t M0 − S ≻ 0`` for
+    every member of the affine families; the smallest such ``t`` is found by
+    bisection between a Gershgorin/Weyl bound (always valid when finite) and
+    the centre's largest eigenvalue (below which nothing can be proved).
+    """
+    Mc, MG, ME = _stack(M0, N, k)
+    Sc, SG, SE = _stack(S, N, k)
+    P = _congruence(Mc, Sc)
+    C2, CG, CE = _transform_forms(P, Sc, SG, SE)
+    N2, NG, NE = _transform_forms(P, Mc, MG, ME)
+    crad, nrad = np.sum(np.abs(CG), axis=-1), np.sum(np.abs(NG), axis=-1)
+    cfrob = np.sum(np.sqrt(np.sum(CG * CG, axis=(1, 2))), axis=-1)
+    nfrob = np.sum(np.sqrt(np.sum(NG * NG, axis=(1, 2))), axis=-1)
+    top = _eig_bounds(C2, crad, cfrob, CE, upper=True)
+    bottom = _eig_bounds(N2, nrad, nfrob, NE, upper=False)
+    with np.errstate(all="ignore"):
+        t_hi = np.where(bottom > 0, round_up(np.maximum(top, 0.0) / bottom), np.inf)
+        t_lo = np.max(np.diagonal(C2, axis1=1, axis2=2), axis=1) / np.min(
+            np.diagonal(N2, axis1=1, axis2=2), axis=1)
+    finite = np.isfinite(t_lo) & np.all(np.isfinite(C2), axis=(1, 2)) & np.all(
+        np.isfinite(N2), axis=(1, 2))
+    t_lo = np.where(finite, np.maximum(t_lo, 0.0), 0.0)
+    # no finite Gershgorin bound (the box is wide): bracket from above and let LDLᵀ decide
+    t_hi = np.where(np.isfinite(t_hi), np.maximum(t_hi, t_lo), 4.0 * t_lo + 4.0)
+    t_hi = np.where(_family_positive(t_hi, N2, NG, NE, C2, CG, CE) & finite, t_hi, np.inf)
+    finite &= np.isfinite(t_hi)
+    for _ in range(steps):
+        t = np.where(finite, 0.5 * (t_lo + t_hi), 0.0)
+        proved = _family_positive(t, N2, NG, NE, C2, CG, CE) & finite
+        t_hi = np.where(proved, t, t_hi)
+        t_lo = np.where(proved, t_lo, t)
+    with np.errstate(all="ignore"):
+        lb = round_down(1.0 - t_hi)
+    lb = np.where(np.isfinite(lb), lb, -np.inf)
+    weight = _symbol_weights(P, SG, MG, t_hi)
+    return lb, weight
+
+
+def _symbol_weights(P, SG, MG, t):
+    """How much each noise symbol widens the bound (Frobenius norms after the congruence)."""
+    Pt = np.swapaxes(P, 1, 2)[:, None]
+    S2 = P[:, None] @ np.moveaxis(SG, 3, 1) @ Pt
+    M2 = P[:, None] @ np.moveaxis(MG, 3, 1) @ Pt
+    w = np.sqrt(np.sum(S2 * S2, axis=(2, 3))) + np.abs(t)[:, None] * np.sqrt(
+        np.sum(M2 * M2, axis=(2, 3)))
+    return np.where(np.isfinite(w), w, 1.0)
+
+
+def box_bounds(problem: RateProblem, lo: np.ndarray, hi: np.ndarray) -> dict:
+    """Rigorous lower bounds of the rate on a batch of boxes, and the rates at their centres.
+
+    Parameters
+    ----------
+    problem : RateProblem
+        Plant, metric and domain.
+    lo, hi : ndarray, shape (N, d)
+        The boxes in ``z = (x, u, r[, r̂])``.
+
+    Returns
+    -------
+    dict
+        ``lower`` (N,): lower bound of ``ρ`` over the box's domain points
+        (``+inf`` when the box holds none, ``−inf`` when nothing is proved);
+        ``empty`` (N,) bool: no domain point in the box; ``split`` (N,) int:
+        coordinate to split next; ``centre_rate`` (N,): floating-point rate at
+        the centre (NaN when its successor leaves ``X``).
+    """
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    N = lo.shape[0]
+    n, m, l = problem.n, problem.m, problem.l
+    d, z_slots, y_slots, k = _slots(problem)
+    z = Affine.from_box(lo, hi, z_slots, k)
+    x, u, r = z[:n], z[n:n + m], z[n + m:n + m + l]
+    q = z[n + m + l:] if problem.robust else r
+    xn, A, B = problem.plant(x, u, r)
+    A, B = _as_matrix(A, (n, n), N, k), _as_matrix(B, (n, m), N, k)
+    xn = [_as_form(v, N, k) if not (isinstance(v, float) and v == 0.0) else _as_form(
+        Interval.point(0.0), N, k) for v in xn]
+    xn, empty, cut, bad = _successor(problem, xn, N, k, y_slots)
+    M0, K = problem.metric(x, q)
+    M1, _ = problem.metric(xn, q)
+    M0, K, M1 = (_as_matrix(M0, (n, n), N, k), _as_matrix(K, (m, n), N, k),
+                 _as_matrix(M1, (n, n), N, k))
+    Phi = _add(A, _matmul(B, K))
+    S = _matmul(_transpose(Phi), _matmul(M1, Phi))
+    lower, weight = _rate_bound(M0, S, N, k)
+    lower = np.where(bad, -np.inf, np.where(empty, np.inf, lower))
+    split = _split_choice(weight, xn, cut, d, y_slots)
+    # nothing proved: the weights mean nothing, so halve the longest side (relative to the domain)
+    D = problem.domain_box
+    longest = np.argmax((hi - lo) / (D[:, 1] - D[:, 0]), axis=1)
+    split = np.where(np.isfinite(lower), split, longest)
+    return {"lower": lower, "empty": empty, "split": split,
+            "centre_rate": centre_rates(problem, 0.5 * (lo + hi))}
+
+
+def _split_choice(weight, xn, cut, d, y_slots):
+    """Coordinate to split: its own weight plus its share of the lifted successor's weight."""
+    w = weight[:, :d].copy()
+    if np.any(cut):
+        for j, s in enumerate(y_slots):
+            share = np.abs(xn[j].G[:, :d]) if isinstance(xn[j], Affine) else 0.0
+            total = np.sum(share, axis=1, keepdims=True) + 1e-300
+            w += np.where(cut[:, None], weight[:, s:s + 1] * share / total, 0.0)
+    return np.argmax(w, axis=1)
+
+
+def centre_rates(problem: RateProblem, Z: np.ndarray) -> np.ndarray:
+    """Floating-point rate at points ``z`` (NaN where the successor leaves ``X``).
+
+    Parameters
+    ----------
+    problem : RateProblem
+        Plant, metric and domain.
+    Z : ndarray, shape (N, d)
+        Points ``(x, u, r[, r̂])``.
+
+    Returns
+    -------
+    ndarray, shape (N,)
+    """
+    from .certificate import _rates_from, casadi_metric_batch
+
+    n, m, l = problem.n, problem.m, problem.l
+    X, U, R = Z[:, :n], Z[:, n:n + m], Z[:, n + m:n + m + l]
+    Q = Z[:, n + m + l:] if problem.robust else R
+    N = Z.shape[0]
+    xn, A, B = (np.array(v) for v in problem.function("plant").map(N)(X.T, U.T, R.T))
+    xn = xn.T
+    A = A.reshape(n, N, n).transpose(1, 0, 2)
+    B = B.reshape(n, N, m).transpose(1, 0, 2)
+    metric = casadi_metric_batch(problem.function("metric"))
+    M0, K = metric(X, Q)
+    M1, _ = metric(xn, Q)
+    rates = _rates_from(M0, M1, A, B, K)
+    box = problem.state_box
+    inside = np.all((xn >= box[:, 0]) & (xn <= box[:, 1]), axis=1)
+    return np.where(inside, rates, np.nan)
+
+
+# ---------------------------------------------------------------- branch and bound
+@dataclass
+class VerificationResult:
+    """Outcome of :func:`verify`.
+
+    Attributes
+    ----------
+    verified_beta : float
+        Largest rate proved over the whole continuous domain (a sound lower bound
+        of the minimum rate; ``−inf`` if nothing could be proved).
+    falsified_worst : float
+        Smallest rate found at a concrete domain point (sampled: an upper bound).
+    worst_point : dict
+        That point: ``x``, ``u``, ``r`` (and ``r_hat`` for the robust domain).
+    gap : float
+        ``falsified_worst − verified_beta``.
+    target : float or None
+        Rate that was to be proved, if any.
+    proved : bool or None
+        Whether ``verified_beta ≥ target`` (None without a target).
+    boxes : int
+        Boxes evaluated.
+    frontier : int
+        Boxes left at the end (their smallest bound is ``verified_beta``).
+    discharged : int
+        Boxes found to hold no domain point (their successor leaves ``X``).
+    rounds : int
+        Branch-and-bound rounds.
+    seconds : float
+        Wall time.
+    stopped : str
+        ``"tolerance"``, ``"target proved"``, ``"target refuted"`` or ``"budget"``.
+    robust : bool
+        Robust domain (Proposition 1) or nominal.
+    history : list of dict
+        Per round: boxes so far, verified β, sampled worst.
+    """
+
+    verified_beta: float
+    falsified_worst: float
+    worst_point: dict
+    gap: float
+    target: float | None
+    proved: bool | None
+    boxes: int
+    frontier: int
+    discharged: int
+    rounds: int
+    seconds: float
+    stopped: str
+    robust: bool
+    history: list = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        """Plain-data form for ``summary.json``."""
+        return {k: getattr(self, k) for k in (
+            "verified_beta", "falsified_worst", "worst_point", "gap", "target", "proved",
+            "boxes", "frontier", "discharged", "rounds", "seconds", "stopped", "robust")}
+
+
+def _point_dict(problem, z) -> dict:
+    n, m, l = problem.n, problem.m, problem.l
+    out = {"x": z[:n].tolist(), "u": z[n:n + m].tolist(), "r": z[n + m:n + m + l].tolist()}
+    if problem.robust:
+        out["r_hat"] = z[n + m + l:].tolist()
+    return out
+
+
+def _bisect(lo, hi, dims):
+    """Both halves of each box along its coordinate ``dims``: arrays (2B, d), pairs adjacent."""
+    idx = np.arange(lo.shape[0])
+    mid = 0.5 * (lo[idx, dims] + hi[idx, dims])
+    left_hi, right_lo = hi.copy(), lo.copy()
+    left_hi[idx, dims] = mid
+    right_lo[idx, dims] = mid
+    return (np.stack([lo, right_lo], axis=1).reshape(-1, lo.shape[1]),
+            np.stack([left_hi, hi], axis=1).reshape(-1, lo.shape[1]))
+
+
+def verify(problem: RateProblem, *, target: float | None = None, tol: float = 2e-3,
+           max_boxes: int = 2_000_000, batch: int = 4096, chunk: int = 1024, client=None,
+           initial_split: int = 4, progress=None) -> VerificationResult:
+    """Branch and bound for a sound lower bound of the contraction rate over the domain.
+
+    Parameters
+    ----------
+    problem : RateProblem
+        Plant, metric and domain (:func:`rate_problem`).
+    target : float, optional
+        Stop as soon as this rate is proved everywhere, or refuted at a point.
+    tol : float
+        Stop when every remaining box's bound is within ``tol`` of the sampled worst rate.
+    max_boxes : int
+        Budget of box evaluations.
+    batch : int
+        Boxes split per round (the ``batch`` lowest bounds).
+    chunk : int
+        Boxes per task; fixed, so results do not depend on the workers.
+    client : dask.distributed.Client, optional
+        Evaluate the chunks on this cluster; in this process when None.
+    initial_split : int
+        Each coordinate is first cut into this many equal parts.
+    progress : callable, optional
+        Receives one line per round.
+
+    Returns
+    -------
+    VerificationResult
+    """
+    from .engine import map_chunks, share
+
+    t0 = time.perf_counter()
+    handle = share(problem, client)
+    D = problem.domain_box
+    d = D.shape[0]
+    axes = [np.linspace(a, b, initial_split + 1) for a, b in D]
+    grids = np.meshgrid(*[np.arange(initial_split)] * d, indexing="ij")
+    cells = np.stack([g.reshape(-1) for g in grids], axis=1)
+    lo = np.stack([axes[j][cells[:, j]] for j in range(d)], axis=1)
+    hi = np.stack([axes[j][cells[:, j] + 1] for j in range(d)], axis=1)
+    res = map_chunks(handle, lo, hi, chunk, client)
+    state = _State(problem, lo, hi, res)
+    rounds, stopped = 0, "budget"
+    while True:
+        goal = state.goal(target, tol)
+        if state.frontier_lb.size == 0 or state.frontier_lb.min() >= goal:
+            stopped = ("target proved" if target is not None and state.upper >= target
+                       else "tolerance")
+            break
+        if target is not None and state.upper < target:
+            stopped = "target refuted"
+            break
+        if state.boxes >= max_boxes:
+            break
+        pick = state.pick(goal, min(batch, max(1, (max_boxes - state.boxes) // 2)))
+        clo, chi = _bisect(state.lo[pick], state.hi[pick], state.split[pick])
+        res = map_chunks(handle, clo, chi, chunk, client)
+        state.replace(pick, clo, chi, res)
+        rounds += 1
+        state.history.append({"boxes": state.boxes, "verified_beta": state.lower(),
+                              "falsified_worst": state.upper})
+        if progress is not None and rounds % 10 == 0:
+            progress(f"    verify: {state.boxes} boxes, proved ≥ {state.lower():.4f}, "
+                     f"worst seen {state.upper:.4f}")
+    vb = state.lower()
+    return VerificationResult(
+        verified_beta=vb, falsified_worst=state.upper,
+        worst_point=_point_dict(problem, state.worst) if state.worst is not None else {},
+        gap=state.upper - vb, target=target,
+        proved=None if target is None else bool(vb >= target), boxes=state.boxes,
+        frontier=int(state.frontier_lb.size), discharged=state.discharged, rounds=rounds,
+        seconds=time.perf_counter() - t0, stopped=stopped, robust=problem.robust,
+        history=state.history)
+
+
+class _State:
+    """The frontier of boxes with their bounds, and the best concrete point seen."""
+
+    def __init__(self, problem, lo, hi, res):
+        self.problem = problem
+        self.boxes, self.discharged = 0, 0
+        self.upper, self.worst = np.inf, None
+        self.history = []
+        self.lo = np.zeros((0, lo.shape[1]))
+        self.hi = self.lo.copy()
+        self.frontier_lb = np.zeros(0)
+        self.split = np.zeros(0, dtype=int)
+        self._add(lo, hi, res)
+
+    def _add(self, lo, hi, res):
+        self.boxes += lo.shape[0]
+        rates = res["centre_rate"]
+        if np.any(np.isfinite(rates)):
+            i = int(np.nanargmin(rates))
+            if rates[i] < self.upper:
+                self.upper, self.worst = float(rates[i]), 0.5 * (lo[i] + hi[i])
+        keep = ~res["empty"]
+        self.discharged += int(np.sum(~keep))
+        self.lo = np.concatenate([self.lo, lo[keep]])
+        self.hi = np.concatenate([self.hi, hi[keep]])
+        self.frontier_lb = np.concatenate([self.frontier_lb, res["lower"][keep]])
+        self.split = np.concatenate([self.split, res["split"][keep]])
+
+    def lower(self) -> float:
+        return float(self.frontier_lb.min()) if self.frontier_lb.size else float("inf")
+
+    def goal(self, target, tol) -> float:
+        return target if target is not None else self.upper - tol
+
+    def pick(self, goal, count):
+        order = np.argsort(self.frontier_lb, kind="stable")
+        below = order[self.frontier_lb[order] < goal]
+        return below[:count]
+
+    def replace(self, pick, lo, hi, res):
+        keep = np.ones(self.frontier_lb.size, dtype=bool)
+        keep[pick] = False
+        self.lo, self.hi = self.lo[keep], self.hi[keep]
+        self.frontier_lb, self.split = self.frontier_lb[keep], self.split[keep]
+        self._add(lo, hi, res)

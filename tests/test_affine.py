@@ -1,0 +1,76 @@
+"""Affine forms: the hull of every result contains the function at sampled noise values."""
+
+import numpy as np
+import pytest
+
+from ccm_casadi.affine import Affine
+from ccm_casadi.interval import Interval
+
+
+def _forms(rng, N=400, k=3, lo=-2.0, hi=2.0, width=0.5):
+    c = rng.uniform(lo, hi, N)
+    G = rng.uniform(-width, width, (N, k)) / k
+    e = rng.uniform(0, width / 10, N)
+    return Affine(c, G, e)
+
+
+def _sample(rng, a: Affine, eps):
+    eta = rng.uniform(-1, 1, a.c.shape)
+    return a.c + np.sum(a.G * eps, axis=-1) + a.e * eta
+
+
+def _check(rng, make, fn, count=40, **kw):
+    a, b = _forms(rng, **kw), _forms(rng, **kw)
+    out = make(a, b)
+    hull = out.interval()
+    for _ in range(count):
+        eps = rng.uniform(-1, 1, a.G.shape)
+        corner = rng.random(eps.shape) < 0.3
+        eps[corner] = np.sign(eps[corner] + 1e-9)
+        # the result is a function of the same noise values: check the correlated value
+        va, vb = _sample(rng, a, eps), _sample(rng, b, eps)
+        v = fn(va, vb)
+        assert np.all((hull.lo <= v) & (v <= hull.hi)), fn
+
+
+@pytest.mark.parametrize("name", ["add", "sub", "mul", "sq", "twice", "neg"])
+def test_polynomial_operations_contain_sampled_values(name):
+    rng = np.random.default_rng(0)
+    make = {"add": lambda a, b: a + b, "sub": lambda a, b: a - b, "mul": lambda a, b: a * b,
+            "sq": lambda a, b: a.sq(), "twice": lambda a, b: a.twice(),
+            "neg": lambda a, b: -a}[name]
+    fn = {"add": np.add, "sub": np.subtract, "mul": np.multiply,
+          "sq": lambda a, b: a * a, "twice": lambda a, b: 2 * a, "neg": lambda a, b: -a}[name]
+    _check(rng, make, fn)
+
+
+@pytest.mark.parametrize("name,fn,lo,hi", [("tanh", np.tanh, -3, 3), ("exp", np.exp, -3, 3),
+                                           ("log", np.log, 1, 5), ("sqrt", np.sqrt, 1, 5),
+                                           ("reciprocal", lambda v: 1 / v, 1, 5)])
+def test_nonlinear_functions_contain_sampled_values(name, fn, lo, hi):
+    rng = np.random.default_rng(1)
+    _check(rng, lambda a, b: getattr(a, name)(), lambda a, b: fn(a), lo=lo, hi=hi)
+
+
+def test_reciprocal_of_negative_forms_and_nan_where_zero_is_inside():
+    rng = np.random.default_rng(2)
+    _check(rng, lambda a, b: a.reciprocal(), lambda a, b: 1 / a, lo=-5, hi=-1)
+    a = Affine(np.array([0.1]), np.array([[1.0]]), np.array([0.0]))
+    assert np.isnan(a.reciprocal().c[0])
+    assert np.isnan(Affine(np.array([0.1]), np.array([[1.0]]), np.array([0.0])).log().c[0])
+
+
+def test_affine_keeps_correlation_where_intervals_do_not():
+    a = Affine.from_box(np.array([[0.0]]), np.array([[1.0]]), [0], 1)[0]
+    d = a - a
+    assert d.interval().hi[0] < 1e-12
+    iv = Interval(np.array([0.0]), np.array([1.0]))
+    assert (iv - iv).hi[0] >= 1.0
+
+
+def test_from_box_covers_the_box():
+    lo, hi = np.array([[0.1, -2.0]]), np.array([[0.3, 5.0]])
+    forms = Affine.from_box(lo, hi, [0, 1], 2)
+    for j, f in enumerate(forms):
+        iv = f.interval()
+        assert iv.lo[0] <= lo[0, j] and iv.hi[0] >= hi[0, j]

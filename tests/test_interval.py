@@ -1,0 +1,88 @@
+"""Interval arithmetic: every result contains the exact one (checked with exact rationals)."""
+
+from fractions import Fraction
+
+import numpy as np
+import pytest
+
+from ccm_casadi.interval import Interval, gamma, interval_matmul, point_matmul, up_sum
+
+
+def _random_intervals(rng, N, scale=10.0):
+    a = rng.normal(0, scale, N)
+    b = a + rng.exponential(scale * 0.1, N)
+    return Interval(a, b)
+
+
+def _members(rng, iv, count=5):
+    t = rng.random((count,) + iv.lo.shape)
+    return [iv.lo + s * (iv.hi - iv.lo) for s in t] + [iv.lo, iv.hi]
+
+
+@pytest.mark.parametrize("op", ["add", "sub", "mul", "div"])
+def test_basic_operations_contain_exact_rational_results(op):
+    rng = np.random.default_rng(1)
+    a, b = _random_intervals(rng, 300), _random_intervals(rng, 300)
+    if op == "div":
+        b = Interval(np.abs(b.lo) + 0.5, np.abs(b.lo) + 0.5 + (b.hi - b.lo))
+    out = {"add": a + b, "sub": a - b, "mul": a * b, "div": a / b}[op]
+    for xa, xb in zip(_members(rng, a), _members(rng, b), strict=True):
+        for i in range(0, 300, 7):
+            fa, fb = Fraction(float(xa[i])), Fraction(float(xb[i]))
+            exact = {"add": fa + fb, "sub": fa - fb, "mul": fa * fb, "div": fa / fb}[op]
+            assert Fraction(float(out.lo[i])) <= exact <= Fraction(float(out.hi[i]))
+
+
+def test_rounding_is_outward_even_for_exact_looking_sums():
+    # 0.1 + 0.2 is not 0.3 in binary; the exact sum of the doubles must be inside
+    out = Interval.point(0.1) + Interval.point(0.2)
+    exact = Fraction(0.1) + Fraction(0.2)
+    assert Fraction(float(out.lo)) <= exact <= Fraction(float(out.hi))
+    assert out.lo < out.hi
+
+
+@pytest.mark.parametrize("name,fn", [("exp", np.exp), ("tanh", np.tanh), ("log", np.log),
+                                      ("sqrt", np.sqrt)])
+def test_monotone_functions_contain_the_image(name, fn):
+    rng = np.random.default_rng(2)
+    lo = rng.uniform(0.01, 3, 500)
+    iv = Interval(lo, lo + rng.uniform(0, 1, 500))
+    out = getattr(iv, name)()
+    for x in _members(rng, iv):
+        assert np.all(out.lo <= fn(x)) and np.all(fn(x) <= out.hi)
+
+
+def test_square_is_tight_at_zero_and_reciprocal_of_zero_is_unbounded():
+    iv = Interval(np.array([-1.0, 2.0]), np.array([2.0, 3.0]))
+    sq = iv.sq()
+    assert sq.lo[0] == 0.0 and sq.hi[0] >= 4.0 and sq.lo[1] <= 4.0
+    rec = iv.reciprocal()
+    assert rec.lo[0] == -np.inf and rec.hi[0] == np.inf
+
+
+def test_log_and_sqrt_of_invalid_arguments_are_nan():
+    iv = Interval(np.array([-1.0]), np.array([1.0]))
+    assert np.isnan(iv.log().lo[0]) and np.isnan(iv.sqrt().hi[0])
+
+
+def test_matrix_products_contain_every_member_product():
+    rng = np.random.default_rng(3)
+    P = rng.normal(size=(50, 3, 4))
+    lo = rng.normal(size=(50, 4, 2))
+    x = Interval(lo, lo + rng.uniform(0, 0.1, lo.shape))
+    right = rng.normal(size=(50, 2, 2))
+    out1, out2 = point_matmul(P, x), point_matmul(P, x, right)
+    alo = rng.normal(size=(50, 3, 4))
+    a = Interval(alo, alo + 0.05)
+    out3 = interval_matmul(a, x)
+    for X in _members(rng, x):
+        assert np.all((out1.lo <= P @ X) & (P @ X <= out1.hi))
+        assert np.all((out2.lo <= P @ X @ right) & (P @ X @ right <= out2.hi))
+        for A in _members(rng, a, 2):
+            assert np.all((out3.lo <= A @ X) & (A @ X <= out3.hi))
+
+
+def test_gamma_and_up_sum_are_upper_bounds():
+    assert gamma(10) > 10 * 2.0 ** -53
+    terms = np.full(1000, 0.1)
+    assert Fraction(float(up_sum(terms, axis=0))) >= 1000 * Fraction(0.1)

@@ -1,0 +1,161 @@
+"""The verifier: known answers, pairs that must not be proved, NaN, soundness, workers."""
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from ccm_casadi.falsify import Falsifier
+from ccm_casadi.model import Model, load_model
+from ccm_casadi.network import MetricNetwork
+from ccm_casadi.verify import box_bounds, centre_rates, rate_problem, verify
+
+
+def _linear_plant(a=0.9):
+    def dynamics(x, r):
+        f = ca.vertcat(a * r[0] * x[0] + 0.1 * x[1], 0.7 * x[1])
+        return f, ca.vertcat(0, 1)
+    return Model(dynamics=dynamics, state_box=[[-1, 1], [-1, 1]], input_box=[[-0.5, 0.5]],
+                 parameter_box=[[0.8, 1.1]], dt=1.0, name="linear")
+
+
+def _constant_metric(M, K, l=1, n=2):
+    x, r = ca.SX.sym("x", n), ca.SX.sym("r", l)
+    return ca.Function("metric", [x, r], [ca.DM(M), ca.DM(K)], ["x", "r"], ["M", "K"])
+
+
+def _exact_linear_rate(a, M, K, rs):
+    rates = []
+    for r in rs:
+        A = np.array([[a * r, 0.1], [0, 0.7]])
+        Phi = A + np.array([[0.0], [1.0]]) @ np.atleast_2d(K)
+        L = np.linalg.cholesky(M)
+        Li = np.linalg.inv(L)
+        rates.append(1 - np.linalg.eigvalsh(Li @ Phi.T @ M @ Phi @ Li.T)[-1])
+    return np.array(rates)
+
+
+def test_linear_plant_with_constant_metric_matches_closed_form():
+    M = np.array([[2.0, 0.3], [0.3, 1.0]])
+    K = np.array([[-0.05, -0.4]])
+    model = _linear_plant()
+    res = verify(rate_problem(model, _constant_metric(M, K)), tol=1e-3, max_boxes=20_000)
+    exact = _exact_linear_rate(0.9, M, K, np.linspace(0.8, 1.1, 30001)).min()
+    assert res.verified_beta <= exact + 1e-12
+    assert res.verified_beta >= exact - 2e-3
+    assert res.falsified_worst >= exact - 1e-9
+    assert res.stopped == "tolerance"
+
+
+def test_broken_pair_is_not_proved():
+    M = np.eye(2)
+    K = np.array([[0.0, 0.6]])            # pushes the x2 mode to 1.3: not contracting
+    model = _linear_plant()
+    res = verify(rate_problem(model, _constant_metric(M, K)), target=0.1, max_boxes=5_000)
+    assert res.proved is False
+    assert res.stopped == "target refuted"
+    exact = _exact_linear_rate(0.9, M, K, np.linspace(0.8, 1.1, 3001)).min()
+    assert res.verified_beta <= exact
+
+
+def _face_problem():
+    """x+ = x + u on X = [0, 1]: with M(x) = 1 + x and K = −0.5 the rate is
+    1 − 0.25 (1 + x+)/(1 + x), whose minimum over the domain (x+ ∈ X) is 0.5 at
+    x = 0, x+ = 1; without the face it would be 0.25."""
+    def dynamics(x, r):
+        return x + 0 * r, ca.DM([[1.0]])
+    model = Model(dynamics=dynamics, state_box=[[0, 1]], input_box=[[-1, 1]],
+                  parameter_box=[[0, 1]], dt=1.0, name="face")
+    x, r = ca.SX.sym("x", 1), ca.SX.sym("r", 1)
+    metric = ca.Function("metric", [x, r], [1 + x, ca.DM([[-0.5]])], ["x", "r"], ["M", "K"])
+    return model, metric
+
+
+def test_successor_face_is_handled_exactly():
+    model, metric = _face_problem()
+    res = verify(rate_problem(model, metric), tol=1e-3, max_boxes=50_000)
+    assert res.verified_beta <= 0.5
+    assert res.verified_beta >= 0.5 - 2e-3
+    assert res.discharged > 0            # boxes whose successor leaves X
+    assert res.worst_point["x"][0] == pytest.approx(0.0, abs=0.05)
+
+
+def test_falsifier_finds_the_minimum_on_the_face():
+    model, metric = _face_problem()
+    res = Falsifier(model, metric).search(np.array([[0.5, 0.1, 0.5], [0.2, -0.3, 0.1]]))
+    assert res.worst_rate == pytest.approx(0.5, abs=1e-6)
+    z = res.points[0]
+    assert 0 <= z[0] + z[1] <= 1          # the point is in the domain
+
+
+def test_nan_metric_is_never_a_proof():
+    model = _linear_plant()
+    x, r = ca.SX.sym("x", 2), ca.SX.sym("r", 1)
+    M = ca.diag(ca.vertcat(ca.log(x[0] + 0.5), 1.0))   # NaN for x1 < −0.5
+    metric = ca.Function("metric", [x, r], [M, ca.DM([[0.0, -0.4]])], ["x", "r"], ["M", "K"])
+    res = verify(rate_problem(model, metric), target=0.01, max_boxes=3_000)
+    assert res.verified_beta == -np.inf
+    assert not res.proved
+
+
+def test_bounds_of_a_network_pair_never_exceed_sampled_rates():
+    model = load_model("problems/cstr.py")
+    net = MetricNetwork.for_model(model, hidden_layers=(6,))
+    w = net.initial_weights(1)
+    prob = rate_problem(model, net.casadi_function(w), network=net, weights=w)
+    rng = np.random.default_rng(0)
+    D = prob.domain_box
+    lo = rng.uniform(D[:, 0], D[:, 1], (400, 5))
+    hi = np.minimum(lo + (D[:, 1] - D[:, 0]) * rng.uniform(0.002, 0.03, (400, 5)), D[:, 1])
+    out = box_bounds(prob, lo, hi)
+    for _ in range(30):
+        rates = centre_rates(prob, rng.uniform(lo, hi))
+        ok = np.isfinite(rates)
+        assert np.all(out["lower"][ok] <= rates[ok])
+        assert not np.any(ok & out["empty"])
+
+
+@pytest.mark.parametrize("robust", [False, True])
+def test_verified_beta_is_below_every_sampled_rate(robust):
+    model = load_model("problems/cstr.py")
+    net = MetricNetwork.for_model(model, hidden_layers=(4,))
+    w = net.initial_weights(2)
+    prob = rate_problem(model, net.casadi_function(w), robust=robust, network=net, weights=w)
+    res = verify(prob, tol=0.05, max_boxes=20_000)
+    rng = np.random.default_rng(1)
+    D = prob.domain_box
+    rates = centre_rates(prob, rng.uniform(D[:, 0], D[:, 1], (20_000, D.shape[0])))
+    assert res.verified_beta <= np.nanmin(rates)
+    assert res.verified_beta <= res.falsified_worst
+
+
+def test_robust_known_answer_with_parameter_dependent_metric():
+    model = _linear_plant()
+    x, r = ca.SX.sym("x", 2), ca.SX.sym("r", 1)
+    M = ca.diag(ca.vertcat(1 + r[0], 1.0))
+    K = ca.DM([[0.0, -0.4]])
+    metric = ca.Function("metric", [x, r], [M, K], ["x", "r"], ["M", "K"])
+    res = verify(rate_problem(model, metric, robust=True), tol=1e-3, max_boxes=50_000)
+    grid = np.linspace(0.8, 1.1, 301)
+    exact = np.inf
+    for rh in grid:
+        Mm = np.diag([1 + rh, 1.0])
+        exact = min(exact, _exact_linear_rate(0.9, Mm, K.full(), grid).min())
+    assert res.verified_beta <= exact + 1e-12
+    assert res.verified_beta >= exact - 3e-3
+
+
+def test_result_does_not_depend_on_the_number_of_workers():
+    from ccm_casadi.engine import dask_client
+
+    model, metric = _face_problem()
+    prob = rate_problem(model, metric)
+    kw = dict(tol=1e-4, max_boxes=4_000, batch=256, chunk=64)
+    local = verify(prob, **kw)
+    results = []
+    for workers in (1, 2):
+        with dask_client(workers=workers) as client:
+            results.append(verify(prob, client=client, **kw))
+    for res in results:
+        assert res.verified_beta == local.verified_beta
+        assert res.falsified_worst == local.falsified_worst
+        assert res.boxes == local.boxes and res.frontier == local.frontier
