@@ -473,11 +473,16 @@ SLOW = {"x_count = 3": "x_count = 9", "rounds = 2": "rounds = 4", "max_iter = 40
         "hidden_layers = [6, 6]": "hidden_layers = [16, 16]", "steps = 25": "steps = 12"}
 
 
-def _slow_scenario(tmp_path):
+#: Heavier still: one IPOPT solve lasts long enough to print its "  round 1 iter" line.
+HEAVY = {**SLOW, "x_count = 3": "x_count = 12",
+         "hidden_layers = [6, 6]": "hidden_layers = [24, 24]"}
+
+
+def _slow_scenario(tmp_path, edits=SLOW):
     """A scenario whose training takes a few seconds per round (to be interrupted)."""
     path = _scenario(tmp_path, beta=0.2, name="slow")
     text = path.read_text()
-    for old, new in SLOW.items():
+    for old, new in edits.items():
         assert old in text, old
         text = text.replace(old, new)
     path.write_text(text)
@@ -530,11 +535,14 @@ def _start(path, out, cwd):
 @pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_signal_inside_ipopt_stops_at_once_with_one_line(tmp_path, sig, status):
     """A real Ctrl-C (or SIGTERM) in the middle of IPOPT's first round."""
-    path = _slow_scenario(tmp_path)
+    path = _slow_scenario(tmp_path, HEAVY if sig == signal.SIGINT else SLOW)
     proc, lines = _start(path, "rep", tmp_path)
     try:
         lines.wait_for("training the metric network")
-        time.sleep(0.7)
+        if sig == signal.SIGINT:
+            lines.wait_for("  round 1 iter")   # printed from IPOPT's iteration callback
+        else:
+            time.sleep(0.7)
         t0 = time.monotonic()
         proc.send_signal(sig)
         proc.wait(timeout=30)
@@ -545,7 +553,7 @@ def test_signal_inside_ipopt_stops_at_once_with_one_line(tmp_path, sig, status):
     assert time.monotonic() - t0 < 10                    # not after the whole round budget
     assert len(err.splitlines()) == 1 and err.startswith(
         "interrupted: " if sig == signal.SIGINT else "terminated: "), err
-    assert "round 2:" not in lines.rest()
+    assert "round 1:" not in lines.rest()              # stopped inside the first round
     assert not (tmp_path / "rep").exists()
     assert [h for h in _hidden(tmp_path) if h != ".rep.checkpoint.npz"] == []   # no temp, no lock
 
