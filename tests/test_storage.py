@@ -211,3 +211,18 @@ def test_stale_temporaries_are_removed_but_nothing_else(tmp_path):
     assert not stale.exists() and not part.exists()
     assert (user / "keep.txt").is_file() and other.is_dir() and fresh.is_dir()
     assert lookalike.is_dir() and lookalike.name.startswith(".out.tmp-x.tmp-")
+
+
+def test_a_report_written_before_the_marker_is_replaced(tmp_path):
+    out = tmp_path / "paper_example"
+    (out / "c").mkdir(parents=True)
+    (out / "summary.json").write_text(json.dumps({k: 0 for k in storage.SUMMARY_KEYS}))
+    for name in ("report.md", "states.png", "log_estimator_on.csv", "weights.npz",
+                 "c/Makefile", "c/ccm_controller.c"):
+        (out / name).write_text("old")
+    tmp = storage.make_temporary(out)
+    (tmp / "report.md").write_text("new")
+    storage.write_report_marker(tmp, "0")
+    storage.install_report(tmp, out)
+    assert sorted(p.name for p in out.iterdir()) == [storage.REPORT_MARKER, "report.md"]
+    assert [p.name for p in tmp_path.iterdir()] == ["paper_example"]
