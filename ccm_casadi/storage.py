@@ -380,15 +380,13 @@ def _walk(folder: Path):
 
 
 def _foreign_file(folder: Path):
-    """First entry of ``folder`` the package did not write; ``""`` if none; None if not a report."""
-    entries = _walk(folder)
-    if not entries:
-        return ""
+    """First entry of ``folder`` the package did not write; ``""`` if none."""
     allowed = _allowed_files(folder)
-    if allowed is None:
-        files = sorted(rel for rel, is_dir, _ in entries if not is_dir)
-        return (files or sorted(rel for rel, _, _ in entries))[0]
-    for rel, is_dir, plain in sorted(entries):
+    if allowed is None:  # not a report: name a top-level entry (never walk a whole tree)
+        names = sorted(os.listdir(folder))
+        files = [n for n in names if not (folder / n).is_dir() or (folder / n).is_symlink()]
+        return (files or names or [""])[0]
+    for rel, is_dir, plain in sorted(_walk(folder)):
         if not is_dir and not (plain and allowed(rel)):
             return rel
     return ""
