@@ -5,70 +5,120 @@ Data
     Jacobians ``A``, ``B`` at every point (:func:`grid_data`). A transition
     whose successor leaves the state box is outside the problem (the plant is
     operated inside its state constraints) and is dropped; the number dropped
-    is reported.
+    is reported. *Face points* (:func:`face_data`) are added: for every
+    ``(x, r)`` of the grid and every face ``x+_i = bound`` of the state box, the
+    least-norm input that puts the successor exactly on that face (kept when the
+    input is in its box and the other successor components in theirs). The
+    worst rate of a pair usually sits next to ``x+ ∈ ∂X``, a band the grid of
+    inputs never samples.
 
 Loss
     For every point the Siamese evaluation of one network at ``x`` and at
     ``x+`` gives ``Ω = (1−β) M(x) − Φᵀ M(x+) Φ`` with ``Φ = A + B K(x)``.
-    The residual of a point is the hinge ``max(0, ε − λ_min(Ω))`` for
+    The residual of a point is the hinge ``max(0, 2ε − λ_min(Ω))`` for
     ``n ≤ 2`` (``λ_min`` in closed form) and, for larger ``n``, the paper's
     hinges ``max(0, −|Ω_(1,j)|)`` on the leading principal minors of
-    ``Ω − ε I``. The loss is half the sum of squared residuals: smooth
-    (continuously differentiable), and zero exactly when every point satisfies
-    ``Ω ⪰ ε I``.
+    ``Ω − 2ε I``. The loss is half the sum of squared residuals. A point counts
+    as *satisfied* when ``λ_min(Ω) ≥ ε``: the hinge aims at twice the margin
+    that is checked, so a solve ends with every point a margin ``ε`` inside
+    (not on the rounding-level edge of the hinge).
+
+Evaluation
+    Residuals, the Jacobian of the active residuals and the gradient come from
+    one vectorised NumPy forward and backward pass of the ``tanh`` MLP over
+    all points at once (both Siamese evaluations stacked), written straight
+    into preallocated arrays; the last two weight vectors evaluated are
+    cached, so IPOPT's repeated requests at the same ``θ`` cost nothing.
+    Measured on the paper example (2 cores, ~8 000 points): a forward pass
+    ≈ 3 ms, the Jacobian of the active residuals ≈ 15–40 ms, against 76 ms and
+    64 ms (plus 9 s of CasADi-to-NumPy copies per round) for the per-point
+    CasADi ``Function.map`` it replaces.
 
 Solver
-    IPOPT minimises the loss over the flat weight vector. Its Hessian is the
-    Gauss–Newton matrix ``Jᵀ J`` of the active residuals, handed to IPOPT as
-    the Hessian of the Lagrangian; residuals and their Jacobians come from one
-    CasADi per-point Function, compiled to C once and applied to all points
-    with ``Function.map`` (the graph does not grow with the number of points).
-    Plain IPOPT on this loss takes huge Gauss–Newton steps when few residuals
-    are active and stalls (measured: 16 % of points satisfied after 300
-    iterations); so IPOPT solves a sequence of proximal problems
-    ``min ½‖r(θ)‖² + μ/2 ‖θ − θ_k‖²`` (a Levenberg–Marquardt outer loop: ``μ``
-    shrinks after a step that lowers the loss and grows after one that does
-    not). The NLP is built once per round and re-solved with ``(θ_k, μ)`` as
-    parameters.
+    One IPOPT solve per round minimises the loss over the flat weight vector.
+    Its Hessian is the Gauss–Newton matrix ``σ (J_aᵀ J_a + μ I)`` of the active
+    residuals (upper triangle by BLAS ``dsyrk``, handed over as the nonzeros of
+    CasADi's upper-triangular sparsity with one copy). ``μ`` is a
+    Levenberg–Marquardt damping updated inside the Hessian callback from the
+    ratio of actual to predicted decrease of the last step, so that IPOPT's
+    steps stay short while few residuals are active. An iteration callback
+    stops the solve as soon as every training point is satisfied.
 
 Refinement
-    After each solve a check on random points that training never saw looks
-    for violations; the worst are added to the training set and IPOPT starts
-    again from the current weights (counterexample-guided refinement), until
-    the check passes or the round budget ends.
+    After each solve a check on points that training never saw (random points,
+    points on the boxes' faces, a lattice between the training nodes and
+    face points of that lattice, all linearised once) looks for violations;
+    the worst are added to the training set and IPOPT starts again from the
+    current weights (counterexample-guided refinement). An optional
+    ``counterexamples`` callable (e.g. a verifier) adds its own points. The
+    training stops when the check passes and the callable has nothing to add,
+    or when the round budget ends (a warning then goes to ``progress``).
+
+Insensitivity to rounding
+    A result must not depend on the last bits of a floating-point sum (the same
+    seed elsewhere once differed by 1e-28 in the loss after round 1 and gave a
+    much worse pair after round 2). So every decision is taken against a
+    tolerance far above rounding: a solve stops at ``λ_min(Ω) ≥ ε`` on every
+    point (hinge target ``2ε``), never at a loss of 1e-28; the check passes
+    when every check point has a rate above ``β + beta_margin/2`` while the
+    points added are those below ``β + beta_margin`` (hysteresis); the
+    counterexamples are ranked by their margin rounded to 1e-9 with ties broken
+    by index (a stable, fixed order); the check points are drawn once from the
+    seed; reductions are plain NumPy sums in a fixed order. A test perturbs the
+    initial weights by one part in 1e15 and asserts the same rounds and
+    points and weights equal to 1e-6. The same command gives bit-identical
+    numbers on one machine.
 
 Robustness (Proposition 1)
     Points can carry a metric parameter ``r̂`` different from the plant
     parameter ``r``; with the relaxed rate ``β_ℓ`` they enforce the
     cross-parameter condition.
+
+Interruption and resumption
+    A first Ctrl-C inside IPOPT's callbacks (where CasADi would turn it into an
+    evaluation failure) sets a flag and stops the solve; ``train`` then writes
+    a checkpoint and raises ``KeyboardInterrupt``. After every round the
+    checkpoint receives the whole state (:func:`train`, ``checkpoint``) and
+    ``train(..., initial_state=state)`` continues from it with the same weights,
+    bit for bit, as an uninterrupted run.
 """
 
 from __future__ import annotations
 
+import inspect
+import signal
+import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Callable
 
 import casadi as ca
 import numpy as np
+from scipy.linalg import blas
 
 from .certificate import (
     box_grid,
     grid_product,
     in_state_box,
     linearise_batch,
-    successor_inside,
 )
 from .model import Model
 from .network import MetricNetwork
 
-__all__ = ["TrainingSettings", "TrainingData", "points_data", "grid_data", "RoundLog",
-           "TrainingResult", "train"]
+__all__ = ["TrainingSettings", "TrainingData", "points_data", "grid_data", "face_data",
+           "RoundLog", "TrainingResult", "train"]
+
+#: Version of the checkpoint dictionary written by :func:`train`.
+STATE_FORMAT = 1
 
 
 @dataclass(frozen=True)
 class TrainingSettings:
     """Settings of the training.
+
+    Every size and budget left at ``None`` is derived from the model's
+    dimensions by :meth:`resolved` (which :func:`train` calls), so a plant
+    trains without a ``[training]`` table.
 
     Attributes
     ----------
@@ -78,57 +128,100 @@ class TrainingSettings:
         Robust rate ``β_ℓ`` enforced on cross-parameter points (``None``: not
         enforced).
     epsilon : float
-        Margin ``ε`` of ``Ω ⪰ ε I``.
+        Margin ``ε``: a point is satisfied when ``Ω ⪰ ε I``; the hinge aims at
+        ``2ε``.
     beta_margin : float
         Training uses ``β + beta_margin`` (and ``β_ℓ + beta_margin``) so that the
         certificate at ``β`` has room between grid points.
-    x_count, u_count, r_count : int
+    x_count, u_count, r_count : int or None
         Initial grid: points per state, input and parameter direction.
-    robust_r_count : int
+    robust_r_count : int or None
         Points per parameter direction of the ``(r̂, r)`` pairs of the robust
         condition (every ordered pair with ``r̂ ≠ r``).
-    robust_x_count : int
+    robust_x_count : int or None
         Points per state direction for the robust condition.
     robust_check_x_count : int or None
         Points per state direction of the lattice searched for robust
         counterexamples (``None``: ``2 robust_x_count − 1``).
-    rounds : int
+    rounds : int or None
         Budget of refinement rounds (the first solve counts as one).
-    max_iter : int
-        Proximal (Levenberg–Marquardt) steps per round; each is one IPOPT solve.
+    max_iter : int or None
+        IPOPT iterations per round.
     inner_iter : int
-        IPOPT iterations per proximal step.
+        Unused (kept so that old settings still load).
     damping : float
-        Initial weight ``μ`` of the proximal term ``μ/2 ‖θ − θ_k‖²``.
-    check_points : int
+        Initial Levenberg–Marquardt damping ``μ`` of the Gauss–Newton Hessian.
+    check_points : int or None
         Random points (and as many on the boxes' faces) checked after each
         round to find counterexamples, besides a lattice.
-    add_per_round : int
+    add_per_round : int or None
         Largest number of counterexamples added per round.
+    face_points : bool
+        Add the face points of :func:`face_data` to the training and check sets.
+    hessian : str
+        ``"gauss-newton"`` (the damped Gauss–Newton matrix) or
+        ``"limited-memory"`` (IPOPT's L-BFGS).
     seed : int
         Seed of the weight initialisation and of the random check points.
     jit : bool
-        Compile the per-point function to C (much faster; needs a C compiler).
+        Unused (the NumPy batch pass needs no compiler; kept for old settings).
     """
 
     beta: float
     beta_relaxed: float | None = None
     epsilon: float = 1e-3
     beta_margin: float = 0.005
-    x_count: int = 7
-    u_count: int = 3
-    r_count: int = 3
-    robust_r_count: int = 2
-    robust_x_count: int = 5
+    x_count: int | None = None
+    u_count: int | None = None
+    r_count: int | None = None
+    robust_r_count: int | None = None
+    robust_x_count: int | None = None
     robust_check_x_count: int | None = None
-    rounds: int = 8
-    max_iter: int = 150
+    rounds: int | None = None
+    max_iter: int | None = None
     inner_iter: int = 3
     damping: float = 1e-2
-    check_points: int = 20_000
-    add_per_round: int = 1500
+    check_points: int | None = None
+    add_per_round: int | None = None
+    face_points: bool = True
+    hessian: str = "gauss-newton"
     seed: int = 0
     jit: bool = True
+
+    def resolved(self, model: Model) -> "TrainingSettings":
+        """These settings with every ``None`` size and budget derived from the plant.
+
+        The nominal grid aims at about 1 500 points: 3 values per input and
+        parameter direction (2 when there are more than two such directions)
+        and as many per state direction as that leaves (3 to 9). The robust
+        pairs use the parameter box's corners and up to 5 values per state
+        direction (3 for more than three states). The budgets grow with the number of points.
+
+        Parameters
+        ----------
+        model : Model
+            The plant; gives the dimensions ``n``, ``m`` and ``l``.
+
+        Returns
+        -------
+        TrainingSettings
+            A copy with no ``None`` among the sizes and budgets
+            (``robust_check_x_count`` may stay ``None``).
+        """
+        n, m, l = model.n, model.m, model.l
+        u = self.u_count or (3 if m <= 2 else 2)
+        r = self.r_count or (3 if l <= 2 else 2)
+        x = self.x_count or int(np.clip(round((1500 / (u ** m * r ** l)) ** (1 / n)), 3, 9))
+        rr = self.robust_r_count or 2
+        pairs = rr ** l * (rr ** l - 1)
+        rx = self.robust_x_count or (min(x, 5) if n <= 3 else 3)
+        grid = x ** n * u ** m * r ** l + (pairs * rx ** n * u ** m
+                                           if self.beta_relaxed is not None else 0)
+        return replace(
+            self, x_count=x, u_count=u, r_count=r, robust_r_count=rr, robust_x_count=rx,
+            rounds=self.rounds or 12, max_iter=self.max_iter or 400,
+            check_points=self.check_points or 20_000,
+            add_per_round=self.add_per_round or int(np.clip(grid // 4, 300, 1500)))
 
 
 @dataclass
@@ -138,13 +231,17 @@ class TrainingData:
     Attributes
     ----------
     x, x_next : ndarray, shape (N, n)
+        States and successors.
     A : ndarray, shape (N, n, n)
+        ``∂x+/∂x`` at each point.
     B : ndarray, shape (N, n, m)
+        ``∂x+/∂u`` at each point.
     r_metric : ndarray, shape (N, l)
         Parameter at which the network is evaluated (``r̂``).
     r_plant : ndarray, shape (N, l)
         Parameter of the plant that produced ``x+, A, B`` (``r``).
     u : ndarray, shape (N, m)
+        Inputs.
     beta : ndarray, shape (N,)
         Rate required at each point.
     """
@@ -158,11 +255,18 @@ class TrainingData:
     u: np.ndarray
     beta: np.ndarray
 
+    FIELDS = ("x", "x_next", "A", "B", "r_metric", "r_plant", "u", "beta")
+
     def __len__(self):
         return self.x.shape[0]
 
     def packed(self) -> np.ndarray:
-        """Columns ``[x; x+; vec A; vec B; r̂; β]`` (CasADi's column-major vec)."""
+        """Columns ``[x; x+; vec A; vec B; r̂; β]`` (CasADi's column-major vec).
+
+        Returns
+        -------
+        ndarray, shape (2n + n² + nm + l + 1, N)
+        """
         N = len(self)
         return np.hstack([self.x, self.x_next, self.A.transpose(0, 2, 1).reshape(N, -1),
                           self.B.transpose(0, 2, 1).reshape(N, -1), self.r_metric,
@@ -181,8 +285,7 @@ class TrainingData:
         TrainingData
         """
         return TrainingData(*[np.concatenate([getattr(self, f), getattr(other, f)])
-                              for f in ("x", "x_next", "A", "B", "r_metric", "r_plant", "u",
-                                        "beta")])
+                              for f in self.FIELDS])
 
 
 def points_data(model: Model, X, U, R_plant, R_metric, beta) -> tuple:
@@ -194,20 +297,31 @@ def points_data(model: Model, X, U, R_plant, R_metric, beta) -> tuple:
         The plant.
     X, U, R_plant, R_metric : ndarray
         States, inputs, plant parameters and metric parameters, one row each.
-    beta : float
-        Rate required at these points.
+    beta : float or ndarray
+        Rate required at these points (one value, or one per row).
 
     Returns
     -------
     data : TrainingData
+        The points whose successor stays in the state box.
     dropped : int
         Number of points whose successor leaves the state box.
     """
+    X, U, R_plant, R_metric = (np.atleast_2d(np.asarray(v, dtype=float))
+                               for v in (X, U, R_plant, R_metric))
     xn, A, B = linearise_batch(model, X, U, R_plant)
     keep = in_state_box(model, xn)
+    b = np.broadcast_to(np.asarray(beta, dtype=float), (X.shape[0],))
     data = TrainingData(X[keep], xn[keep], A[keep], B[keep], R_metric[keep], R_plant[keep],
-                        U[keep], np.full(int(keep.sum()), float(beta)))
+                        U[keep], b[keep].copy())
     return data, int((~keep).sum())
+
+
+def _empty_data(model: Model) -> TrainingData:
+    n, m, l = model.n, model.m, model.l
+    return TrainingData(np.zeros((0, n)), np.zeros((0, n)), np.zeros((0, n, n)),
+                        np.zeros((0, n, m)), np.zeros((0, l)), np.zeros((0, l)),
+                        np.zeros((0, m)), np.zeros(0))
 
 
 def grid_data(model: Model, settings: TrainingSettings) -> tuple:
@@ -218,15 +332,16 @@ def grid_data(model: Model, settings: TrainingSettings) -> tuple:
     model : Model
         The plant.
     settings : TrainingSettings
-        Grid sizes and rates.
+        Grid sizes and rates (``None`` sizes are resolved for the model).
 
     Returns
     -------
     data : TrainingData
+        Nominal points first, then the cross-parameter points pair by pair.
     dropped : int
         Points dropped because their successor leaves the state box.
     """
-    s = settings
+    s = settings.resolved(model)
     X, U, R = grid_product(box_grid(model.state_box, s.x_count),
                            box_grid(model.input_box, s.u_count),
                            box_grid(model.parameter_box, s.r_count))
@@ -245,81 +360,319 @@ def grid_data(model: Model, settings: TrainingSettings) -> tuple:
     return data, dropped
 
 
-def _point_residual(net: MetricNetwork, model: Model, epsilon: float):
-    """Per-point residuals and the transposed Jacobian, as CasADi SX."""
+def face_data(model: Model, X, R_plant, R_metric, beta) -> TrainingData:
+    """Points whose successor lies exactly on a face of the state box.
+
+    For each row ``(x, r, r̂)`` and each face ``x+_i = b`` (``b`` the lower or
+    upper bound of state ``i``), the least-norm input ``u = g_iᵀ (b − f_i) /
+    ‖g_i‖²`` with ``g_i`` the ``i``-th row of ``g(r, x)``. A point is kept when
+    ``g_i ≠ 0``, ``u`` lies in the input box and the other successor
+    components lie in the state box; its ``x+_i`` is set to ``b`` exactly.
+
+    Parameters
+    ----------
+    model : Model
+        The plant.
+    X, R_plant, R_metric : ndarray
+        States, plant parameters and metric parameters, one row each
+        (duplicate rows are removed first).
+    beta : float or ndarray
+        Rate required at each row.
+
+    Returns
+    -------
+    TrainingData
+        The face points, face by face (lower then upper bound, state by state).
+    """
     n, m, l = model.n, model.m, model.l
-    theta = ca.SX.sym("theta", net.n_weights)
-    d = ca.SX.sym("d", 2 * n + n * n + n * m + l + 1)
-    x, xn = d[0:n], d[n:2 * n]
-    k = 2 * n
-    A = ca.reshape(d[k:k + n * n], n, n)
-    k += n * n
-    B = ca.reshape(d[k:k + n * m], n, m)
-    k += n * m
-    r_hat, beta = d[k:k + l], d[k + l]
-    M, K = net.symbolic(theta, x, r_hat)
-    M_next, _ = net.symbolic(theta, xn, r_hat)
-    Phi = A + ca.mtimes(B, K)
-    Om = (1 - beta) * M - ca.mtimes([Phi.T, M_next, Phi])
-    if n == 1:
-        res = ca.fmax(0, epsilon - Om[0, 0])
-    elif n == 2:
-        a, b, c = Om[0, 0], Om[0, 1], Om[1, 1]
-        lam_min = 0.5 * (a + c) - ca.sqrt(0.25 * (a - c) ** 2 + b ** 2 + 1e-12)
-        res = ca.fmax(0, epsilon - lam_min)
-    else:
-        Oe = Om - epsilon * ca.SX.eye(n)
-        res = ca.vertcat(*[ca.fmax(0, -ca.det(Oe[:j, :j])) for j in range(1, n + 1)])
-    return theta, d, res
+    X, R_plant, R_metric = (np.atleast_2d(np.asarray(v, dtype=float))
+                            for v in (X, R_plant, R_metric))
+    b = np.broadcast_to(np.asarray(beta, dtype=float), (X.shape[0],))
+    rows = np.unique(np.hstack([X, R_plant, R_metric, b[:, None]]), axis=0)
+    if rows.shape[0] == 0:
+        return _empty_data(model)
+    X, Rp = rows[:, :n], rows[:, n:n + l]
+    Rm, b = rows[:, n + l:n + 2 * l], rows[:, -1]
+    f, _, G = linearise_batch(model, X, np.zeros((X.shape[0], m)), Rp)
+    xb, ub = model.state_box, model.input_box
+    out = _empty_data(model)
+    for i in range(n):
+        g = G[:, i, :]
+        gg = np.einsum("ij,ij->i", g, g)
+        ok = gg > 1e-14 * max(1.0, float(gg.max(initial=0.0)))
+        for bound in xb[i]:
+            U = np.zeros((X.shape[0], m))
+            U[ok] = g[ok] * ((bound - f[ok, i]) / gg[ok])[:, None]
+            keep = ok & np.all((U >= ub[:, 0]) & (U <= ub[:, 1]), axis=1)
+            if not keep.any():
+                continue
+            xn, A, B = linearise_batch(model, X[keep], U[keep], Rp[keep])
+            xn[:, i] = bound
+            inside = in_state_box(model, xn)
+            k = np.flatnonzero(keep)[inside]
+            out = out.concat(TrainingData(X[k], xn[inside], A[inside], B[inside], Rm[k],
+                                          Rp[k], U[k], b[k].copy()))
+    return out
 
 
-def _jit_options() -> dict:
-    """Options compiling a CasADi Function to C in a temporary folder."""
-    import tempfile
-    return {"jit": True, "compiler": "shell", "jit_cleanup": True,
-            "jit_options": {"flags": ["-O1"], "verbose": False,
-                            "directory": tempfile.gettempdir() + "/"}}
+class _Interrupted(Exception):
+    """Raised inside a callback after a Ctrl-C so that IPOPT stops."""
 
 
-class _LossOracle:
-    """Residuals, loss, gradient and Gauss–Newton Hessian over all points."""
+class _InterruptFlag:
+    """Turns the first Ctrl-C (SIGINT) during training into a flag.
 
-    def __init__(self, residual: ca.Function, jacobian: ca.Function, packed: np.ndarray):
-        N = packed.shape[1]
-        self.D = packed
-        self.res_map = residual.map(N, "thread", 2)
-        self.jac_map = jacobian.map(N, "thread", 2)
-        self.n_res = residual.size1_out(0)
-        self._key = None
-        self.last_res = None
-        self.f_evals = 0
-        self.j_evals = 0
+    Inside IPOPT a ``KeyboardInterrupt`` raised in a Python callback is turned
+    into an evaluation failure by CasADi, and one raised inside CasADi's own
+    code can be lost; so while training runs in the main thread the first
+    SIGINT only sets this flag (the callbacks then stop IPOPT and ``train``
+    raises ``KeyboardInterrupt`` after its checkpoint). A second SIGINT raises
+    at once.
+    """
 
-    def residuals(self, theta):
-        self.f_evals += 1
-        return np.array(self.res_map(theta, self.D)).ravel(order="F")
+    def __init__(self):
+        self.set = False
+        self._previous = None
 
-    def loss(self, theta):
-        r = self.residuals(theta)
+    def _handler(self, signum, frame):
+        if self.set:
+            raise KeyboardInterrupt
+        self.set = True
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            try:
+                self._previous = signal.signal(signal.SIGINT, self._handler)
+            except (ValueError, OSError):
+                self._previous = None
+        return self
+
+    def __exit__(self, *exc):
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+        return False
+
+
+class _BatchLoss:
+    """Residuals, loss, gradient and Gauss–Newton Hessian over all points.
+
+    One NumPy forward pass evaluates the network at the ``N`` states and the
+    ``N`` successors at once; the backward pass computes the Jacobian rows of
+    the active residuals only. The last two ``θ`` are cached.
+    """
+
+    def __init__(self, network: MetricNetwork, data: TrainingData, epsilon: float,
+                 flag: _InterruptFlag | None = None):
+        self.flag = flag or _InterruptFlag()
+        self.net = network
+        self.n, self.m = network.n, network.m
+        self.N = len(data)
+        self.P = network.n_weights
+        self.target = 2.0 * epsilon
+        self.epsilon = epsilon
+        lo = np.concatenate([network.x_box[:, 0], network.r_box[:, 0]])
+        hi = np.concatenate([network.x_box[:, 1], network.r_box[:, 1]])
+        Z = np.vstack([np.hstack([data.x, data.r_metric]),
+                       np.hstack([data.x_next, data.r_metric])])
+        self.Z = (Z - lo) * (2.0 / (hi - lo)) - 1.0
+        self.A, self.B = data.A, data.B
+        self.omb = (1.0 - data.beta)[:, None, None]
+        self.tril = np.tril_indices(self.n)
+        self.n_res = 1 if self.n <= 2 else self.n
+        sizes = network.sizes
+        self.layout, k = [], 0
+        for a, o in zip(sizes[:-1], sizes[1:], strict=True):
+            self.layout.append((k, k + a * o, a, o))
+            k += a * o + o
+        self._cache = {}
+        self._order = []
+        self.best = None  # (loss, θ) of the best iterate IPOPT reported
+        self.evaluations = 0
+        self.jacobians = 0
+        self.seconds = 0.0
+
+    @property
+    def interrupted(self) -> bool:
+        return self.flag.set
+
+    @interrupted.setter
+    def interrupted(self, value: bool):
+        self.flag.set = bool(value)
+
+    # ---- forward ----
+    def _weights(self, theta):
+        return [(theta[w:b].reshape(o, a, order="F"), theta[b:b + o])
+                for w, b, a, o in self.layout]
+
+    def _evaluate(self, theta):
+        key = theta.tobytes()
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        t0 = time.perf_counter()
+        self.evaluations += 1
+        n, m, N = self.n, self.m, self.N
+        Ws = self._weights(theta)
+        hs = [self.Z]
+        h = self.Z
+        for i, (W, b) in enumerate(Ws):
+            h = h @ W.T + b
+            if i < len(Ws) - 1:
+                h = np.tanh(h)
+                hs.append(h)
+        rows, cols = self.tril
+        L = np.zeros((2 * N, n, n))
+        L[:, rows, cols] = h[:, :rows.size]
+        M = L @ np.swapaxes(L, 1, 2)
+        M[:, range(n), range(n)] += self.net.m_floor
+        K = h[:N, rows.size:rows.size + m * n].reshape(N, m, n)
+        Phi = self.A + self.B @ K
+        Mn = M[N:]
+        Om = self.omb * M[:N] - np.swapaxes(Phi, 1, 2) @ Mn @ Phi
+        Om = 0.5 * (Om + np.swapaxes(Om, 1, 2))
+        t = self.target
+        if n == 1:
+            lam = Om[:, 0, 0]
+            res = np.maximum(0.0, t - lam)[:, None]
+            aux = None
+        elif n == 2:
+            a, bb, c = Om[:, 0, 0], Om[:, 0, 1], Om[:, 1, 1]
+            s = np.sqrt(0.25 * (a - c) ** 2 + bb ** 2 + 1e-12)
+            lam = 0.5 * (a + c) - s
+            res = np.maximum(0.0, t - lam)[:, None]
+            aux = (a, bb, c, s)
+        else:
+            lam = np.linalg.eigvalsh(Om)[:, 0]
+            D = Om - t * np.eye(n)
+            dets = np.stack([np.linalg.det(D[:, :j, :j]) for j in range(1, n + 1)], axis=1)
+            res = np.maximum(0.0, -dets)
+            aux = D
+        out = {"res": res, "lam": lam, "hs": hs, "L": L, "M": M, "Phi": Phi, "aux": aux,
+               "Ws": Ws}
+        self._cache[key] = out
+        self._order.append(key)
+        if len(self._order) > 2:
+            old = self._order.pop(0)
+            self._cache.pop(old, None)
+        self.seconds += time.perf_counter() - t0
+        return out
+
+    def residuals(self, theta) -> np.ndarray:
+        return self._evaluate(theta)["res"]
+
+    def loss(self, theta) -> float:
+        r = self._evaluate(theta)["res"].ravel()
         return 0.5 * float(r @ r)
 
-    def jac(self, theta):
-        key = theta.tobytes()
-        if key != self._key:
-            self.j_evals += 1
-            r, Jt = self.jac_map(theta, self.D)
-            self._res = np.array(r).ravel(order="F")
-            self._Jt = np.array(Jt)
-            self._key = key
-            self.last_res = self._res
-        return self._res, self._Jt
+    def satisfied(self, theta) -> np.ndarray:
+        """Mask of the points with ``λ_min(Ω) ≥ ε``."""
+        return self._evaluate(theta)["lam"] >= self.epsilon
 
-    def all_satisfied(self, theta) -> bool:
-        """Whether every residual is zero up to rounding (``≤ 1e-12``)."""
-        return bool(np.max(self.residuals(theta), initial=0.0) <= 1e-12)
+    def done(self, theta) -> bool:
+        """Whether every point has ``λ_min(Ω) ≥ 1.9 ε`` (the solve's stopping test)."""
+        return bool(np.all(self._evaluate(theta)["lam"] >= 0.95 * self.target))
 
-    def fraction_satisfied(self, res):
-        return float(np.mean(np.all(res.reshape(-1, self.n_res) <= 1e-12, axis=1)))
+    # ---- backward ----
+    def _output_gradients(self, ev):
+        """Rows of active residuals and ``∂r/∂(network outputs)`` at ``x`` and ``x+``."""
+        n, N = self.n, self.N
+        res = ev["res"]
+        pi, ri = np.nonzero(res > 0)  # row-major: point by point, residual by residual
+        R = pi.size
+        G = np.zeros((R, n, n))  # d residual / d Ω (symmetric)
+        if R:
+            if n == 1:
+                G[:, 0, 0] = -1.0
+            elif n == 2:
+                a, bb, c, s = (v[pi] for v in ev["aux"])
+                G[:, 0, 0] = -(0.5 - 0.25 * (a - c) / s)
+                G[:, 1, 1] = -(0.5 + 0.25 * (a - c) / s)
+                G[:, 0, 1] = G[:, 1, 0] = 0.5 * bb / s
+            else:
+                D = ev["aux"][pi]
+                for j in range(1, n + 1):
+                    sel = ri == j - 1
+                    if sel.any():
+                        G[sel, :j, :j] = -_cofactors(D[sel, :j, :j])
+        M, L, Phi = ev["M"], ev["L"], ev["Phi"]
+        Mn = M[N + pi]
+        Lx, Ln = L[pi], L[N + pi]
+        Ph = Phi[pi]
+        G_M = self.omb[pi] * G
+        G_Mn = -(Ph @ G @ np.swapaxes(Ph, 1, 2))
+        G_K = np.swapaxes(self.B[pi], 1, 2) @ (-2.0 * (Mn @ Ph @ G))
+        rows, cols = self.tril
+        delta = np.zeros((2 * R, rows.size + self.m * n))
+        delta[:R, :rows.size] = (2.0 * (G_M @ Lx))[:, rows, cols]
+        delta[:R, rows.size:] = G_K.reshape(R, -1)
+        delta[R:, :rows.size] = (2.0 * (G_Mn @ Ln))[:, rows, cols]
+        return pi, res[pi, ri], delta
+
+    def jacobian(self, theta):
+        """Active residuals ``r_a`` and their Jacobian ``J_a`` (rows, P)."""
+        ev = self._evaluate(theta)
+        if "J" in ev:
+            return ev["r_a"], ev["J"]
+        t0 = time.perf_counter()
+        self.jacobians += 1
+        N = self.N
+        pi, r_a, delta = self._output_gradients(ev)
+        R = pi.size
+        J = np.empty((R, self.P))
+        hs, Ws = ev["hs"], ev["Ws"]
+        for k in range(len(Ws) - 1, -1, -1):
+            w, b, a, o = self.layout[k]
+            hx, hn = hs[k][pi], hs[k][N + pi]
+            Jw = J[:, w:b].reshape(R, a, o)  # a view: W is stored column-major (o, a)
+            np.multiply(hx[:, :, None], delta[:R, None, :], out=Jw)
+            Jw += hn[:, :, None] * delta[R:, None, :]
+            J[:, b:b + o] = delta[:R] + delta[R:]
+            if k > 0:
+                hcat = np.concatenate([hx, hn])
+                delta = (delta @ Ws[k][0]) * (1.0 - hcat * hcat)
+        ev["r_a"], ev["J"] = r_a, J
+        self.seconds += time.perf_counter() - t0
+        return r_a, J
+
+    def gradient(self, theta) -> np.ndarray:
+        """``∇ ½‖r‖² = J_aᵀ r_a`` by one backward pass (no Jacobian formed)."""
+        ev = self._evaluate(theta)
+        if "J" in ev:
+            return ev["J"].T @ ev["r_a"]
+        if "g" in ev:
+            return ev["g"]
+        t0 = time.perf_counter()
+        N = self.N
+        pi, r_a, delta = self._output_gradients(ev)
+        R = pi.size
+        delta *= np.concatenate([r_a, r_a])[:, None]
+        g = np.zeros(self.P)
+        hs, Ws = ev["hs"], ev["Ws"]
+        for k in range(len(Ws) - 1, -1, -1):
+            w, b, a, o = self.layout[k]
+            hcat = np.concatenate([hs[k][pi], hs[k][N + pi]])
+            g[w:b] = (hcat.T @ delta).ravel()
+            g[b:b + o] = delta.sum(axis=0)
+            if k > 0:
+                delta = (delta @ Ws[k][0]) * (1.0 - hcat * hcat)
+        del R
+        ev["g"] = g
+        self.seconds += time.perf_counter() - t0
+        return g
+
+
+def _cofactors(D):
+    """Cofactor matrices of a stack of square matrices (the gradient of ``det``)."""
+    j = D.shape[-1]
+    if j == 1:
+        return np.ones_like(D)
+    C = np.empty_like(D)
+    idx = np.arange(j)
+    for r in range(j):
+        for c in range(j):
+            sub = D[:, idx != r][:, :, idx != c]
+            C[:, r, c] = (-1.0) ** (r + c) * np.linalg.det(sub)
+    return C
 
 
 class _OracleCallback(ca.Callback):
@@ -343,6 +696,15 @@ class _OracleCallback(ca.Callback):
     def get_sparsity_out(self, i):
         return self._out[i]
 
+    def eval(self, arg):
+        if self.oracle.interrupted:
+            raise _Interrupted("training interrupted")
+        try:
+            return self._eval(arg)
+        except KeyboardInterrupt:
+            self.oracle.interrupted = True
+            raise _Interrupted("training interrupted") from None
+
 
 class _Loss(_OracleCallback):
     """``θ -> ½‖r(θ)‖²`` (the NLP's objective expression)."""
@@ -350,8 +712,8 @@ class _Loss(_OracleCallback):
     def __init__(self, oracle, P):
         super().__init__("loss", oracle, P, [ca.Sparsity.dense(P, 1)], [ca.Sparsity.dense(1, 1)])
 
-    def eval(self, arg):
-        return [self.oracle.loss(np.array(arg[0]).ravel())]
+    def _eval(self, arg):
+        return [self.oracle.loss(arg[0].full().ravel())]
 
     def has_jacobian(self):
         return True
@@ -369,56 +731,106 @@ class _LossJacobian(_OracleCallback):
         super().__init__("loss_jacobian", oracle, P, [ca.Sparsity.dense(P, 1)],
                          [ca.Sparsity.dense(1, P)])
 
-    def eval(self, arg):
-        res, Jt = self.oracle.jac(np.array(arg[0]).ravel())
-        return [ca.DM(Jt @ res).T]
+    def _eval(self, arg):
+        return [ca.DM(self.oracle.gradient(arg[0].full().ravel())).T]
 
 
 class _Gradient(_OracleCallback):
-    """``(θ, p) -> (f, ∇f)`` of the proximal loss, ``p = [θ_k; μ]``."""
+    """``θ -> (f, ∇f)``."""
 
-    def __init__(self, oracle, P, monitor):
-        self.monitor = monitor
+    def __init__(self, oracle, P):
         super().__init__("grad_f", oracle, P,
-                         [ca.Sparsity.dense(P, 1), ca.Sparsity.dense(P + 1, 1)],
+                         [ca.Sparsity.dense(P, 1), ca.Sparsity.dense(0, 1)],
                          [ca.Sparsity.dense(1, 1), ca.Sparsity.dense(P, 1)])
 
-    def eval(self, arg):
-        theta = np.array(arg[0]).ravel()
-        p = np.array(arg[1]).ravel()
-        res, Jt = self.oracle.jac(theta)
-        step = theta - p[:-1]
-        loss = 0.5 * float(res @ res)
-        self.monitor(loss, res)
-        return [loss + 0.5 * p[-1] * float(step @ step), Jt @ res + p[-1] * step]
+    def _eval(self, arg):
+        theta = arg[0].full().ravel()
+        return [self.oracle.loss(theta), self.oracle.gradient(theta)]
 
 
 class _Hessian(_OracleCallback):
-    """Gauss–Newton Hessian ``σ (J_aᵀ J_a + μ I)`` over the active residuals."""
+    """Gauss–Newton Hessian ``σ (J_aᵀ J_a + μ I)`` with a Levenberg–Marquardt ``μ``."""
 
-    def __init__(self, oracle, P):
+    def __init__(self, oracle, P, damping):
         super().__init__("hess_lag", oracle, P,
-                         [ca.Sparsity.dense(P, 1), ca.Sparsity.dense(P + 1, 1),
+                         [ca.Sparsity.dense(P, 1), ca.Sparsity.dense(0, 1),
                           ca.Sparsity.dense(1, 1), ca.Sparsity.dense(0, 1)],
                          [ca.Sparsity.upper(P)])
+        self.mu = float(damping)
+        self.last = None
+        r, c = np.tril_indices(P)
+        self.index = c + r * P  # upper triangle, column by column, of a Fortran array
+        self.diagonal = np.flatnonzero(r == c)
+        self.sparsity = ca.Sparsity.upper(P)
+
+    def _eval(self, arg):
+        theta = arg[0].full().ravel()
+        sigma = float(arg[2])
+        r, J = self.oracle.jacobian(theta)
+        f = 0.5 * float(r @ r)
+        if self.last is not None:
+            theta0, f0, g0, J0 = self.last
+            d = theta - theta0
+            Jd = J0 @ d
+            predicted = -(float(g0 @ d) + 0.5 * float(Jd @ Jd))
+            if predicted > 0:
+                rho = (f0 - f) / predicted
+                if rho > 0.75:
+                    self.mu = max(self.mu / 3.0, 1e-10)
+                elif rho < 0.25:
+                    self.mu = min(self.mu * 2.0, 1e6)
+        self.last = (theta, f, J.T @ r, J)
+        if J.shape[0]:
+            H = blas.dsyrk(1.0, J.T, trans=0, lower=0)
+            v = H.ravel(order="F")[self.index]
+        else:
+            v = np.zeros(self.index.size)
+        v[self.diagonal] += self.mu
+        return [ca.DM(self.sparsity, ca.DM((sigma * v).tolist()))]
+
+
+class _Iteration(ca.Callback):
+    """IPOPT's iteration callback: stops once every training point is satisfied."""
+
+    def __init__(self, oracle, P, monitor):
+        ca.Callback.__init__(self)
+        self.oracle, self.P, self.monitor = oracle, P, monitor
+        self.construct("iteration", {})
+
+    def get_n_in(self):
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self):
+        return 1
+
+    def get_name_in(self, i):
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i):
+        return "ret"
+
+    def get_sparsity_in(self, i):
+        name = ca.nlpsol_out(i)
+        if name == "f":
+            return ca.Sparsity.dense(1, 1)
+        if name in ("x", "lam_x"):
+            return ca.Sparsity.dense(self.P, 1)
+        return ca.Sparsity(0, 0)
 
     def eval(self, arg):
-        res, Jt = self.oracle.jac(np.array(arg[0]).ravel())
-        mu = float(arg[1][-1])
-        active = np.flatnonzero(res > 0)
-        Ja = Jt[:, active]
-        H = float(arg[2]) * (Ja @ Ja.T + mu * np.eye(self.P))
-        return [ca.DM(ca.Sparsity.upper(self.P), _upper_nonzeros(H))]
-
-
-def _upper_nonzeros(H):
-    """Nonzeros of the upper triangle of ``H`` in CasADi's column-major order.
-
-    Column ``j`` holds rows ``0..j``; NumPy's lower-triangle indices ``(i, j)``,
-    row-major, visit exactly the transposed pattern in that order.
-    """
-    i, j = np.tril_indices(H.shape[0])
-    return H[j, i]
+        if self.oracle.interrupted:
+            return [1]
+        try:
+            theta = arg[0].full().ravel()
+            sat = self.oracle.satisfied(theta)
+            f = float(arg[1])
+            if np.isfinite(f) and (self.oracle.best is None or f < self.oracle.best[0]):
+                self.oracle.best = (f, theta.copy())
+            self.monitor(f, sat)
+            return [1 if self.oracle.done(theta) else 0]
+        except KeyboardInterrupt:
+            self.oracle.interrupted = True
+            return [1]
 
 
 @dataclass
@@ -428,6 +840,7 @@ class RoundLog:
     Attributes
     ----------
     round : int
+        Round number, from 1.
     points : int
         Training points in this round.
     iterations : int
@@ -437,17 +850,23 @@ class RoundLog:
     loss : float
         Final loss.
     fraction_satisfied : float
-        Fraction of training points with zero residual.
+        Fraction of training points with ``λ_min(Ω) ≥ ε``.
     status : str
-        IPOPT's return status.
+        IPOPT's return status (``"Satisfied"`` when no solve was needed).
     check_points : int
-        Random points checked after the solve.
+        Points checked after the solve.
     violations : int
-        Checked points violating the condition.
+        Checked points below ``β + beta_margin/2`` (the check passes at 0).
     worst_check_rate : float
-        Smallest margin ``rate − required`` found by the check.
+        Smallest margin ``rate − (β + beta_margin)`` found by the check.
     added : int
         Counterexamples added to the training set for the next round.
+    solve_seconds : float
+        Wall time of the IPOPT solve.
+    evaluation_seconds : float
+        Part of it spent in the batch forward and backward passes.
+    external_added : int
+        Points added from the ``counterexamples`` callable.
     """
 
     round: int
@@ -461,6 +880,9 @@ class RoundLog:
     violations: int
     worst_check_rate: float
     added: int
+    solve_seconds: float = 0.0
+    evaluation_seconds: float = 0.0
+    external_added: int = 0
 
 
 @dataclass
@@ -472,6 +894,7 @@ class TrainingResult:
     weights : ndarray
         Flat weight vector ``θ``.
     rounds : list of RoundLog
+        One log per round.
     seconds : float
         Total wall time.
     points : int
@@ -479,8 +902,12 @@ class TrainingResult:
     dropped : int
         Initial grid points dropped because ``x+`` leaves the state box.
     converged : bool
-        Whether the last check found no violation.
+        Whether the last check found no violation (and the ``counterexamples``
+        callable had nothing to add).
     settings : dict
+        The resolved settings.
+    state : dict
+        The final state (as given to ``checkpoint``).
     """
 
     weights: np.ndarray
@@ -490,6 +917,7 @@ class TrainingResult:
     dropped: int
     converged: bool
     settings: dict = field(default_factory=dict)
+    state: dict = field(default_factory=dict)
 
     @property
     def solver_status(self) -> str:
@@ -497,17 +925,21 @@ class TrainingResult:
         return self.rounds[-1].status if self.rounds else ""
 
 
-def _check_points(model: Model, s: TrainingSettings, rng) -> list:
-    """Points for the counterexample search, none of them on the held-out grid.
+def _check_sets(model: Model, s: TrainingSettings) -> list:
+    """Linearised points for the counterexample search, none on the held-out grid.
 
     Random points in the boxes, random points on their faces and corners (each
     coordinate snapped to a bound with probability 0.3: the hardest points of a
-    plant often lie there), and a lattice with ``2 k − 1`` points per direction
-    (the training nodes and the midpoints between them). For the robust
-    condition, the same for ``(x, u)`` (snapping with probability 0.5) with every
-    ordered pair of a ``(r̂, r)`` lattice of ``robust_r_count + 3`` points per
-    direction, which includes the parameter box's corners.
+    plant often lie there), a lattice with ``2 k − 1`` points per direction
+    (the training nodes and the midpoints between them) and the face points of
+    that lattice. For the robust condition, the same for ``(x, u)`` (snapping
+    with probability 0.5) with every ordered pair of a ``(r̂, r)`` lattice of
+    ``robust_r_count + 3`` points per direction, which includes the parameter
+    box's corners. All drawn from ``default_rng(seed)``, once; transitions
+    leaving the state box are left out.
     """
+    rng = np.random.default_rng(s.seed)
+
     def uniform(box, N, snap_probability=0.0):
         v = rng.uniform(box[:, 0], box[:, 1], (N, box.shape[0]))
         if snap_probability:
@@ -519,11 +951,15 @@ def _check_points(model: Model, s: TrainingSettings, rng) -> list:
     N = s.check_points
     xb, ub, rb = model.state_box, model.input_box, model.parameter_box
     lattice = grid_product(box_grid(xb, 2 * s.x_count - 1), box_grid(ub, 2 * s.u_count - 1),
-                       box_grid(rb, 2 * s.r_count - 1))
+                           box_grid(rb, 2 * s.r_count - 1))
     X = np.vstack([uniform(xb, N), uniform(xb, N, 0.3), lattice[0]])
     U = np.vstack([uniform(ub, N), uniform(ub, N, 0.3), lattice[1]])
     R = np.vstack([uniform(rb, N), uniform(rb, N, 0.3), lattice[2]])
-    parts = [(X, U, R, R, s.beta + s.beta_margin)]
+    beta = s.beta + s.beta_margin
+    sets = [points_data(model, X, U, R, R, beta)[0]]
+    if s.face_points:
+        Xl, Rl = grid_product(box_grid(xb, 2 * s.x_count - 1), box_grid(rb, 2 * s.r_count - 1))
+        sets.append(face_data(model, Xl, Rl, Rl, beta))
     if s.beta_relaxed is not None:
         Rg = box_grid(rb, s.robust_r_count + 3)
         pairs = [(a, b) for a in Rg for b in Rg if np.any(a != b)]
@@ -535,13 +971,134 @@ def _check_points(model: Model, s: TrainingSettings, rng) -> list:
                        + [np.tile(b, (len(XU[0]), 1)) for _, b in pairs])
         Rm = np.vstack([uniform(rb, N), uniform(rb, N, 0.5)]
                        + [np.tile(a, (len(XU[0]), 1)) for a, _ in pairs])
-        parts.append((Xr, Ur, Rp, Rm, s.beta_relaxed + s.beta_margin))
-    return parts
+        sets.append(points_data(model, Xr, Ur, Rp, Rm, s.beta_relaxed + s.beta_margin)[0])
+    return sets
+
+
+def _rates(batch, data: TrainingData, chunk: int = 200_000) -> np.ndarray:
+    """Contraction rate at linearised points (see :mod:`ccm_casadi.certificate`)."""
+    from .certificate import _rates_from
+
+    out = np.empty(len(data))
+    for s in range(0, len(data), chunk):
+        sl = slice(s, s + chunk)
+        M, K = batch(data.x[sl], data.r_metric[sl])
+        Mn, _ = batch(data.x_next[sl], data.r_metric[sl])
+        out[sl] = _rates_from(M, Mn, data.A[sl], data.B[sl], K)
+    return out
+
+
+def _take(data: TrainingData, idx) -> TrainingData:
+    return TrainingData(*[getattr(data, f)[idx] for f in TrainingData.FIELDS])
+
+
+def _refine(batch, check_sets, data: TrainingData, s: TrainingSettings) -> tuple:
+    """The check after a solve and the counterexamples it adds.
+
+    A check point *violates* when its rate is below ``β + beta_margin/2``;
+    when any does, the points below ``β + beta_margin`` (the training rate)
+    are added, at most ``add_per_round`` in all, split evenly over the check
+    sets, each set's worst first (margins rounded to 1e-9, ties by index).
+
+    Returns
+    -------
+    tuple
+        ``(data, added, violations, checked, worst margin, per-set summary)``.
+    """
+    found, n_checked, worst, violations, per_set = [], 0, np.inf, 0, []
+    for part in check_sets:
+        if not len(part):
+            continue
+        margin = _rates(batch, part) - part.beta
+        n_checked += margin.size
+        worst = min(worst, float(margin.min()))
+        v = int(np.sum(margin <= -0.5 * s.beta_margin))
+        per_set.append(f"{v}/{margin.size} ({margin.min():+.3f})")
+        violations += v
+        bad = np.flatnonzero(margin <= 0)
+        order = np.lexsort((bad, np.round(margin[bad], 9)))
+        found.append(_take(part, bad[order]))
+    added = 0
+    if violations:
+        per = max(1, s.add_per_round // max(1, sum(1 for f in found if len(f))))
+        for f in found:
+            if len(f):
+                more = _take(f, slice(0, per))
+                data = data.concat(more)
+                added += len(more)
+    return data, added, violations, n_checked, worst, per_set
+
+
+def _state(theta, data, round_index, dropped, rounds, s, converged, interrupted=False,
+           seconds=0.0) -> dict:
+    """The whole training state as a dict of plain NumPy arrays."""
+    state = {"format": np.array(STATE_FORMAT), "weights": np.array(theta, dtype=float),
+             "round": np.array(int(round_index)), "seed": np.array(int(s.seed)),
+             "rng_seed_sequence": np.array([int(s.seed)]), "mu": np.array(float(s.damping)),
+             "dropped": np.array(int(dropped)), "converged": np.array(int(converged)),
+             "interrupted": np.array(int(interrupted)), "seconds": np.array(float(seconds))}
+    for f in TrainingData.FIELDS:
+        state["data_" + f] = np.array(getattr(data, f))
+    for f in fields(RoundLog):
+        values = [getattr(r, f.name) for r in rounds]
+        state["log_" + f.name] = (np.array(values, dtype=str) if f.type in ("str", str)
+                                  else np.array(values, dtype=float))
+    return state
+
+
+def _from_state(state: dict, model: Model) -> tuple:
+    """``(theta, data, next round, dropped, rounds)`` from a state dict."""
+    if int(np.asarray(state["format"])) != STATE_FORMAT:
+        raise ValueError(f"training state of format {int(state['format'])}, "
+                         f"expected {STATE_FORMAT}")
+    data = TrainingData(*[np.array(state["data_" + f], dtype=float)
+                          for f in TrainingData.FIELDS])
+    rounds = []
+    logs = {f.name: np.atleast_1d(np.asarray(state["log_" + f.name])) for f in fields(RoundLog)}
+    for i in range(len(logs["round"])):
+        kw = {}
+        for f in fields(RoundLog):
+            v = logs[f.name][i]
+            kw[f.name] = (str(v) if f.type in ("str", str) else
+                          int(v) if f.type in ("int", int) else float(v))
+        rounds.append(RoundLog(**kw))
+    return (np.array(state["weights"], dtype=float), data, int(np.asarray(state["round"])),
+            int(np.asarray(state["dropped"])), rounds)
+
+
+def _positional_arity(fn) -> int:
+    """Number of required positional parameters of a callable (2 for old checkpoints)."""
+    try:
+        sig = inspect.signature(fn)
+    except (TypeError, ValueError):
+        return 1
+    kinds = (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+    return sum(1 for p in sig.parameters.values()
+               if p.kind in kinds and p.default is inspect.Parameter.empty)
+
+
+def _external_points(model: Model, rows, s: TrainingSettings) -> TrainingData:
+    """Training points from rows ``(x, u, r_plant, r_metric)`` of a counterexample callable."""
+    n, m, l = model.n, model.m, model.l
+    rows = np.asarray(rows, dtype=float)
+    if rows.size == 0:
+        return _empty_data(model)
+    rows = np.atleast_2d(rows)
+    if rows.shape[1] != n + m + 2 * l:
+        raise ValueError(f"counterexamples must have {n + m + 2 * l} columns "
+                         f"(x, u, r_plant, r_metric), got {rows.shape[1]}")
+    X, U = rows[:, :n], rows[:, n:n + m]
+    Rp, Rm = rows[:, n + m:n + m + l], rows[:, n + m + l:]
+    nominal = np.all(Rm == Rp, axis=1)
+    relaxed = s.beta if s.beta_relaxed is None else s.beta_relaxed
+    beta = np.where(nominal, s.beta, relaxed) + s.beta_margin
+    return points_data(model, X, U, Rp, Rm, beta)[0]
 
 
 def train(model: Model, network: MetricNetwork, settings: TrainingSettings,
           initial_weights=None, progress: Callable[[str], None] | None = None,
-          checkpoint: Callable[[np.ndarray, list], None] | None = None) -> TrainingResult:
+          checkpoint: Callable | None = None, counterexamples: Callable | None = None,
+          initial_state: dict | None = None) -> TrainingResult:
     """Learn ``(M, K)`` by IPOPT with counterexample-guided refinement.
 
     Parameters
@@ -551,117 +1108,173 @@ def train(model: Model, network: MetricNetwork, settings: TrainingSettings,
     network : MetricNetwork
         Architecture of the metric network.
     settings : TrainingSettings
-        Rates, grid, budget and seed.
+        Rates, grid, budget and seed (``None`` sizes are derived from the model).
     initial_weights : array_like, optional
-        Start from these weights (e.g. a checkpoint) instead of a seeded
-        initialisation.
+        Start from these weights instead of a seeded initialisation (the
+        training set is rebuilt from the settings).
     progress : callable, optional
         Called with a line of text about every two seconds and after each
-        round (iteration, loss, fraction of training points satisfied).
+        round (iteration, loss, fraction of training points satisfied), and
+        with a line starting ``warning:`` when a budget ends before the design
+        rate is met on the training or check points.
     checkpoint : callable, optional
-        Called as ``checkpoint(weights, rounds)`` after every round.
+        Called after every round (and once more when interrupted) with the whole
+        state: ``checkpoint(state)``, ``state`` a dict of plain NumPy arrays
+        (weights, every training-point array ``data_*``, the next ``round``,
+        ``seed``, ``rng_seed_sequence``, ``mu``, ``dropped``, the round logs
+        ``log_*``, ``converged``, ``interrupted``). A callable with two required
+        positional parameters is called the old way, ``checkpoint(weights,
+        rounds)``.
+    counterexamples : callable, optional
+        ``counterexamples(weights, round) -> ndarray`` of shape ``(k, n+m+2l)``,
+        called after each round's solve; rows ``(x, u, r_plant, r_metric)``
+        are added to the training set (rows with ``r_metric == r_plant`` at
+        ``β``, the others at ``β_ℓ``, both plus ``beta_margin``). Training
+        stops only when it returns an empty array and the check passes.
+    initial_state : dict, optional
+        A state given to ``checkpoint``; training continues from it and gives
+        the same weights, bit for bit, as the uninterrupted run.
 
     Returns
     -------
     TrainingResult
-    """
-    from .certificate import contraction_rates
 
-    s = settings
+    Raises
+    ------
+    KeyboardInterrupt
+        After a Ctrl-C, once the checkpoint of the current state is written.
+    """
+    s = settings.resolved(model)
     say = progress or (lambda line: None)
     t_start = time.perf_counter()
-    rng = np.random.default_rng(s.seed)
-    theta = (network.initial_weights(s.seed) if initial_weights is None
-             else np.asarray(initial_weights, dtype=float).copy())
-    data, dropped = grid_data(model, s)
+    if initial_state is not None:
+        theta, data, k0, dropped, rounds = _from_state(initial_state, model)
+        t_start -= float(np.asarray(initial_state.get("seconds", 0.0)))
+    else:
+        theta = (network.initial_weights(s.seed) if initial_weights is None
+                 else np.asarray(initial_weights, dtype=float).copy())
+        data, dropped = grid_data(model, s)
+        if s.face_points:
+            data = data.concat(face_data(model, data.x, data.r_plant, data.r_metric,
+                                         data.beta))
+        k0, rounds = 0, []
     P = network.n_weights
-    th_sym, d_sym, res = _point_residual(network, model, s.epsilon)
-    opts = _jit_options() if s.jit else {}
-    residual = ca.Function("residual", [th_sym, d_sym], [res], opts)
-    jacobian = ca.Function("residual_jacobian", [th_sym, d_sym],
-                           [res, ca.jacobian(res, th_sym).T], opts)
-    rounds = []
-    converged = False
-    check_sets = _check_points(model, s, rng)
-    for k in range(s.rounds):
-        t_round = time.perf_counter()
-        oracle = _LossOracle(residual, jacobian, data.packed())
-        state = {"last": time.perf_counter(), "iter": 0}
+    if theta.shape != (P,):
+        raise ValueError(f"weights of shape {theta.shape}, the network has {P}")
+    old_style = checkpoint is not None and _positional_arity(checkpoint) >= 2
 
-        def monitor(f, r, state=state, oracle=oracle, k=k):
-            state["iter"] += 1
-            now = time.perf_counter()
-            if now - state["last"] >= 2.0:
-                state["last"] = now
-                say(f"  round {k + 1} iter {state['iter']:4d}  loss {f:.3e}  "
-                    f"satisfied {100 * oracle.fraction_satisfied(r):6.2f}%  "
-                    f"({now - t_start:.0f} s)")
+    def save(k_next, converged, interrupted=False):
+        if checkpoint is None:
+            return None
+        state = _state(theta, data, k_next, dropped, rounds, s, converged, interrupted,
+                       time.perf_counter() - t_start)
+        if old_style:
+            checkpoint(np.array(theta), rounds)
+        else:
+            checkpoint(state)
+        return state
 
-        cbs = (_Loss(oracle, P), _Gradient(oracle, P, monitor), _Hessian(oracle, P))
-        x, p = ca.MX.sym("theta", P), ca.MX.sym("p", P + 1)
-        prox = cbs[0](x) + 0.5 * p[P] * ca.sumsqr(x - p[:P])
-        solver = ca.nlpsol("training", "ipopt", {"x": x, "p": p, "f": prox}, {
-            "grad_f": cbs[1], "hess_lag": cbs[2], "print_time": False,
-            "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": s.inner_iter,
-            "ipopt.tol": 1e-14, "ipopt.acceptable_iter": 0, "error_on_fail": False})
-        loss = oracle.loss(theta)
-        mu = s.damping
-        iterations, status = 0, "Solve_Succeeded"
-        for _ in range(s.max_iter):
-            if oracle.all_satisfied(theta):
-                break
-            sol = solver(x0=theta, p=np.append(theta, mu))
-            trial = np.array(sol["x"]).ravel()
-            trial_loss = oracle.loss(trial)
-            iterations += int(solver.stats()["iter_count"])
-            status = str(solver.stats()["return_status"])
-            if np.isfinite(trial_loss) and trial_loss < loss:
-                theta, loss, mu = trial, trial_loss, max(mu / 3.0, 1e-9)
-            else:
-                mu *= 4.0
-                if mu > 1e8:
-                    break
-        stats = {"iter_count": iterations, "return_status": status}
-        res_final = oracle.residuals(theta)
-        loss = 0.5 * float(res_final @ res_final)
-        frac = oracle.fraction_satisfied(res_final)
-        # counterexample search on random points training never saw
-        batch = network.batch(theta)
-        found = []
-        n_checked = 0
-        worst = np.inf
-        for X, U, Rp, Rm, beta in check_sets:
-            inside = successor_inside(model, X, U, Rp)
-            Xi, Ui, Rpi, Rmi = X[inside], U[inside], Rp[inside], Rm[inside]
-            n_checked += Xi.shape[0]
-            margin = contraction_rates(batch, model, Xi, Ui, Rpi, Rmi) - beta
-            worst = min(worst, float(margin.min()))
-            bad = np.flatnonzero(margin <= 0)
-            bad = bad[np.argsort(margin[bad])]
-            found.append((Xi[bad], Ui[bad], Rpi[bad], Rmi[bad], beta))
-        violations = sum(f[0].shape[0] for f in found)
-        added = 0
-        if violations:
-            per = max(1, s.add_per_round // len(found))
-            for X, U, Rp, Rm, beta in found:
-                if X.shape[0]:
-                    more, _ = points_data(model, X[:per], U[:per], Rp[:per], Rm[:per], beta)
-                    data = data.concat(more)
-                    added += len(more)
-        log = RoundLog(round=k + 1, points=len(oracle.D.T), iterations=int(stats["iter_count"]),
-                       seconds=time.perf_counter() - t_round, loss=loss,
-                       fraction_satisfied=frac, status=str(stats["return_status"]),
-                       check_points=n_checked, violations=violations,
-                       worst_check_rate=worst, added=added)
-        rounds.append(log)
-        if checkpoint is not None:
-            checkpoint(theta, rounds)
-        say(f"round {k + 1}: {log.points} points, {log.iterations} iterations, loss {loss:.2e}, "
-            f"{100 * frac:.2f}% satisfied, check {violations}/{n_checked} violations "
-            f"(worst margin {worst:+.4f}), {log.seconds:.1f} s [{log.status}]")
-        if violations == 0:
-            converged = True
-            break
+    check_sets = _check_sets(model, s)
+    converged = bool(rounds) and bool(initial_state is not None
+                                      and int(np.asarray(initial_state.get("converged", 0))))
+    k = k0
+    interrupt_saved = [False]
+    flag = _InterruptFlag().__enter__()
+    try:
+        while not converged and k < s.rounds:
+            t_round = time.perf_counter()
+            oracle = _BatchLoss(network, data, s.epsilon, flag)
+            ticker = {"last": time.perf_counter(), "iter": 0}
+
+            def monitor(f, sat, ticker=ticker, k=k):
+                ticker["iter"] += 1
+                now = time.perf_counter()
+                if now - ticker["last"] >= 2.0:
+                    ticker["last"] = now
+                    say(f"  round {k + 1} iter {ticker['iter']:4d}  loss {f:.3e}  "
+                        f"satisfied {100 * sat.mean():6.2f}%  ({now - t_start:.0f} s)")
+
+            iterations, status, calls = 0, "Satisfied", ""
+            t_solve = time.perf_counter()
+            if not oracle.done(theta):
+                x = ca.MX.sym("theta", P)
+                loss_cb = _Loss(oracle, P)
+                grad_cb = _Gradient(oracle, P)
+                iter_cb = _Iteration(oracle, P, monitor)
+                opts = {"grad_f": grad_cb, "iteration_callback": iter_cb,
+                        "print_time": False, "eval_errors_fatal": True,
+                        "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": s.max_iter,
+                        "ipopt.tol": 1e-12, "ipopt.acceptable_iter": 0, "error_on_fail": False}
+                if s.hessian == "limited-memory":
+                    opts["ipopt.hessian_approximation"] = "limited-memory"
+                else:
+                    opts["hess_lag"] = _Hessian(oracle, P, s.damping)
+                solver = ca.nlpsol("training", "ipopt", {"x": x, "f": loss_cb(x)}, opts)
+                sol = solver(x0=theta)
+                stats = solver.stats()
+                iterations = int(stats.get("iter_count", 0))
+                calls = (f"f {stats.get('n_call_nlp_f', 0)}, "
+                         f"grad {stats.get('n_call_nlp_grad_f', 0)}, "
+                         f"hess {stats.get('n_call_nlp_hess_l', 0)}")
+                status = str(stats.get("return_status", "unknown"))
+                trial = np.array(sol["x"]).ravel()
+                if oracle.best is not None and not (
+                        np.all(np.isfinite(trial)) and oracle.loss(trial) <= oracle.best[0]):
+                    trial = oracle.best[1]  # e.g. after IPOPT's L-BFGS diverged
+                if oracle.interrupted:
+                    if np.all(np.isfinite(trial)):
+                        theta = trial
+                    interrupt_saved[0] = True
+                    save(k, False, interrupted=True)
+                    raise KeyboardInterrupt
+                if np.all(np.isfinite(trial)) and oracle.loss(trial) <= oracle.loss(theta):
+                    theta = trial
+            solve_s = time.perf_counter() - t_solve
+            res = oracle.residuals(theta).ravel()
+            loss = 0.5 * float(res @ res)
+            sat = oracle.satisfied(theta)
+            frac = float(sat.mean()) if sat.size else 1.0
+            if not sat.all():
+                say(f"warning: round {k + 1} ended ({status}, {iterations} iterations) with "
+                    f"{int((~sat).sum())} of {sat.size} training points below the design "
+                    f"rate's margin")
+            # counterexample search on points training never saw
+            data, added, violations, n_checked, worst, per_set = _refine(
+                network.batch(theta), check_sets, data, s)
+            external = 0
+            if counterexamples is not None:
+                more = _external_points(model, counterexamples(np.array(theta), k + 1), s)
+                data = data.concat(more)
+                external = len(more)
+            log = RoundLog(round=k + 1, points=oracle.N, iterations=iterations,
+                           seconds=time.perf_counter() - t_round, loss=loss,
+                           fraction_satisfied=frac, status=status, check_points=n_checked,
+                           violations=violations, worst_check_rate=worst, added=added,
+                           solve_seconds=solve_s, evaluation_seconds=oracle.seconds,
+                           external_added=external)
+            rounds.append(log)
+            converged = violations == 0 and external == 0 and bool(sat.all())
+            k += 1
+            say(f"round {k}: {log.points} points, {log.iterations} iterations, loss {loss:.2e}, "
+                f"{100 * frac:.2f}% satisfied, check {violations}/{n_checked} violations "
+                f"(worst margin {worst:+.4f}), {external} external points, "
+                f"{log.seconds:.1f} s (solve {solve_s:.1f} s, {calls}) [{log.status}]; "
+                f"by check set: {', '.join(per_set)}")
+            save(k, converged)
+            if flag.set:
+                raise KeyboardInterrupt
+    except KeyboardInterrupt:
+        if not interrupt_saved[0]:
+            interrupt_saved[0] = True
+            save(k, False, interrupted=True)
+        raise
+    finally:
+        flag.__exit__(None, None, None)
+    if not converged:
+        say(f"warning: the budget of {s.rounds} rounds ended before the design rate "
+            f"β = {s.beta} (+{s.beta_margin} margin) was met on the training and check points")
+    final = _state(theta, data, k, dropped, rounds, s, converged,
+                   seconds=time.perf_counter() - t_start)
     return TrainingResult(weights=theta, rounds=rounds, seconds=time.perf_counter() - t_start,
-                          points=rounds[-1].points, dropped=dropped, converged=converged,
-                          settings=asdict(s))
+                          points=rounds[-1].points if rounds else len(data), dropped=dropped,
+                          converged=converged, settings=asdict(s), state=final)

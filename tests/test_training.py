@@ -1,8 +1,12 @@
-"""Tests of the offline training (ccm_casadi.training) on a small CSTR problem."""
+"""Tests of the offline training (ccm_casadi.training) on small CSTR and 3-state problems."""
 
+import os
+import signal
+import threading
 from dataclasses import replace
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 import pytest
 
@@ -13,23 +17,44 @@ from ccm_casadi.certificate import (
     linearise_batch,
     successor_inside,
 )
-from ccm_casadi.model import load_model
+from ccm_casadi.model import Model, load_model
 from ccm_casadi.network import MetricNetwork
-from ccm_casadi.training import TrainingSettings, grid_data, points_data, train
+from ccm_casadi.training import (
+    TrainingSettings,
+    _BatchLoss,
+    face_data,
+    grid_data,
+    points_data,
+    train,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
 # a coarse grid and a modest rate: a constant metric reaches about 0.21 on this box,
 # so a small network can be certified at 0.15 within a few rounds
 SETTINGS = TrainingSettings(beta=0.15, beta_margin=0.01, x_count=4, u_count=2, r_count=2,
-                            rounds=6, max_iter=60, check_points=10_000, add_per_round=300,
+                            rounds=6, max_iter=150, check_points=10_000, add_per_round=300,
                             seed=3)
 HIDDEN = (8, 8)
+
+
+def three_state(x, r):
+    """A small 3-state plant (input enters the last two states)."""
+    f = ca.vertcat(0.8 * x[0] + 0.1 * x[1],
+                   0.7 * x[1] + 0.1 * r[0] * ca.sin(x[0]) + 0.05 * x[2],
+                   0.9 * x[2] - 0.1 * x[0] * x[1])
+    return f, ca.vertcat(0, 0.1, 0.2)
 
 
 @pytest.fixture(scope="module")
 def cstr():
     return load_model(ROOT / "problems" / "cstr.py")
+
+
+@pytest.fixture(scope="module")
+def plant3():
+    return Model(dynamics=three_state, state_box=[[-1, 1], [-1, 1], [-1, 1]],
+                 input_box=[[-1, 1]], parameter_box=[[0.5, 1.5]], dt=1.0, name="three")
 
 
 @pytest.fixture(scope="module")
@@ -39,29 +64,83 @@ def network(cstr):
 
 @pytest.fixture(scope="module")
 def trained(cstr, network):
-    lines, checkpoints = [], []
-    result = train(cstr, network, SETTINGS, progress=lines.append,
-                   checkpoint=lambda w, rounds: checkpoints.append((w.copy(), len(rounds))))
-    return result, lines, checkpoints
+    lines, states = [], []
+    result = train(cstr, network, SETTINGS, progress=lines.append, checkpoint=states.append)
+    return result, lines, states
+
+
+def _per_point_reference(network, model, data, theta, target):
+    """Residuals and Jacobian of the paper's loss from CasADi's symbolic network."""
+    n, m, l = model.n, model.m, model.l
+    th = ca.SX.sym("theta", network.n_weights)
+    rows = []
+    for i in range(len(data)):
+        M, K = network.symbolic(th, ca.DM(data.x[i]), ca.DM(data.r_metric[i]))
+        Mn, _ = network.symbolic(th, ca.DM(data.x_next[i]), ca.DM(data.r_metric[i]))
+        Phi = ca.DM(data.A[i]) + ca.mtimes(ca.DM(data.B[i]), K)
+        Om = (1 - data.beta[i]) * M - ca.mtimes([Phi.T, Mn, Phi])
+        if n == 2:
+            a, b, c = Om[0, 0], Om[0, 1], Om[1, 1]
+            lam = 0.5 * (a + c) - ca.sqrt(0.25 * (a - c) ** 2 + b ** 2 + 1e-12)
+            rows.append(ca.fmax(0, target - lam))
+        else:
+            D = Om - target * ca.SX.eye(n)
+            rows += [ca.fmax(0, -ca.det(D[:j, :j])) for j in range(1, n + 1)]
+    r = ca.vertcat(*rows)
+    f = ca.Function("f", [th], [r, ca.jacobian(r, th)])
+    res, J = f(theta)
+    del m, l
+    return np.array(res).ravel(), np.array(J)
+
+
+@pytest.mark.parametrize("which", ["cstr", "plant3"])
+def test_batch_jacobian_matches_casadi(which, cstr, plant3):
+    model = {"cstr": cstr, "plant3": plant3}[which]
+    net = MetricNetwork.for_model(model, hidden_layers=(5, 4))
+    s = TrainingSettings(beta=0.2, beta_relaxed=0.1, x_count=2, u_count=2, r_count=2,
+                         robust_x_count=2)
+    data, _ = grid_data(model, s)
+    theta = net.initial_weights(1) + 0.3 * np.random.default_rng(0).normal(size=net.n_weights)
+    oracle = _BatchLoss(net, data, 1e-3)
+    res_ref, J_ref = _per_point_reference(net, model, data, theta, 2e-3)
+    np.testing.assert_allclose(oracle.residuals(theta).ravel(), res_ref, atol=1e-12)
+    active = res_ref > 0
+    assert 0 < active.sum()
+    r_a, J = oracle.jacobian(theta)
+    np.testing.assert_allclose(r_a, res_ref[active], atol=1e-12)
+    np.testing.assert_allclose(J, J_ref[active], atol=1e-10)
+    fresh = _BatchLoss(net, data, 1e-3)  # the gradient-only pass
+    np.testing.assert_allclose(fresh.gradient(theta), J_ref.T @ res_ref, atol=1e-10)
 
 
 def test_small_training_reaches_zero_loss(cstr, trained):
-    result, lines, checkpoints = trained
+    result, lines, states = trained
     last = result.rounds[-1]
     assert result.converged, [(r.loss, r.violations) for r in result.rounds]
     assert len(result.rounds) <= SETTINGS.rounds
-    assert last.fraction_satisfied == 1.0 and last.loss <= 1e-20
-    assert last.violations == 0 and last.worst_check_rate > 0
+    assert last.fraction_satisfied == 1.0 and last.violations == 0
+    assert last.worst_check_rate > -0.5 * SETTINGS.beta_margin
     assert result.points == last.points >= len(grid_data(cstr, SETTINGS)[0])
     # every point of the initial grid satisfies the condition at the training rate
     data, _ = grid_data(cstr, SETTINGS)
     rates = contraction_rates(MetricNetwork.for_model(cstr, HIDDEN).batch(result.weights), cstr,
                               data.x, data.u, data.r_plant, data.r_metric)
-    assert rates.min() >= SETTINGS.beta + SETTINGS.beta_margin - 1e-9
-    # progress after every round and a checkpoint of the weights after every round
+    assert rates.min() >= SETTINGS.beta + SETTINGS.beta_margin
+    # progress after every round and a checkpoint of the whole state after every round
     assert sum(line.startswith("round ") for line in lines) == len(result.rounds)
-    assert [k for _, k in checkpoints] == list(range(1, len(result.rounds) + 1))
-    np.testing.assert_array_equal(checkpoints[-1][0], result.weights)
+    assert [int(st["round"]) for st in states] == list(range(1, len(result.rounds) + 1))
+    np.testing.assert_array_equal(states[-1]["weights"], result.weights)
+    for value in states[-1].values():
+        assert isinstance(value, np.ndarray) and value.dtype != object
+
+
+def test_old_style_checkpoint_still_called(cstr, network, trained):
+    result, _, _ = trained
+    calls = []
+    train(cstr, network, SETTINGS, initial_weights=result.weights,
+          checkpoint=lambda w, rounds: calls.append((w.copy(), len(rounds))))
+    assert [k for _, k in calls] == [1]
+    np.testing.assert_array_equal(calls[0][0], result.weights)
 
 
 def test_certificate_holds_on_points_training_never_saw(cstr, network, trained):
@@ -90,12 +169,115 @@ def test_same_seed_gives_the_same_weights(cstr, network, trained):
     assert [r.points for r in again.rounds] == [r.points for r in result.rounds]
 
 
+def test_insensitive_to_rounding_of_the_start(cstr, network, trained):
+    """A relative change of 1e-15 in the initial weights changes no decision."""
+    result, _, _ = trained
+    start = network.initial_weights(SETTINGS.seed)
+    again = train(cstr, network, SETTINGS, initial_weights=start * (1 + 1e-15))
+    assert [r.points for r in again.rounds] == [r.points for r in result.rounds]
+    assert [r.added for r in again.rounds] == [r.added for r in result.rounds]
+    assert again.converged
+    np.testing.assert_allclose(again.weights, result.weights, rtol=0, atol=1e-6)
+
+
 def test_resuming_from_trained_weights_needs_no_work(cstr, network, trained):
     result, _, _ = trained
     resumed = train(cstr, network, SETTINGS, initial_weights=result.weights)
     assert resumed.converged and len(resumed.rounds) == 1
     assert resumed.rounds[0].iterations == 0
     np.testing.assert_array_equal(resumed.weights, result.weights)
+
+
+def test_resuming_from_a_state_is_bit_identical(cstr, network, trained):
+    result, _, states = trained
+    assert len(states) >= 2, "the small problem should need at least two rounds"
+    resumed = train(cstr, network, SETTINGS, initial_state=states[0])
+    np.testing.assert_array_equal(resumed.weights, result.weights)
+    assert [r.points for r in resumed.rounds] == [r.points for r in result.rounds]
+    assert resumed.converged
+    # a converged state needs nothing more
+    done = train(cstr, network, SETTINGS, initial_state=states[-1])
+    assert len(done.rounds) == len(result.rounds)
+    np.testing.assert_array_equal(done.weights, result.weights)
+
+
+def test_ctrl_c_stops_training_and_writes_a_checkpoint(cstr, network):
+    states = []
+    s = replace(SETTINGS, max_iter=100_000, rounds=50)
+    timer = threading.Timer(1.0, lambda: os.kill(os.getpid(), signal.SIGINT))
+    timer.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            # hard enough that it cannot finish in a second: many points, a high rate
+            train(cstr, MetricNetwork.for_model(cstr, hidden_layers=(16, 16)),
+                  replace(s, beta=0.3, x_count=7, u_count=3, r_count=3),
+                  checkpoint=states.append)
+    finally:
+        timer.cancel()
+    assert states and int(states[-1]["interrupted"]) == 1
+    assert np.all(np.isfinite(states[-1]["weights"]))
+
+
+def test_counterexamples_hook_adds_points(cstr, network):
+    calls = []
+    extra = np.array([[0.5, 0.3, 0.2, 1.25, 1.375, 1.25, 1.375],     # nominal
+                      [0.6, 0.4, -0.1, 1.25, 1.375, 2.0, 2.0]])      # cross-parameter
+    s = replace(SETTINGS, beta_relaxed=0.1)
+
+    def hook(weights, k):
+        calls.append(k)
+        return extra if k == 1 else np.zeros((0, 7))
+
+    result = train(cstr, network, s, counterexamples=hook)
+    assert calls[:2] == [1, 2] and result.converged
+    assert result.rounds[0].external_added == 2
+    data = result.state
+    x = data["data_x"]
+    i = [int(np.flatnonzero(np.all(x == row[:2], axis=1))[0]) for row in extra]
+    np.testing.assert_allclose(data["data_beta"][i], [s.beta + s.beta_margin,
+                                                       s.beta_relaxed + s.beta_margin])
+
+
+def test_defaults_derive_from_the_model_and_budget_warns(cstr, plant3):
+    s = TrainingSettings(beta=0.2, beta_relaxed=0.15).resolved(cstr)
+    for name in ("x_count", "u_count", "r_count", "robust_r_count", "robust_x_count",
+                 "rounds", "max_iter", "check_points", "add_per_round"):
+        assert isinstance(getattr(s, name), int) and getattr(s, name) > 0, name
+    s3 = TrainingSettings(beta=0.2).resolved(plant3)
+    assert 3 <= s3.x_count <= 9 and s3.x_count ** 3 * 9 <= 4000
+    lines = []
+    net = MetricNetwork.for_model(cstr, hidden_layers=(4,))
+    result = train(cstr, net, replace(SETTINGS, beta=0.5, rounds=1, max_iter=5),
+                   progress=lines.append)
+    assert not result.converged
+    assert any(line.startswith("warning:") and "budget" in line for line in lines)
+
+
+def test_three_state_plant_uses_the_minors(plant3):
+    net = MetricNetwork.for_model(plant3, hidden_layers=(6,))
+    s = TrainingSettings(beta=0.05, x_count=3, u_count=2, r_count=2, rounds=3, max_iter=100,
+                         check_points=2000, add_per_round=200, seed=1)
+    data, _ = grid_data(plant3, s)
+    oracle = _BatchLoss(net, data, s.epsilon)
+    assert oracle.residuals(net.initial_weights(1)).shape == (len(data), 3)
+    result = train(plant3, net, s)
+    assert result.rounds[0].fraction_satisfied == 1.0
+    assert result.rounds[0].iterations > 0
+
+
+def test_face_points_put_the_successor_on_the_box(cstr):
+    X = np.array([[0.5, 0.2], [0.9, 1.0], [0.2, -0.1]])
+    R = np.tile([1.25, 1.375], (3, 1))
+    data = face_data(cstr, X, R, R, 0.2)
+    assert len(data) > 0
+    box = cstr.state_box
+    on_face = np.isclose(data.x_next[:, 1:2], box[1]).any(axis=1)
+    assert on_face.all()  # only x2 is actuated in the CSTR
+    assert np.all((data.u >= -1) & (data.u <= 1))
+    xn, A, B = linearise_batch(cstr, data.x, data.u, data.r_plant)
+    np.testing.assert_allclose(xn, data.x_next, atol=1e-12)
+    assert np.all((data.x_next >= box[:, 0]) & (data.x_next <= box[:, 1]))
+    np.testing.assert_array_equal(data.A, A)
 
 
 def test_points_data_drops_transitions_leaving_the_box(cstr):
