@@ -27,22 +27,29 @@ Evaluation
     Residuals, the Jacobian of the active residuals and the gradient come from
     one vectorised NumPy forward and backward pass of the ``tanh`` MLP over
     all points at once (both Siamese evaluations stacked), written straight
-    into preallocated arrays; the last two weight vectors evaluated are
-    cached, so IPOPT's repeated requests at the same ``θ`` cost nothing.
-    Measured on the paper example (2 cores, ~8 000 points): a forward pass
-    ≈ 3 ms, the Jacobian of the active residuals ≈ 15–40 ms, against 76 ms and
-    64 ms (plus 9 s of CasADi-to-NumPy copies per round) for the per-point
-    CasADi ``Function.map`` it replaces.
+    into preallocated arrays (no CasADi-to-NumPy copies); the last two weight
+    vectors evaluated are cached, so IPOPT's repeated requests at the same
+    ``θ`` cost nothing. Measured on the paper example (2 shared cores): a
+    forward pass over 5 751 points ≈ 7–9 ms and the Jacobian of the active
+    residuals ≈ 38 ms, against 76 ms per residual call and 64 ms per Jacobian
+    call (plus 9 s of matrix copies per round) for the per-point CasADi
+    ``Function.map`` this replaces; round 1 went from 62–65 s (2 592 points,
+    71 IPOPT iterations) to 9 s of solve (5 751 points with the face points,
+    31 iterations).
 
 Solver
-    One IPOPT solve per round minimises the loss over the flat weight vector.
-    Its Hessian is the Gauss–Newton matrix ``σ (J_aᵀ J_a + μ I)`` of the active
-    residuals (upper triangle by BLAS ``dsyrk``, handed over as the nonzeros of
-    CasADi's upper-triangular sparsity with one copy). ``μ`` is a
-    Levenberg–Marquardt damping updated inside the Hessian callback from the
-    ratio of actual to predicted decrease of the last step, so that IPOPT's
-    steps stay short while few residuals are active. An iteration callback
-    stops the solve as soon as every training point is satisfied.
+    One IPOPT solve per round (``hessian="gauss-newton"``, the default)
+    minimises the loss over the flat weight vector. Its Hessian is the
+    Gauss–Newton matrix ``σ (J_aᵀ J_a + μ I)`` of the active residuals (upper
+    triangle by BLAS ``dsyrk``, handed over as the nonzeros of CasADi's
+    upper-triangular sparsity with one copy). ``μ`` is a Levenberg–Marquardt
+    damping updated inside the Hessian callback from the ratio of actual to
+    predicted decrease of the last step, so that IPOPT's steps stay short while
+    few residuals are active. An iteration callback stops the solve as soon as
+    every training point has ``λ_min(Ω) ≥ 1.9 ε`` and keeps the best iterate.
+    ``hessian="limited-memory"`` uses IPOPT's L-BFGS instead and
+    ``hessian="proximal"`` the older outer loop of short proximal IPOPT solves;
+    both were measured slower on the paper example.
 
 Refinement
     After each solve a check on points that training never saw (random points,
@@ -58,8 +65,8 @@ Insensitivity to rounding
     A result must not depend on the last bits of a floating-point sum (the same
     seed elsewhere once differed by 1e-28 in the loss after round 1 and gave a
     much worse pair after round 2). So every decision is taken against a
-    tolerance far above rounding: a solve stops at ``λ_min(Ω) ≥ ε`` on every
-    point (hinge target ``2ε``), never at a loss of 1e-28; the check passes
+    tolerance far above rounding: a solve stops at ``λ_min(Ω) ≥ 1.9 ε`` on
+    every point (hinge target ``2ε``), never at a loss of 1e-28; the check passes
     when every check point has a rate above ``β + beta_margin/2`` while the
     points added are those below ``β + beta_margin`` (hysteresis); the
     counterexamples are ranked by their margin rounded to 1e-9 with ties broken
@@ -75,9 +82,13 @@ Robustness (Proposition 1)
     cross-parameter condition.
 
 Interruption and resumption
-    A first Ctrl-C inside IPOPT's callbacks (where CasADi would turn it into an
-    evaluation failure) sets a flag and stops the solve; ``train`` then writes
-    a checkpoint and raises ``KeyboardInterrupt``. After every round the
+    IPOPT's Python callbacks would swallow a ``KeyboardInterrupt`` (CasADi
+    turns it into an evaluation failure). So while ``train`` runs in the main
+    thread the first Ctrl-C only sets a flag (a ``KeyboardInterrupt`` caught in
+    a callback does the same elsewhere); the next callback raises a failure
+    CasADi reports to IPOPT (``eval_errors_fatal``) and the iteration callback
+    asks IPOPT to stop; ``train`` then writes a checkpoint and raises
+    ``KeyboardInterrupt``. A second Ctrl-C raises at once. After every round the
     checkpoint receives the whole state (:func:`train`, ``checkpoint``) and
     ``train(..., initial_state=state)`` continues from it with the same weights,
     bit for bit, as an uninterrupted run.
@@ -146,9 +157,9 @@ class TrainingSettings:
     rounds : int or None
         Budget of refinement rounds (the first solve counts as one).
     max_iter : int or None
-        IPOPT iterations per round.
+        IPOPT iterations per round (in all).
     inner_iter : int
-        Unused (kept so that old settings still load).
+        IPOPT iterations per proximal step (``hessian="proximal"`` only).
     damping : float
         Initial Levenberg–Marquardt damping ``μ`` of the Gauss–Newton Hessian.
     check_points : int or None
@@ -159,8 +170,10 @@ class TrainingSettings:
     face_points : bool
         Add the face points of :func:`face_data` to the training and check sets.
     hessian : str
-        ``"gauss-newton"`` (the damped Gauss–Newton matrix) or
-        ``"limited-memory"`` (IPOPT's L-BFGS).
+        ``"gauss-newton"`` (one IPOPT solve per round with the damped
+        Gauss–Newton matrix), ``"limited-memory"`` (IPOPT's L-BFGS) or
+        ``"proximal"`` (an outer Levenberg–Marquardt loop of ``inner_iter``-
+        iteration IPOPT solves).
     seed : int
         Seed of the weight initialisation and of the random check points.
     jit : bool
@@ -758,6 +771,7 @@ class _Hessian(_OracleCallback):
                          [ca.Sparsity.upper(P)])
         self.mu = float(damping)
         self.last = None
+        self.evaluations = oracle.evaluations
         r, c = np.tril_indices(P)
         self.index = c + r * P  # upper triangle, column by column, of a Fortran array
         self.diagonal = np.flatnonzero(r == c)
@@ -768,17 +782,18 @@ class _Hessian(_OracleCallback):
         sigma = float(arg[2])
         r, J = self.oracle.jacobian(theta)
         f = 0.5 * float(r @ r)
+        trials = self.oracle.evaluations - self.evaluations
+        self.evaluations = self.oracle.evaluations
         if self.last is not None:
             theta0, f0, g0, J0 = self.last
             d = theta - theta0
             Jd = J0 @ d
             predicted = -(float(g0 @ d) + 0.5 * float(Jd @ Jd))
-            if predicted > 0:
-                rho = (f0 - f) / predicted
-                if rho > 0.75:
-                    self.mu = max(self.mu / 3.0, 1e-10)
-                elif rho < 0.25:
-                    self.mu = min(self.mu * 2.0, 1e6)
+            rho = (f0 - f) / predicted if predicted > 0 else 0.0
+            if trials >= 3 or rho < 0.25:  # IPOPT had to cut the step back: damp more
+                self.mu = min(self.mu * 4.0, 1e6)
+            elif trials <= 1 and rho > 0.75:  # the full step was good: damp less
+                self.mu = max(self.mu / 3.0, 1e-10)
         self.last = (theta, f, J.T @ r, J)
         if J.shape[0]:
             H = blas.dsyrk(1.0, J.T, trans=0, lower=0)
@@ -787,6 +802,47 @@ class _Hessian(_OracleCallback):
             v = np.zeros(self.index.size)
         v[self.diagonal] += self.mu
         return [ca.DM(self.sparsity, ca.DM((sigma * v).tolist()))]
+
+
+class _ProxGradient(_OracleCallback):
+    """``(θ, p) -> (f, ∇f)`` of the proximal loss ``½‖r‖² + μ/2 ‖θ − θ_k‖²``, ``p = [θ_k; μ]``."""
+
+    def __init__(self, oracle, P):
+        super().__init__("grad_f", oracle, P,
+                         [ca.Sparsity.dense(P, 1), ca.Sparsity.dense(P + 1, 1)],
+                         [ca.Sparsity.dense(1, 1), ca.Sparsity.dense(P, 1)])
+
+    def _eval(self, arg):
+        theta = arg[0].full().ravel()
+        p = arg[1].full().ravel()
+        step = theta - p[:-1]
+        return [self.oracle.loss(theta) + 0.5 * p[-1] * float(step @ step),
+                self.oracle.gradient(theta) + p[-1] * step]
+
+
+class _ProxHessian(_OracleCallback):
+    """Gauss–Newton Hessian ``σ (J_aᵀ J_a + μ I)`` of the proximal loss."""
+
+    def __init__(self, oracle, P):
+        super().__init__("hess_lag", oracle, P,
+                         [ca.Sparsity.dense(P, 1), ca.Sparsity.dense(P + 1, 1),
+                          ca.Sparsity.dense(1, 1), ca.Sparsity.dense(0, 1)],
+                         [ca.Sparsity.upper(P)])
+        r, c = np.tril_indices(P)
+        self.index = c + r * P
+        self.diagonal = np.flatnonzero(r == c)
+        self.sparsity = ca.Sparsity.upper(P)
+
+    def _eval(self, arg):
+        theta = arg[0].full().ravel()
+        mu = float(arg[1].full().ravel()[-1])
+        _, J = self.oracle.jacobian(theta)
+        if J.shape[0]:
+            v = blas.dsyrk(1.0, J.T, trans=0, lower=0).ravel(order="F")[self.index]
+        else:
+            v = np.zeros(self.index.size)
+        v[self.diagonal] += mu
+        return [ca.DM(self.sparsity, ca.DM((float(arg[2]) * v).tolist()))]
 
 
 class _Iteration(ca.Callback):
@@ -1029,6 +1085,50 @@ def _refine(batch, check_sets, data: TrainingData, s: TrainingSettings) -> tuple
     return data, added, violations, n_checked, worst, per_set
 
 
+def _proximal_solve(oracle, theta, s: TrainingSettings, iter_cb) -> tuple:
+    """Levenberg–Marquardt outer loop of short IPOPT solves of the proximal problem.
+
+    Each step solves ``min ½‖r(θ)‖² + μ/2 ‖θ − θ_k‖²`` with ``inner_iter`` IPOPT
+    iterations (Gauss–Newton Hessian); the step is kept when it lowers the
+    loss (then ``μ /= 3``), else ``μ *= 4``. Stops when every point has
+    ``λ_min(Ω) ≥ 1.9 ε``, after ``max_iter`` IPOPT iterations in all, or when
+    ``μ`` exceeds 1e8.
+    """
+    P = oracle.P
+    x, p = ca.MX.sym("theta", P), ca.MX.sym("p", P + 1)
+    loss_cb = _Loss(oracle, P)
+    prox = loss_cb(x) + 0.5 * p[P] * ca.sumsqr(x - p[:P])
+    keep = (_ProxGradient(oracle, P), _ProxHessian(oracle, P))  # alive while IPOPT runs
+    solver = ca.nlpsol("training", "ipopt", {"x": x, "p": p, "f": prox}, {
+        "grad_f": keep[0], "hess_lag": keep[1],
+        "print_time": False, "eval_errors_fatal": True, "ipopt.print_level": 0,
+        "ipopt.sb": "yes", "ipopt.max_iter": s.inner_iter, "ipopt.tol": 1e-14,
+        "ipopt.acceptable_iter": 0, "error_on_fail": False})
+    loss = oracle.loss(theta)
+    mu, iterations, steps, status = s.damping, 0, 0, "Solve_Succeeded"
+    while iterations < s.max_iter and not oracle.done(theta):
+        sol = solver(x0=theta, p=np.append(theta, mu))
+        if oracle.interrupted:
+            break
+        st = solver.stats()
+        iterations += max(1, int(st.get("iter_count", 0)))
+        status = str(st.get("return_status", "unknown"))
+        steps += 1
+        trial = np.array(sol["x"]).ravel()
+        trial_loss = oracle.loss(trial) if np.all(np.isfinite(trial)) else np.inf
+        if trial_loss < loss:
+            theta, loss, mu = trial, trial_loss, max(mu / 3.0, 1e-9)
+            iter_cb.monitor(loss, oracle.satisfied(theta))
+        else:
+            mu *= 4.0
+            if mu > 1e8:
+                break
+    if iterations >= s.max_iter and not oracle.done(theta):
+        status = "Maximum_Iterations_Exceeded"
+    del keep
+    return theta, iterations, status, f"{steps} proximal steps"
+
+
 def _state(theta, data, round_index, dropped, rounds, s, converged, interrupted=False,
            seconds=0.0) -> dict:
     """The whole training state as a dict of plain NumPy arrays."""
@@ -1205,19 +1305,23 @@ def train(model: Model, network: MetricNetwork, settings: TrainingSettings,
                         "print_time": False, "eval_errors_fatal": True,
                         "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": s.max_iter,
                         "ipopt.tol": 1e-12, "ipopt.acceptable_iter": 0, "error_on_fail": False}
-                if s.hessian == "limited-memory":
-                    opts["ipopt.hessian_approximation"] = "limited-memory"
+                if s.hessian == "proximal":
+                    theta, iterations, status, calls = _proximal_solve(oracle, theta, s, iter_cb)
+                    trial = theta
                 else:
-                    opts["hess_lag"] = _Hessian(oracle, P, s.damping)
-                solver = ca.nlpsol("training", "ipopt", {"x": x, "f": loss_cb(x)}, opts)
-                sol = solver(x0=theta)
-                stats = solver.stats()
-                iterations = int(stats.get("iter_count", 0))
-                calls = (f"f {stats.get('n_call_nlp_f', 0)}, "
-                         f"grad {stats.get('n_call_nlp_grad_f', 0)}, "
-                         f"hess {stats.get('n_call_nlp_hess_l', 0)}")
-                status = str(stats.get("return_status", "unknown"))
-                trial = np.array(sol["x"]).ravel()
+                    if s.hessian == "limited-memory":
+                        opts["ipopt.hessian_approximation"] = "limited-memory"
+                    else:
+                        opts["hess_lag"] = hess_cb = _Hessian(oracle, P, s.damping)  # noqa: F841
+                    solver = ca.nlpsol("training", "ipopt", {"x": x, "f": loss_cb(x)}, opts)
+                    sol = solver(x0=theta)
+                    stats = solver.stats()
+                    iterations = int(stats.get("iter_count", 0))
+                    calls = (f"f {stats.get('n_call_nlp_f', 0)}, "
+                             f"grad {stats.get('n_call_nlp_grad_f', 0)}, "
+                             f"hess {stats.get('n_call_nlp_hess_l', 0)}")
+                    status = str(stats.get("return_status", "unknown"))
+                    trial = np.array(sol["x"]).ravel()
                 if oracle.best is not None and not (
                         np.all(np.isfinite(trial)) and oracle.loss(trial) <= oracle.best[0]):
                     trial = oracle.best[1]  # e.g. after IPOPT's L-BFGS diverged

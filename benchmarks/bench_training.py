@@ -1,0 +1,298 @@
+"""Training benchmark: the package's IPOPT training against a PyTorch peer.
+
+In one process and on the same data (the scenario's grid, face points,
+cross-parameter points and check sets), with the same network, parametrisation,
+loss, initial weights and counterexample-guided refinement, this runs
+
+* ``ipopt``: :func:`ccm_casadi.training.train` (IPOPT, Gauss–Newton Hessian);
+* ``torch-lbfgs``: PyTorch full-batch L-BFGS (strong Wolfe line search);
+* ``torch-adam``: PyTorch full-batch Adam,
+
+and judges each pair with :func:`ccm_casadi.certificate.certify` on the
+held-out grid, :func:`ccm_casadi.certificate.robust_rate` and, when the
+package has it, ``ccm_casadi.verify.verify_nominal``. It writes a markdown
+table and a json next to the scenario's report.
+
+Usage::
+
+    python benchmarks/bench_training.py [scenario] [--out reports/paper_example]
+
+PyTorch is an optional dependency (``pip install -e .[bench]``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ccm_casadi.certificate import certify, heldout_axis, robust_rate
+from ccm_casadi.network import MetricNetwork
+from ccm_casadi.run import resolve_scenario, training_settings
+from ccm_casadi.scenario import load_scenario
+from ccm_casadi.training import _check_sets, _refine, face_data, grid_data, train
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def torch_loss_factory(network: MetricNetwork, epsilon: float):
+    """The package's loss (hinge at ``2ε`` on ``λ_min(Ω)``, n ≤ 2) in PyTorch.
+
+    Parameters
+    ----------
+    network : MetricNetwork
+        Architecture (the flat weight layout of :class:`MetricNetwork`).
+    epsilon : float
+        Margin ``ε``.
+
+    Returns
+    -------
+    callable
+        ``make(data) -> (loss(theta), satisfied(theta))`` on a torch weight vector.
+    """
+    import torch
+
+    n, m = network.n, network.m
+    sizes = network.sizes
+    lo = np.concatenate([network.x_box[:, 0], network.r_box[:, 0]])
+    hi = np.concatenate([network.x_box[:, 1], network.r_box[:, 1]])
+    rows, cols = np.tril_indices(n)
+
+    def make(data):
+        N = len(data)
+        Z = np.vstack([np.hstack([data.x, data.r_metric]), np.hstack([data.x_next, data.r_metric])])
+        Z = torch.tensor((Z - lo) * (2.0 / (hi - lo)) - 1.0, dtype=torch.float64)
+        A = torch.tensor(data.A)
+        B = torch.tensor(data.B)
+        omb = torch.tensor(1.0 - data.beta)[:, None, None]
+
+        def lam_min(theta):
+            h, k = Z, 0
+            for i, (a, o) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+                W = theta[k:k + a * o].reshape(a, o).T  # column-major (o, a)
+                k += a * o
+                h = h @ W.T + theta[k:k + o]
+                k += o
+                if i < len(sizes) - 2:
+                    h = torch.tanh(h)
+            L = torch.zeros(2 * N, n, n, dtype=torch.float64)
+            L[:, rows, cols] = h[:, :rows.size]
+            M = L @ L.transpose(1, 2) + network.m_floor * torch.eye(n, dtype=torch.float64)
+            K = h[:N, rows.size:rows.size + m * n].reshape(N, m, n)
+            Phi = A + B @ K
+            Om = omb * M[:N] - Phi.transpose(1, 2) @ M[N:] @ Phi
+            if n == 2:
+                a, b, c = Om[:, 0, 0], Om[:, 0, 1], Om[:, 1, 1]
+                return 0.5 * (a + c) - torch.sqrt(0.25 * (a - c) ** 2 + b ** 2 + 1e-12)
+            return torch.linalg.eigvalsh(0.5 * (Om + Om.transpose(1, 2)))[:, 0]
+
+        def loss(theta):
+            r = torch.clamp(2 * epsilon - lam_min(theta), min=0.0)
+            return 0.5 * (r * r).sum()
+
+        def satisfied(theta):
+            with torch.no_grad():
+                return bool((lam_min(theta) >= epsilon).all())
+
+        return loss, satisfied
+
+    return make
+
+
+def torch_train(model, network, settings, method: str, progress=print, max_steps=None):
+    """Counterexample-guided training with a PyTorch optimiser on the package's data.
+
+    Parameters
+    ----------
+    model : Model
+        The plant.
+    network : MetricNetwork
+        Architecture.
+    settings : TrainingSettings
+        The package's settings (rates, grid, budgets, seed).
+    method : str
+        ``"lbfgs"`` or ``"adam"``.
+    progress : callable
+        Receives a line per round.
+    max_steps : int, optional
+        Optimiser steps per round (default: 20 × ``max_iter`` for L-BFGS
+        iterations, 20 000 for Adam).
+
+    Returns
+    -------
+    dict
+        ``weights``, ``seconds``, ``rounds``, ``converged``, ``points``.
+    """
+    import torch
+
+    torch.set_num_threads(2)
+    s = settings.resolved(model)
+    t0 = time.perf_counter()
+    data, _ = grid_data(model, s)
+    if s.face_points:
+        data = data.concat(face_data(model, data.x, data.r_plant, data.r_metric, data.beta))
+    check_sets = _check_sets(model, s)
+    theta = torch.tensor(network.initial_weights(s.seed), dtype=torch.float64,
+                         requires_grad=True)
+    make = torch_loss_factory(network, s.epsilon)
+    converged, k = False, 0
+    for k in range(1, s.rounds + 1):
+        loss, satisfied = make(data)
+        steps = 0
+        if method == "lbfgs":
+            opt = torch.optim.LBFGS([theta], lr=1.0, max_iter=20, history_size=20,
+                                    tolerance_grad=1e-14, tolerance_change=1e-16,
+                                    line_search_fn="strong_wolfe")
+            budget = max_steps or 20 * s.max_iter
+
+            def closure(opt=opt, loss=loss):
+                opt.zero_grad()
+                f = loss(theta)
+                f.backward()
+                return f
+
+            while steps < budget and not satisfied(theta):
+                opt.step(closure)
+                steps += 20
+        else:
+            opt = torch.optim.Adam([theta], lr=1e-3)
+            budget = max_steps or 20_000
+            while steps < budget:
+                if steps % 50 == 0 and satisfied(theta):
+                    break
+                opt.zero_grad()
+                f = loss(theta)
+                f.backward()
+                opt.step()
+                steps += 1
+        w = theta.detach().numpy().copy()
+        data, added, violations, checked, worst, _ = _refine(network.batch(w), check_sets,
+                                                             data, s)
+        progress(f"  {method} round {k}: {steps} steps, satisfied={satisfied(theta)}, "
+                 f"check {violations}/{checked} (worst {worst:+.4f}), "
+                 f"{time.perf_counter() - t0:.1f} s")
+        if violations == 0 and satisfied(theta):
+            converged = True
+            break
+    return {"weights": theta.detach().numpy().copy(), "seconds": time.perf_counter() - t0,
+            "rounds": k, "converged": converged, "points": len(data)}
+
+
+def judge(model, network, weights, scenario, settings) -> dict:
+    """Held-out grid, robust rate and (when available) the verifier for one pair.
+
+    Parameters
+    ----------
+    model : Model
+        The plant.
+    network : MetricNetwork
+        Architecture.
+    weights : ndarray
+        Flat weights.
+    scenario : Scenario
+        Gives ``β`` and the certificate factor.
+    settings : TrainingSettings
+        Resolved settings (grid counts).
+
+    Returns
+    -------
+    dict
+        ``heldout_fraction``, ``heldout_worst``, ``robust_beta``, ``verified_beta``.
+    """
+    batch = network.batch(weights)
+    factor = int(scenario.training.get("certify_factor", 3))
+    xc, uc = heldout_axis(settings.x_count, factor), heldout_axis(settings.u_count, factor)
+    cert = certify(batch, model, scenario.beta, xc, uc, heldout_axis(settings.r_count, factor))
+    rob = robust_rate(batch, model, xc, uc, max(3, settings.robust_r_count + 2))
+    out = {"heldout_fraction": cert.fraction, "heldout_worst": cert.worst_rate,
+           "robust_beta": rob.beta_robust, "verified_beta": None}
+    try:
+        verify = importlib.import_module("ccm_casadi.verify")
+    except ImportError:
+        return out
+    fn = getattr(verify, "verify_nominal", None)
+    if fn is not None:
+        try:
+            res = fn(model, network, weights, beta_floor=0.5 * scenario.beta)
+            out["verified_beta"] = float(getattr(res, "beta", getattr(res, "beta_verified", res)))
+        except Exception as exc:  # noqa: BLE001 - the verifier is optional here
+            out["verified_error"] = repr(exc)
+    return out
+
+
+def main(argv=None) -> int:
+    """Run the benchmark and write ``bench_training.md`` and ``bench_training.json``.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Command-line arguments (default: ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        Exit status.
+    """
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("scenario", nargs="?", default="paper_example")
+    parser.add_argument("--out", default=None, help="folder for the table and json")
+    parser.add_argument("--methods", default="ipopt,torch-lbfgs,torch-adam")
+    args = parser.parse_args(argv)
+    path = resolve_scenario(args.scenario)
+    scenario = load_scenario(path)
+    model = scenario.model
+    out = Path(args.out) if args.out else ROOT / "reports" / path.stem
+    out.mkdir(parents=True, exist_ok=True)
+    network = MetricNetwork.for_model(model, scenario.hidden_layers)
+    settings = training_settings(scenario)
+    resolved = settings.resolved(model)
+    rows = []
+    for method in args.methods.split(","):
+        print(f"== {method}", flush=True)
+        if method == "ipopt":
+            t0 = time.perf_counter()
+            res = train(model, network, settings, progress=lambda line: print("  " + line))
+            run = {"weights": res.weights, "seconds": time.perf_counter() - t0,
+                   "rounds": len(res.rounds), "converged": res.converged,
+                   "points": res.points}
+        else:
+            run = torch_train(model, network, settings, method.split("-", 1)[1])
+        verdict = judge(model, network, run["weights"], scenario, resolved)
+        row = {"method": method, "seconds": run["seconds"], "rounds": run["rounds"],
+               "converged": run["converged"], "points": run["points"], **verdict}
+        print("  ", {k: v for k, v in row.items()}, flush=True)
+        rows.append(row)
+    info = {"scenario": str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path),
+            "beta": scenario.beta, "beta_relaxed": scenario.beta_relaxed,
+            "weights": network.n_weights, "machine": platform.platform(),
+            "python": platform.python_version(), "rows": rows}
+    (out / "bench_training.json").write_text(json.dumps(info, indent=1))
+
+    def fmt(v, spec):
+        return "—" if v is None else format(v, spec)
+
+    lines = [f"# Training benchmark ({path.stem})", "",
+             f"β = {scenario.beta}, β_ℓ = {scenario.beta_relaxed}, {network.n_weights} weights, "
+             "same grid, face points, check sets, initial weights and refinement for every "
+             "method, one process, 2 cores. Held-out grid and robust rate from "
+             "`ccm_casadi.certificate`; verified β from `ccm_casadi.verify` when present.", "",
+             "| method | wall time (s) | rounds | converged | fraction satisfied | "
+             "held-out fraction | held-out worst | verified β | robust β |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['method']} | {r['seconds']:.1f} | {r['rounds']} | {r['converged']} | "
+                     f"{'1.000' if r['converged'] else '<1'} | {r['heldout_fraction']:.5f} | "
+                     f"{r['heldout_worst']:.4f} | {fmt(r['verified_beta'], '.4f')} | "
+                     f"{r['robust_beta']:.4f} |")
+    (out / "bench_training.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
