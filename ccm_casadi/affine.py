@@ -41,7 +41,7 @@ Why the bounds are sound
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -65,11 +65,14 @@ class Affine:
         Coefficients of the ``k`` noise symbols.
     e : ndarray, shape (N, ...)
         Non-negative error radii.
+    _radius : ndarray, optional
+        Cache of :meth:`radius` (filled on first use; never passed by callers).
     """
 
     c: np.ndarray
     G: np.ndarray
     e: np.ndarray
+    _radius: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def from_box(cls, lo, hi, slots, k: int):
@@ -122,8 +125,10 @@ class Affine:
         return self.G.shape[-1]
 
     def radius(self) -> np.ndarray:
-        """Total radius ``Σ |G_i| + e`` (rounded up)."""
-        return _sum_up(np.abs(self.G), self.e)
+        """Total radius ``Σ |G_i| + e`` (rounded up; computed once per form)."""
+        if self._radius is None:
+            self._radius = _sum_up(np.abs(self.G), self.e)
+        return self._radius
 
     def interval(self) -> Interval:
         """The interval hull ``[c − R, c + R]`` of the form."""
@@ -158,14 +163,34 @@ class Affine:
         return Affine(2.0 * self.c, 2.0 * self.G, 2.0 * self.e)
 
     def scale(self, s):
-        """``s x̂`` for point values ``s`` (broadcast to the centres)."""
+        """``s x̂`` for point values ``s`` (broadcast to the centres).
+
+        Parameters
+        ----------
+        s : float or ndarray
+            Factors.
+
+        Returns
+        -------
+        Affine
+        """
         s = np.asarray(s, float)
         c, G = s * self.c, (s * self.G if s.ndim == 0 else s[..., None] * self.G)
         scale = np.abs(c) + _sum(np.abs(G))
         return self._rounded(c, G, round_up(np.abs(s) * self.e), scale)
 
     def shift(self, s: float):
-        """``x̂ + s`` for a constant ``s``."""
+        """``x̂ + s`` for a constant ``s``.
+
+        Parameters
+        ----------
+        s : float
+            The constant.
+
+        Returns
+        -------
+        Affine
+        """
         c = self.c + s
         return self._rounded(c, self.G, self.e, np.abs(c))
 
@@ -294,11 +319,31 @@ class Affine:
         return self._via_interval(Interval.fabs)
 
     def fmin(self, other):
-        """Element-wise minimum (interval bound)."""
+        """Element-wise minimum (interval bound).
+
+        Parameters
+        ----------
+        other : Affine, Interval or float
+            Second operand.
+
+        Returns
+        -------
+        Affine
+        """
         return Affine.from_interval(self.interval().fmin(_lift(other, self).interval()), self.k)
 
     def fmax(self, other):
-        """Element-wise maximum (interval bound)."""
+        """Element-wise maximum (interval bound).
+
+        Parameters
+        ----------
+        other : Affine, Interval or float
+            Second operand.
+
+        Returns
+        -------
+        Affine
+        """
         return Affine.from_interval(self.interval().fmax(_lift(other, self).interval()), self.k)
 
 

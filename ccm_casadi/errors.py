@@ -32,3 +32,7 @@ class VerificationError(CcmError, ValueError):
 
 class BuildError(CcmError, RuntimeError):
     """The C compiler is missing or fails on the generated controller."""
+
+
+class ConfigError(CcmError, ValueError):
+    """A settings object was given a value it cannot work with."""

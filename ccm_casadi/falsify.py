@@ -63,28 +63,38 @@ class Falsifier:
     ----------
     model : Model
         The plant.
-    metric : casadi.Function
-        ``(x, r) -> (M, K)``.
+    metric : casadi.Function, optional
+        ``(x, r) -> (M, K)`` (or give ``network``).
     robust : bool
         Search the robust domain (``r̂`` independent of ``r``).
     max_iter : int
         IPOPT iterations per start.
+    network : MetricNetwork, optional
+        Search the pair of this network; its weights are a parameter of the
+        NLP, given to :meth:`search` (training re-solves it every round).
     """
 
-    def __init__(self, model: Model, metric: ca.Function, robust: bool = False,
-                 max_iter: int = 150):
+    def __init__(self, model: Model, metric: ca.Function | None = None, robust: bool = False,
+                 max_iter: int = 150, network=None):
         self.model, self.robust = model, bool(robust)
+        self.network, self.weights = network, None
         n, m, l = model.n, model.m, model.l
         z = ca.SX.sym("z", n + m + l + (l if robust else 0))
         v = ca.SX.sym("v", n)
         x, u, r = z[:n], z[n:n + m], z[n + m:n + m + l]
         q = z[n + m + l:] if robust else r
         xn, A, B = model.linearisation(x, u, r)
-        M0, K = metric(x, q)
-        M1, _ = metric(xn, q)
+        if network is not None:   # the weights are a parameter: built once, re-solved per θ
+            theta = ca.SX.sym("theta", network.n_weights)
+            M0, K = network.symbolic(theta, x, q)
+            M1, _ = network.symbolic(theta, xn, q)
+        else:
+            theta = ca.SX.sym("theta", 0)
+            M0, K = metric(x, q)
+            M1, _ = metric(xn, q)
         Phi = A + ca.mtimes(B, K)
         S = ca.mtimes([Phi.T, M1, Phi])
-        nlp = {"x": ca.vertcat(z, v), "f": 1 - ca.bilin(S, v, v),
+        nlp = {"x": ca.vertcat(z, v), "p": theta, "f": 1 - ca.bilin(S, v, v),
                "g": ca.vertcat(ca.bilin(M0, v, v) - 1, xn)}
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": int(max_iter),
                 "ipopt.tol": 1e-9, "ipopt.sb": "yes", "ipopt.bound_relax_factor": 0.0}
@@ -129,7 +139,8 @@ class Falsifier:
         z[n:n + m] = np.clip(u + du, self.model.input_box[:, 0], self.model.input_box[:, 1])
         return z
 
-    def search(self, starts: np.ndarray, problem: RateProblem | None = None) -> FalsifierResult:
+    def search(self, starts: np.ndarray, problem: RateProblem | None = None,
+               weights=None) -> FalsifierResult:
         """Run IPOPT from each start and keep the local minima inside the domain.
 
         Parameters
@@ -138,6 +149,8 @@ class Falsifier:
             Start points ``z``.
         problem : RateProblem, optional
             Used to re-evaluate the rates in floating point (built if None).
+        weights : array_like, optional
+            The network's weights (required when built with ``network``).
 
         Returns
         -------
@@ -146,7 +159,14 @@ class Falsifier:
         from .verify import rate_problem
 
         t0 = time.perf_counter()
-        problem = problem or rate_problem(self.model, self._metric, self.robust)
+        p = np.zeros(0)
+        if self.network is not None:
+            if weights is None:
+                raise ValueError("this falsifier searches a network: give its weights")
+            p = np.asarray(weights, dtype=float)
+            self._metric = self.network.casadi_function(p)
+        problem = problem or rate_problem(self.model, self._metric, self.robust,
+                                          network=self.network, weights=weights)
         starts = np.clip(np.atleast_2d(np.asarray(starts, float)), self.box[:, 0], self.box[:, 1])
         found = []
         d = self.box.shape[0]
@@ -154,7 +174,7 @@ class Falsifier:
         ubx = np.concatenate([self.box[:, 1], np.inf * np.ones(self.model.n)])
         for z0 in starts:
             w0 = np.concatenate([z0, self._start_direction(z0)])
-            sol = self.solver(x0=w0, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
+            sol = self.solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
             found.append(self._into_domain(np.array(sol["x"]).ravel()[:d]))
         pts = np.array(found + list(starts))
         rates = centre_rates(problem, pts)
@@ -165,3 +185,79 @@ class Falsifier:
         worst = float(rates[0]) if rates.size else float("inf")
         return FalsifierResult(worst, _point_dict(problem, pts[0]) if rates.size else {}, pts,
                                rates, int(starts.shape[0]), time.perf_counter() - t0)
+
+
+class FalsifierCounterexamples:
+    """Counterexamples for training: the falsifier's local minima below the design rates.
+
+    A callable for :func:`ccm_casadi.training.train`'s ``counterexamples``
+    argument. After each round it searches the current pair's worst nominal
+    and robust rates from seeded random starts and from the previous round's
+    minima, and returns every local minimum whose rate is below ``β + margin``
+    (nominal) or ``β_ℓ + margin`` (robust) as training points. The NLPs are
+    built once, with the weights as a parameter.
+
+    Parameters
+    ----------
+    model : Model
+        The plant.
+    network : MetricNetwork
+        The architecture being trained.
+    beta, beta_relaxed : float or None
+        Design rates (``beta_relaxed=None``: no robust search).
+    starts : int
+        Random starts per domain and round.
+    margin : float
+        Points below the rate plus this margin are returned.
+    seed : int
+        Seed of the random starts.
+    """
+
+    def __init__(self, model: Model, network, beta: float, beta_relaxed: float | None,
+                 starts: int = 24, margin: float = 0.01, seed: int = 0):
+        self.model, self.network = model, network
+        self.targets = {False: float(beta)}
+        if beta_relaxed is not None:
+            self.targets[True] = float(beta_relaxed)
+        self.searchers = {robust: Falsifier(model, robust=robust, network=network)
+                          for robust in self.targets}
+        self.starts, self.margin = int(starts), float(margin)
+        self.rng = np.random.default_rng(seed)
+        self.previous = {robust: np.zeros((0, s.box.shape[0])) for robust, s in
+                         self.searchers.items()}
+        self.log = []
+
+    def __call__(self, weights, round_index: int) -> np.ndarray:
+        """Training points ``(x, u, r, r̂)`` where the pair falls below the design rates.
+
+        Parameters
+        ----------
+        weights : ndarray
+            The pair's current weights.
+        round_index : int
+            The training round just solved.
+
+        Returns
+        -------
+        ndarray, shape (k, n + m + 2 l)
+        """
+        n, m, l = self.model.n, self.model.m, self.model.l
+        rows = []
+        entry = {"round": int(round_index)}
+        for robust, searcher in self.searchers.items():
+            box = searcher.box
+            starts = np.vstack([self.rng.uniform(box[:, 0], box[:, 1],
+                                                 (self.starts, box.shape[0])),
+                                self.previous[robust]])
+            found = searcher.search(starts, weights=weights)
+            bad = found.rates < self.targets[robust] + self.margin
+            pts = found.points[bad]
+            _, first = np.unique(np.round(pts, 9), axis=0, return_index=True)
+            pts = pts[np.sort(first)]          # distinct points, exact values, worst first
+            self.previous[robust] = pts[:self.starts]
+            entry["robust" if robust else "nominal"] = {"worst": found.worst_rate,
+                                                        "below": int(pts.shape[0])}
+            if pts.size:
+                rows.append(pts if robust else np.hstack([pts, pts[:, n + m:n + m + l]]))
+        self.log.append(entry)
+        return np.vstack(rows) if rows else np.zeros((0, n + m + 2 * l))

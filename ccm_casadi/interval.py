@@ -268,17 +268,47 @@ class Interval:
         return _fabs(self)
 
     def fmin(self, other):
-        """Element-wise minimum."""
+        """Element-wise minimum.
+
+        Parameters
+        ----------
+        other : Interval or float
+            Second operand.
+
+        Returns
+        -------
+        Interval
+        """
         o = _as_interval(other)
         return Interval(np.minimum(self.lo, o.lo), np.minimum(self.hi, o.hi))
 
     def fmax(self, other):
-        """Element-wise maximum."""
+        """Element-wise maximum.
+
+        Parameters
+        ----------
+        other : Interval or float
+            Second operand.
+
+        Returns
+        -------
+        Interval
+        """
         o = _as_interval(other)
         return Interval(np.maximum(self.lo, o.lo), np.maximum(self.hi, o.hi))
 
     def intersect(self, other):
-        """Intersection (may be empty: ``lo > hi``)."""
+        """Intersection (may be empty: ``lo > hi``).
+
+        Parameters
+        ----------
+        other : Interval
+            Second operand.
+
+        Returns
+        -------
+        Interval
+        """
         return Interval(np.maximum(self.lo, other.lo), np.minimum(self.hi, other.hi))
 
 

@@ -434,7 +434,7 @@ def _fmt(v, spec=".4f"):
 def write_report(out: Path, *, scenario, cert, cert_true, robust, beta_certified, beta_run,
                  training_log, network, loop, loop_off, loop_common, common, true_ref,
                  c_export, timings, command, batch, counts, robust_counts,
-                 noise_study=None) -> dict:
+                 noise_study=None, verification=None) -> dict:
     """Write ``report.md``, the figures and ``summary.json`` into ``out``.
 
     Parameters
@@ -448,9 +448,10 @@ def write_report(out: Path, *, scenario, cert, cert_true, robust, beta_certified
     robust : RobustCertificate
         Robust rate of Proposition 1.
     beta_certified : float
-        Largest rate certified on the held-out grid.
+        Verified rate over the continuous domain, rounded down (NaN without a
+        verification).
     beta_run : float
-        Rate the run uses for its envelopes (the design rate if certified).
+        Rate the run uses for its envelopes (the design rate if verified).
     training_log : dict
         Rounds, seconds, points and status of the training.
     network : MetricNetwork
@@ -474,6 +475,10 @@ def write_report(out: Path, *, scenario, cert, cert_true, robust, beta_certified
     noise_study : dict, optional
         Final estimates over further noise realisations, the Cramér–Rao bound
         of the run's data and the full-information estimate on them.
+    verification : dict, optional
+        Continuous certificates of the pair (``"pair"``) and of the common
+        metrics (``"common"``, ``"affine"``) from
+        :func:`ccm_casadi.continuous_certificate.certify_continuous`.
 
     Returns
     -------
@@ -498,10 +503,12 @@ def write_report(out: Path, *, scenario, cert, cert_true, robust, beta_certified
         "certified_fraction": cert.fraction, "heldout_points": cert.points,
         "heldout_excluded_successor_outside_box": cert.excluded,
         "worst_rate_heldout": cert.worst_rate, "worst_point": cert.worst_point,
-        "beta_certified_true_parameter": cert_true.worst_rate,
+        "beta_sampled_true_parameter": cert_true.worst_rate,
         "beta_relaxed": scenario.beta_relaxed,
-        "beta_relaxed_certified": robust.beta_robust, "robust_points": robust.points,
+        "beta_relaxed_certified": _verified(verification, "verified_beta_relaxed"),
+        "beta_relaxed_grid_sampled": robust.beta_robust, "robust_points": robust.points,
         "robust_worst_point": robust.worst_point,
+        "certificate": _certificate_block(verification),
         "training": {"points": training_log["points"], "parameters": network.n_weights,
                      "rounds": len(training_log["rounds"]), "seconds": training_log["seconds"],
                      "solver_status": training_log["solver_status"],
@@ -570,9 +577,10 @@ def write_report(out: Path, *, scenario, cert, cert_true, robust, beta_certified
     _fig_estimates(out / "estimates.png", scenario, loop)
     loops = [("estimator on", loop, "C0"), ("estimator off", loop_off, "C1--")]
     lemma, lb = None, None
-    if robust.beta_robust > 0 and np.all(loop_off.estimate == loop_off.estimate[0]):
-        lemma = lemma1_bound(scenario, loop_off, batch, robust.beta_robust)
-        lb = {"run": "estimator off", "beta_robust": robust.beta_robust,
+    beta_l = summary["beta_relaxed_certified"]
+    if np.isfinite(beta_l) and beta_l > 0 and np.all(loop_off.estimate == loop_off.estimate[0]):
+        lemma = lemma1_bound(scenario, loop_off, batch, beta_l)
+        lb = {"run": "estimator off", "beta_robust": beta_l, "beta_robust_is": "verified",
               "final": float(lemma[-1]), "final_distance": float(loop_off.distance[-1]),
               "held": bool(np.all(loop_off.distance <= lemma * (1 + 1e-9) + 1e-12))}
         summary["lemma1_bound"] = lb
@@ -595,6 +603,105 @@ def write_report(out: Path, *, scenario, cert, cert_true, robust, beta_certified
         robust_counts, loop, m_on, m_off, common, has_heat, loop_common is not None, c_export,
         timings, Rg, rate_map))
     return summary
+
+
+def _point_text(p: dict) -> str:
+    return ", ".join(f"{k} = {np.round(np.asarray(v, float), 4).tolist()}" for k, v in p.items())
+
+
+def _verdict(verified: float, worst: float, target: float, what: str) -> str:
+    """One sentence: is ``target`` proved, refuted at a point, or open?"""
+    if verified >= target:
+        return f"{what} = {target} is **proved** over the whole continuous domain."
+    if worst < target:
+        return (f"{what} = {target} does **not** hold: a domain point has rate {worst:.4f}; "
+                f"the largest rate proved is {verified:.4f}.")
+    return (f"{what} = {target} is neither proved nor refuted within the budget: proved "
+            f"{verified:.4f}, worst point found {worst:.4f}.")
+
+
+def _certificate_section(scenario, s) -> list:
+    """Markdown of the verified certificate (or a plain statement that there is none)."""
+    c = s.get("certificate")
+    lines = ["### Verified certificate over the continuous domain\n"]
+    if c is None:
+        lines.append("This run did not verify (`--no-verify`): there is **no certified rate**; "
+                     "every rate below is a value at sampled points.\n")
+        return lines
+    lines.append(
+        "Branch and bound over boxes of `(x, u, r)` with `x+ ∈ X` (nominal) and of "
+        "`(x, u, r, r̂)` (robust, Proposition 1), each box bounded rigorously by affine "
+        "arithmetic through the plant's and the network's CasADi graphs with outward rounding "
+        f"(`ccm_casadi/verify.py` says why each step is sound), on {c.get('workers')} Dask "
+        "workers. The worst point is the lowest rate at a concrete domain point, from the box "
+        "centres and a multi-start IPOPT falsifier: a *sampled* upper bound of the minimum.\n")
+    lines.append("| domain | verified β (sound lower bound) | worst point found (sampled) | "
+                 "gap | boxes | boxes/s | seconds | stopped |")
+    lines.append("|---|---|---|---|---|---|---|---|")
+    for name, label in (("nominal", "nominal (r̂ = r)"), ("robust", "robust (r̂ ≠ r)")):
+        d = c.get(name)
+        if d is None:
+            continue
+        point = c.get("falsified_point" if name == "nominal" else "falsified_point_relaxed", {})
+        lines.append(f"| {label} | **{d['verified_beta']:.4f}** | {d['falsified_worst']:.4f} at "
+                     f"{_point_text(point)} | {d['gap']:.4f} | {d['boxes']} | "
+                     f"{_fmt(d.get('boxes_per_second'), '.0f')} | {d['seconds']:.0f} | "
+                     f"{d['stopped']} |")
+    lines.append("")
+    lines.append(_verdict(c["verified_beta"], c["falsified_worst"], scenario.beta,
+                          "The designed rate β"))
+    if "verified_beta_relaxed" in c:
+        lines.append(" " + _verdict(c["verified_beta_relaxed"], c["falsified_worst_relaxed"],
+                                    scenario.beta_relaxed, "The robust rate β_ℓ"))
+    if not c.get("consistent", True):
+        lines.append(" **A falsified point lies below a verified bound: the verifier is wrong "
+                     "somewhere; do not trust these figures.**")
+    for name, label in (("common_metric", "constant common metric"),
+                        ("affine_metric", "common metric affine in the state")):
+        cm = c.get(name)
+        if cm is not None:
+            lines.append(f"\n\nThe {label}, verified by the same verifier: proved "
+                         f"{cm['verified_beta']:.4f}, worst point found "
+                         f"{cm['falsified_worst']:.4f} ({cm['boxes']} boxes).")
+            if cm["verified_beta"] > c["verified_beta"]:
+                lines.append(f" Its proved rate is **higher** than the learned pair's "
+                             f"({c['verified_beta']:.4f}).")
+            elif c["verified_beta"] > cm["falsified_worst"]:
+                lines.append(" The learned pair's proved rate is above this metric's worst "
+                             "point: the pair provably beats it.")
+    lines.append("\n")
+    return lines
+
+
+def _verified(verification, key) -> float:
+    """A verified figure of the pair, NaN when the run did not verify."""
+    if verification is None or key not in verification["pair"]:
+        return float("nan")
+    return float(verification["pair"][key])
+
+
+def _certificate_block(verification) -> dict | None:
+    """``summary.json``'s ``certificate``: verified and falsified rates, their points, costs."""
+    if verification is None:
+        return None
+    pair = verification["pair"]
+    keys = ("verified_beta", "verified_beta_relaxed", "falsified_worst", "falsified_point",
+            "falsified_worst_relaxed", "falsified_point_relaxed", "boxes", "evaluations",
+            "seconds", "consistent")
+    block = {k: pair[k] for k in keys if k in pair}
+    block["workers"] = verification.get("workers")
+    for name in ("nominal", "robust"):
+        if name in pair:
+            d = pair[name]
+            block[name] = {k: d[k] for k in (
+                "verified_beta", "falsified_worst", "gap", "boxes", "frontier", "discharged",
+                "rounds", "seconds", "stopped", "boxes_per_second") if k in d}
+    for name in ("common", "affine"):
+        if name in verification:
+            c = verification[name]
+            block[f"{name}_metric"] = {k: c.get(k) for k in (
+                "verified_beta", "verified_beta_relaxed", "falsified_worst", "boxes", "seconds")}
+    return block
 
 
 def _json_default(o):
@@ -646,22 +753,25 @@ def _markdown(scenario, s, cert, cert_true, robust, tlog, network, counts, robus
             f"{r['worst_check_rate']:+.4f} | {r['added']} | {r['seconds']:.1f} | {r['status']} |")
     add(f"\nTotal training time {tlog['seconds']:.1f} s; the refinement "
         f"{'ended with a clean check' if tlog['converged'] else 'ran out of its round budget'}.\n")
-    add(f"**Certificate** on a held-out grid never used in training: {counts['x']}^{model.n} "
+    L.extend(_certificate_section(scenario, s))
+    add(f"**Sampled check** on a held-out grid never used in training: {counts['x']}^{model.n} "
         f"states × {counts['u']}^{model.m} inputs × {counts['r']}^{model.l} parameters "
         f"(over 3× denser than training in every direction), {cert.points} transitions checked "
         f"({cert.excluded} left out because the successor leaves the state box). The condition "
-        "is `λ_max(Φᵀ M(x+) Φ − (1−β) M(x)) < 0` with `Φ = A + B K`.\n")
+        "is `λ_max(Φᵀ M(x+) Φ − (1−β) M(x)) < 0` with `Φ = A + B K`. These are rates at "
+        "grid points (sampled), not a certificate: the verified figures are above.\n")
     add("| quantity | value |\n|---|---|")
     add(f"| designed β | {scenario.beta} |")
     add(f"| held-out points holding at β | {cert.held}/{cert.points} "
         f"({100 * cert.fraction:.3f}%) |")
-    add(f"| worst rate over the held-out grid (certified β) | {cert.worst_rate:.4f} at x = "
+    add(f"| worst rate over the held-out grid (sampled) | {cert.worst_rate:.4f} at x = "
         f"{np.round(cert.worst_point['x'], 3).tolist()}, u = "
         f"{np.round(cert.worst_point['u'], 3).tolist()}, r = "
         f"{np.round(cert.worst_point['r'], 3).tolist()} |")
-    add(f"| worst rate at the true parameter | {cert_true.worst_rate:.4f} |")
-    add(f"| rate used by the run (envelopes) | {s['beta_run']:.4f} |")
-    add(f"| robust rate β_ℓ (Proposition 1), {robust_counts['r']}^{model.l} × "
+    add(f"| worst rate at the true parameter (sampled) | {cert_true.worst_rate:.4f} |")
+    add(f"| rate used by the run (envelopes; the verified β, capped at the design) | "
+        f"{s['beta_run']:.4f} |")
+    add(f"| robust rate β_ℓ (Proposition 1, sampled), {robust_counts['r']}^{model.l} × "
         f"{robust_counts['r']}^{model.l} (r̂, r) pairs, {robust.points} points | "
         f"{robust.beta_robust:.4f} (paper: {scenario.beta_relaxed}) |")
     add("")
@@ -679,7 +789,7 @@ def _markdown(scenario, s, cert, cert_true, robust, tlog, network, counts, robus
             f"{nm.split(' ')[0]} ∈ [{fails_all[:, i].min():.3f}, {fails_all[:, i].max():.3f}]"
             for i, nm in enumerate(names)) + ".\n")
     if robust.beta_robust < scenario.beta_relaxed:
-        add(f"The robust rate {robust.beta_robust:.4f} falls short of the paper's β_ℓ = "
+        add(f"The sampled robust rate {robust.beta_robust:.4f} falls short of the paper's β_ℓ = "
             f"{scenario.beta_relaxed}; worst pair r̂ = "
             f"{np.round(robust.worst_point['r_hat'], 3).tolist()}, r = "
             f"{np.round(robust.worst_point['r'], 3).tolist()}, x = "

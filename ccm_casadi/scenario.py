@@ -95,6 +95,11 @@ class Scenario:
         Seed of the weight initialisation and of any noise.
     training : dict
         Training settings overriding the defaults (see ``[training]``).
+    verification : dict
+        Budgets of the continuous certificate overriding the defaults (see
+        ``[verification]`` and :class:`~ccm_casadi.continuous_certificate.VerificationSettings`).
+    m_floor : float
+        Smallest eigenvalue of the metric, ``M = m I + L Lᵀ`` (``[design] m_floor``).
     paper_steps : int
         Steps shown as the paper's figure (its 1.0 h).
     noise_std : ndarray
@@ -125,6 +130,8 @@ class Scenario:
     hidden_layers: list
     seed: int
     training: dict = field(default_factory=dict)
+    verification: dict = field(default_factory=dict)
+    m_floor: float = 0.05
     paper_steps: int = 10
     noise_std: np.ndarray = None
     noise_seed: int = 0
@@ -166,7 +173,8 @@ _SCHEMA = {
     "simulation": {"steps": (int, True), "x0": ("vector", True),
                    "setpoints": ("setpoints", True), "paper_steps": (int, False)},
     "design": {"beta": (float, True), "beta_relaxed": (float, True),
-               "hidden_layers": ("int_list", True), "seed": (int, False)},
+               "hidden_layers": ("int_list", True), "seed": (int, False),
+               "m_floor": (float, False)},
     "reference": {"weights": ("vector", False)},
     "noise": {"measurement_std": ("vector", True), "seed": (int, False),
               "realisations": (int, False)},
@@ -176,8 +184,11 @@ _SCHEMA = {
                  "robust_check_x_count": (int, False),
                  "check_points": (int, False), "add_per_round": (int, False),
                  "certify_factor": (int, False), "beta_margin": (float, False)},
+    "verification": {"tol": (float, False), "max_boxes": (int, False),
+                     "robust_max_boxes": (int, False), "falsifier_starts": (int, False),
+                     "robust": (bool, False)},
 }
-_OPTIONAL_SECTIONS = {"reference", "noise", "training"}
+_OPTIONAL_SECTIONS = {"reference", "noise", "training", "verification"}
 
 
 def _fail(path, key, expected, got=None):
@@ -356,6 +367,14 @@ def parse_scenario(data: dict, path) -> Scenario:
     for k, val in training.items():
         if val <= 0:
             _fail(path, f"training.{k}", "a positive number", val)
+    verification = {k.split(".", 1)[1]: val for k, val in v.items()
+                    if k.startswith("verification.")}
+    for k, val in verification.items():
+        if not isinstance(val, bool) and val <= 0 and k != "falsifier_starts":
+            _fail(path, f"verification.{k}", "a positive number", val)
+    m_floor = v.get("design.m_floor", 0.05)
+    if not m_floor > 0:
+        _fail(path, "design.m_floor", "a positive number", m_floor)
     from .reference import check_feasible
     for i, sp in zip(order, setpoints, strict=True):
         for label, r in (("estimator.initial_estimate", v["estimator.initial_estimate"]),
@@ -387,7 +406,8 @@ def parse_scenario(data: dict, path) -> Scenario:
         estimator_start=v["estimator.start_step"], horizon=horizon, prior_weight=prior,
         steps=steps, x0=v["simulation.x0"], setpoints=setpoints, reference_weights=weights,
         beta=beta, beta_relaxed=beta_l, hidden_layers=v["design.hidden_layers"],
-        seed=v.get("design.seed", 0), training=training, paper_steps=paper_steps,
+        seed=v.get("design.seed", 0), training=training, verification=verification,
+        m_floor=float(m_floor), paper_steps=paper_steps,
         noise_std=noise, noise_seed=v.get("noise.seed", 0), estimator_method=method,
         arrival_cost=arrival, noise_realisations=realisations)
 

@@ -102,6 +102,8 @@ class RateProblem:
         Robust domain (``r̂`` independent of ``r``) instead of nominal.
     plant_serialized, metric_serialized : str
         The same Functions serialised, for the floating-point rates at box centres.
+    _functions : dict
+        Cache of the deserialised Functions (not sent to workers).
     """
 
     plant: GraphProgram
@@ -138,7 +140,17 @@ class RateProblem:
         return np.vstack(parts)
 
     def function(self, which: str) -> ca.Function:
-        """The deserialised CasADi Function ``"plant"`` or ``"metric"`` (cached)."""
+        """The deserialised CasADi Function ``"plant"`` or ``"metric"`` (cached).
+
+        Parameters
+        ----------
+        which : {"plant", "metric"}
+            Which Function.
+
+        Returns
+        -------
+        casadi.Function
+        """
         if which not in self._functions:
             text = self.plant_serialized if which == "plant" else self.metric_serialized
             self._functions[which] = ca.Function.deserialize(text)
@@ -248,10 +260,17 @@ def _stack(A, N, k):
 
 # ---------------------------------------------------------------- the bound of a box
 def _slots(problem: RateProblem):
-    """Noise symbol of each coordinate: x, u, r, [r̂], then the lifted successor."""
+    """Noise symbols: x, u, r, [r̂], the lifted successor, then the network outputs' errors.
+
+    Returns ``(d, z_slots, y_slots, fresh_at_x, fresh_at_successor, k)``.
+    """
     n, m, l = problem.n, problem.m, problem.l
     d = n + m + l + (l if problem.robust else 0)
-    return d, list(range(d)), list(range(d, d + n)), d + n
+    outputs = getattr(problem.metric, "n_outputs", 0)
+    f0 = d + n
+    fresh_x = list(range(f0, f0 + outputs)) if outputs else None
+    fresh_y = list(range(f0 + outputs, f0 + 2 * outputs)) if outputs else None
+    return d, list(range(d)), list(range(d, d + n)), fresh_x, fresh_y, f0 + 2 * outputs
 
 
 def _successor(problem, xn, N, k, y_slots):
@@ -376,7 +395,7 @@ def _family_positive(t, N2, NG, NE, C2, CG, CE):
                              round_up(np.abs(t)[:, None, None] * NE + CE) * (1 + 4 * _U_))
 
 
-def _rate_bound(M0, S, N, k, steps: int = 16):
+def _rate_bound(M0, S, N, k, steps: int = 12):
     """Lower bound of ``1 − λ_max(S, M0)`` over each box, and each noise symbol's weight.
 
     ``t`` is a proved upper bound of ``λ_max(S, M0)`` when ``t M0 − S ≻ 0`` for
@@ -420,10 +439,11 @@ def _rate_bound(M0, S, N, k, steps: int = 16):
 def _symbol_weights(P, SG, MG, t):
     """How much each noise symbol widens the bound (Frobenius norms after the congruence)."""
     Pt = np.swapaxes(P, 1, 2)[:, None]
-    S2 = P[:, None] @ np.moveaxis(SG, 3, 1) @ Pt
-    M2 = P[:, None] @ np.moveaxis(MG, 3, 1) @ Pt
-    w = np.sqrt(np.sum(S2 * S2, axis=(2, 3))) + np.abs(t)[:, None] * np.sqrt(
-        np.sum(M2 * M2, axis=(2, 3)))
+    with np.errstate(all="ignore"):
+        S2 = P[:, None] @ np.moveaxis(SG, 3, 1) @ Pt
+        M2 = P[:, None] @ np.moveaxis(MG, 3, 1) @ Pt
+        w = np.sqrt(np.sum(S2 * S2, axis=(2, 3))) + np.abs(t)[:, None] * np.sqrt(
+            np.sum(M2 * M2, axis=(2, 3)))
     return np.where(np.isfinite(w), w, 1.0)
 
 
@@ -449,7 +469,7 @@ def box_bounds(problem: RateProblem, lo: np.ndarray, hi: np.ndarray) -> dict:
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     N = lo.shape[0]
     n, m, l = problem.n, problem.m, problem.l
-    d, z_slots, y_slots, k = _slots(problem)
+    d, z_slots, y_slots, fresh_x, fresh_y, k = _slots(problem)
     z = Affine.from_box(lo, hi, z_slots, k)
     x, u, r = z[:n], z[n:n + m], z[n + m:n + m + l]
     q = z[n + m + l:] if problem.robust else r
@@ -458,8 +478,8 @@ def box_bounds(problem: RateProblem, lo: np.ndarray, hi: np.ndarray) -> dict:
     xn = [_as_form(v, N, k) if not (isinstance(v, float) and v == 0.0) else _as_form(
         Interval.point(0.0), N, k) for v in xn]
     xn, empty, cut, bad = _successor(problem, xn, N, k, y_slots)
-    M0, K = problem.metric(x, q)
-    M1, _ = problem.metric(xn, q)
+    M0, K = _metric(problem, x, q, fresh_x)
+    M1, _ = _metric(problem, xn, q, fresh_y)
     M0, K, M1 = (_as_matrix(M0, (n, n), N, k), _as_matrix(K, (m, n), N, k),
                  _as_matrix(M1, (n, n), N, k))
     Phi = _add(A, _matmul(B, K))
@@ -473,6 +493,13 @@ def box_bounds(problem: RateProblem, lo: np.ndarray, hi: np.ndarray) -> dict:
     split = np.where(np.isfinite(lower), split, longest)
     return {"lower": lower, "empty": empty, "split": split,
             "centre_rate": centre_rates(problem, 0.5 * (lo + hi))}
+
+
+def _metric(problem, x, q, fresh):
+    """The metric's forms; a layered network also moves its output errors to ``fresh``."""
+    if fresh is None:
+        return problem.metric(x, q)
+    return problem.metric(x, q, fresh=fresh)
 
 
 def _split_choice(weight, xn, cut, d, y_slots):
@@ -641,7 +668,7 @@ def verify(problem: RateProblem, *, target: float | None = None, tol: float = 2e
     hi = np.stack([axes[j][cells[:, j] + 1] for j in range(d)], axis=1)
     res = map_chunks(handle, lo, hi, chunk, client)
     state = _State(problem, lo, hi, res)
-    rounds, stopped = 0, "budget"
+    rounds, stopped, last_said = 0, "budget", time.perf_counter()
     while True:
         goal = state.goal(target, tol)
         if state.frontier_lb.size == 0 or state.frontier_lb.min() >= goal:
@@ -660,9 +687,10 @@ def verify(problem: RateProblem, *, target: float | None = None, tol: float = 2e
         rounds += 1
         state.history.append({"boxes": state.boxes, "verified_beta": state.lower(),
                               "falsified_worst": state.upper})
-        if progress is not None and rounds % 10 == 0:
-            progress(f"    verify: {state.boxes} boxes, proved ≥ {state.lower():.4f}, "
-                     f"worst seen {state.upper:.4f}")
+        if progress is not None and time.perf_counter() - last_said > 10.0:
+            last_said = time.perf_counter()
+            progress(f"    {state.boxes} boxes, {time.perf_counter() - t0:.0f} s: proved ≥ "
+                     f"{state.lower():.4f}, worst seen {state.upper:.4f}")
     vb = state.lower()
     return VerificationResult(
         verified_beta=vb, falsified_worst=state.upper,

@@ -112,7 +112,8 @@ def test_known_parameter_converges_at_the_certified_rate(scenario, controller, c
     np.testing.assert_allclose(result.x_ref, np.tile(true_equilibrium, (s.steps, 1)),
                                rtol=0, atol=1e-10)
     assert result.faults == {"geodesic_fallback": 0, "estimator_failed": 0,
-                             "reference_failed": 0, "measurement_invalid": 0, "saturated": 0}
+                             "reference_failed": 0, "measurement_invalid": 0, "saturated": 0,
+                             "outside_box": 0}
     assert_certified_decrease(result, constant_pair.beta)
     # the constant metric bounds the Euclidean error by d / sqrt(λ_min(M))
     bound = result.distance[-1] / np.sqrt(np.linalg.eigvalsh(constant_pair.M)[0])

@@ -51,6 +51,10 @@ robust_x_count = 3
 rounds = 2
 max_iter = 40
 check_points = 2000
+[verification]
+max_boxes = 3000
+robust_max_boxes = 3000
+falsifier_starts = 4
 """
 
 

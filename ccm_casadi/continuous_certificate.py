@@ -1,0 +1,185 @@
+"""The certificate of a pair over the continuous domain: verified bounds and falsified points.
+
+For a metric ``(M, K)`` this runs, for the nominal domain (``r̂ = r``) and
+for the robust domain of Proposition 1 (``r̂`` independent of ``r``):
+
+* :func:`ccm_casadi.verify.verify`, branch and bound for a **verified** lower
+  bound of the contraction rate (sound over the continuous boxes), and
+* :class:`ccm_casadi.falsify.Falsifier`, a multi-start local search for the
+  worst rate at a concrete point (a **sampled** upper bound), started from the
+  verifier's worst box, from given points (e.g. a grid's worst) and from
+  seeded random points.
+
+Both figures and the gap between them are returned. A falsified point below
+the verified bound would mean a bug in the verifier; it is reported as
+``consistent = False`` and never hidden.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import casadi as ca
+import numpy as np
+
+from .errors import ConfigError
+from .falsify import Falsifier
+from .model import Model
+from .verify import rate_problem, verify
+
+__all__ = ["VerificationSettings", "certify_continuous"]
+
+
+@dataclass(frozen=True)
+class VerificationSettings:
+    """Budgets of the continuous certificate.
+
+    Parameters
+    ----------
+    tol : float
+        Branch and bound stops when every box's bound is within ``tol`` of the
+        worst rate seen.
+    max_boxes : int
+        Box budget of the nominal domain.
+    robust_max_boxes : int
+        Box budget of the robust domain (two more dimensions).
+    batch : int
+        Boxes split per round.
+    chunk : int
+        Boxes per task (fixed, so results do not depend on the workers).
+    falsifier_starts : int
+        Random starts of the falsifier per domain (plus the given points).
+    seed : int
+        Seed of the random starts.
+    robust : bool
+        Also certify the robust domain.
+    """
+
+    tol: float = 5e-3
+    max_boxes: int = 3_000_000
+    robust_max_boxes: int = 3_000_000
+    batch: int = 16384
+    chunk: int = 2048
+    falsifier_starts: int = 48
+    seed: int = 0
+    robust: bool = True
+
+    def __post_init__(self):
+        if not (np.isfinite(self.tol) and self.tol > 0):
+            raise ConfigError(f"tol must be a positive number, got {self.tol}")
+        for name in ("max_boxes", "robust_max_boxes", "batch", "chunk"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"{name} must be a positive integer, got {getattr(self, name)}")
+        if int(self.falsifier_starts) < 0:
+            raise ConfigError(f"falsifier_starts must be ≥ 0, got {self.falsifier_starts}")
+
+
+def _as_z(point: dict, robust: bool) -> np.ndarray:
+    parts = [point["x"], point["u"], point["r"]] + ([point["r_hat"]] if robust else [])
+    return np.concatenate([np.asarray(p, float) for p in parts])
+
+
+def _domain(model: Model, metric: ca.Function, robust: bool, settings: VerificationSettings,
+            network, weights, starts, client, progress) -> dict:
+    problem = rate_problem(model, metric, robust=robust, network=network, weights=weights)
+    budget = settings.robust_max_boxes if robust else settings.max_boxes
+    res = verify(problem, tol=settings.tol, max_boxes=budget, batch=settings.batch,
+                 chunk=settings.chunk, client=client, progress=progress)
+    D = problem.domain_box
+    rng = np.random.default_rng(settings.seed + (1 if robust else 0))
+    seeds = [rng.uniform(D[:, 0], D[:, 1], (settings.falsifier_starts, D.shape[0]))]
+    if res.worst_point:
+        seeds.append(_as_z(res.worst_point, robust)[None])
+    if starts is not None and len(starts):
+        seeds.append(np.atleast_2d(np.asarray(starts, float))[:, :D.shape[0]])
+    found = Falsifier(model, metric, robust=robust).search(np.vstack(seeds), problem)
+    if found.worst_rate < res.falsified_worst:
+        worst, point = found.worst_rate, found.worst_point
+    else:
+        worst, point = res.falsified_worst, res.worst_point
+    block = res.as_dict()
+    block.update({"falsified_worst": float(worst), "worst_point": point,
+                  "gap": float(worst - res.verified_beta),
+                  "consistent": bool(res.verified_beta <= worst),
+                  "falsifier": {"starts": found.starts, "worst_rate": found.worst_rate,
+                                "seconds": found.seconds},
+                  "boxes_per_second": res.boxes / res.seconds if res.seconds > 0 else None})
+    return block
+
+
+def _depends_on_parameter(metric: ca.Function) -> bool:
+    """Whether ``M`` or ``K`` depends on ``r`` (structurally, in CasADi's graph)."""
+    f = metric if metric.is_a("SXFunction") else metric.expand()
+    x, r = f.sx_in(0), f.sx_in(1)
+    outs = ca.vertcat(*[ca.vec(o) for o in f.call([x, r])])
+    return ca.jacobian(outs, r).nnz() > 0
+
+
+def certify_continuous(model: Model, metric: ca.Function, *, network=None, weights=None,
+                       settings: VerificationSettings | None = None, starts=None,
+                       robust_starts=None, client=None, progress=None) -> dict:
+    """Verified and falsified rates of a pair over the continuous domain, nominal and robust.
+
+    Parameters
+    ----------
+    model : Model
+        The plant.
+    metric : casadi.Function
+        ``(x, r) -> (M, K)``.
+    network : MetricNetwork, optional
+        When the metric is this network, with ``weights``: faster, same bounds.
+    weights : array_like, optional
+        The network's weights.
+    settings : VerificationSettings, optional
+        Budgets.
+    starts, robust_starts : array_like, optional
+        Extra falsifier starts ``(x, u, r)`` and ``(x, u, r, r̂)`` (e.g. grid worst points).
+    client : dask.distributed.Client, optional
+        Cluster for the boxes (this process when None).
+    progress : callable, optional
+        Receives progress lines.
+
+    Returns
+    -------
+    dict
+        ``verified_beta``, ``verified_beta_relaxed``, ``falsified_worst``,
+        ``falsified_worst_relaxed`` with their points, ``boxes``,
+        ``evaluations``, ``seconds``, and the details per domain under
+        ``nominal`` and ``robust``.
+    """
+    s = settings or VerificationSettings()
+    say = progress or (lambda line: None)
+    say("  verifying the nominal rate over the continuous domain (branch and bound)")
+    nominal = _domain(model, metric, False, s, network, weights, starts, client, progress)
+    say(f"    verified β ≥ {nominal['verified_beta']:.4f}; worst point found "
+        f"{nominal['falsified_worst']:.4f} ({nominal['boxes']} boxes, "
+        f"{nominal['seconds']:.0f} s, {nominal['stopped']})")
+    out = {"verified_beta": nominal["verified_beta"],
+           "falsified_worst": nominal["falsified_worst"],
+           "falsified_point": nominal["worst_point"], "nominal": nominal,
+           "settings": asdict(s)}
+    robust = None
+    if s.robust and not _depends_on_parameter(metric):
+        say("  the metric does not depend on r̂, so its robust rate is its nominal rate")
+        robust = dict(nominal, equal_to_nominal=True, robust=True, boxes=0, seconds=0.0,
+                      falsifier={"starts": 0, "worst_rate": nominal["falsified_worst"],
+                                 "seconds": 0.0})
+        out.update({"verified_beta_relaxed": robust["verified_beta"],
+                    "falsified_worst_relaxed": robust["falsified_worst"],
+                    "falsified_point_relaxed": robust["worst_point"], "robust": robust})
+    elif s.robust:
+        say("  verifying the robust rate β_ℓ (Proposition 1: r̂ and r independent)")
+        robust = _domain(model, metric, True, s, network, weights, robust_starts, client,
+                         progress)
+        say(f"    verified β_ℓ ≥ {robust['verified_beta']:.4f}; worst point found "
+            f"{robust['falsified_worst']:.4f} ({robust['boxes']} boxes, "
+            f"{robust['seconds']:.0f} s, {robust['stopped']})")
+        out.update({"verified_beta_relaxed": robust["verified_beta"],
+                    "falsified_worst_relaxed": robust["falsified_worst"],
+                    "falsified_point_relaxed": robust["worst_point"], "robust": robust})
+    blocks = [b for b in (nominal, robust) if b is not None]
+    out["boxes"] = int(sum(b["boxes"] for b in blocks))
+    out["evaluations"] = out["boxes"] + int(sum(b["falsifier"]["starts"] for b in blocks))
+    out["seconds"] = float(sum(b["seconds"] + b["falsifier"]["seconds"] for b in blocks))
+    out["consistent"] = all(b["consistent"] for b in blocks)
+    return out
