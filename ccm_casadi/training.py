@@ -46,7 +46,10 @@ Solver
     damping updated inside the Hessian callback from the ratio of actual to
     predicted decrease of the last step, so that IPOPT's steps stay short while
     few residuals are active. An iteration callback stops the solve as soon as
-    every training point has ``λ_min(Ω) ≥ 1.9 ε`` and keeps the best iterate.
+    every training point has ``λ_min(Ω) ≥ 1.9 ε``, or when the loss fell by
+    less than 10 % over the last 25 iterations (a few points the network cannot
+    satisfy yet: the refinement goes on instead of spending the budget on
+    them), and keeps the best iterate.
     ``hessian="limited-memory"`` uses IPOPT's L-BFGS instead and
     ``hessian="proximal"`` the older outer loop of short proximal IPOPT solves;
     both were measured slower on the paper example.
@@ -58,8 +61,10 @@ Refinement
     the worst are added to the training set and IPOPT starts again from the
     current weights (counterexample-guided refinement). An optional
     ``counterexamples`` callable (e.g. a verifier) adds its own points. The
-    training stops when the check passes and the callable has nothing to add,
-    or when the round budget ends (a warning then goes to ``progress``).
+    training has converged when no check point and no training point has a
+    rate below ``β + beta_margin/2`` and the callable has nothing to add; it
+    stops then or when the round budget ends (a warning then goes to
+    ``progress``).
 
 Insensitivity to rounding
     A result must not depend on the last bits of a floating-point sum (the same
@@ -121,6 +126,8 @@ __all__ = ["TrainingSettings", "TrainingData", "points_data", "grid_data", "face
 
 #: Version of the checkpoint dictionary written by :func:`train`.
 STATE_FORMAT = 1
+#: A solve stops when its loss fell by less than 10 % over this many IPOPT iterations.
+_STALL_WINDOW = 25
 
 
 @dataclass(frozen=True)
@@ -851,6 +858,7 @@ class _Iteration(ca.Callback):
     def __init__(self, oracle, P, monitor):
         ca.Callback.__init__(self)
         self.oracle, self.P, self.monitor = oracle, P, monitor
+        self.history, self.stalled = [], False
         self.construct("iteration", {})
 
     def get_n_in(self):
@@ -883,7 +891,12 @@ class _Iteration(ca.Callback):
             if np.isfinite(f) and (self.oracle.best is None or f < self.oracle.best[0]):
                 self.oracle.best = (f, theta.copy())
             self.monitor(f, sat)
-            return [1 if self.oracle.done(theta) else 0]
+            self.history.append(f)
+            w = _STALL_WINDOW
+            stalled = len(self.history) > w and f > 0.9 * self.history[-1 - w]
+            if stalled:
+                self.stalled = True
+            return [1 if self.oracle.done(theta) or stalled else 0]
         except KeyboardInterrupt:
             self.oracle.interrupted = True
             return [1]
@@ -958,8 +971,9 @@ class TrainingResult:
     dropped : int
         Initial grid points dropped because ``x+`` leaves the state box.
     converged : bool
-        Whether the last check found no violation (and the ``counterexamples``
-        callable had nothing to add).
+        Whether the last round left no check or training point below
+        ``β + beta_margin/2`` (and the ``counterexamples`` callable had nothing
+        to add).
     settings : dict
         The resolved settings.
     state : dict
@@ -1284,6 +1298,7 @@ def train(model: Model, network: MetricNetwork, settings: TrainingSettings,
         while not converged and k < s.rounds:
             t_round = time.perf_counter()
             oracle = _BatchLoss(network, data, s.epsilon, flag)
+            oracle_data = data
             ticker = {"last": time.perf_counter(), "iter": 0}
 
             def monitor(f, sat, ticker=ticker, k=k):
@@ -1321,6 +1336,8 @@ def train(model: Model, network: MetricNetwork, settings: TrainingSettings,
                              f"grad {stats.get('n_call_nlp_grad_f', 0)}, "
                              f"hess {stats.get('n_call_nlp_hess_l', 0)}")
                     status = str(stats.get("return_status", "unknown"))
+                    if iter_cb.stalled:
+                        status = "Stalled"
                     trial = np.array(sol["x"]).ravel()
                 if oracle.best is not None and not (
                         np.all(np.isfinite(trial)) and oracle.loss(trial) <= oracle.best[0]):
@@ -1339,9 +1356,8 @@ def train(model: Model, network: MetricNetwork, settings: TrainingSettings,
             sat = oracle.satisfied(theta)
             frac = float(sat.mean()) if sat.size else 1.0
             if not sat.all():
-                say(f"warning: round {k + 1} ended ({status}, {iterations} iterations) with "
-                    f"{int((~sat).sum())} of {sat.size} training points below the design "
-                    f"rate's margin")
+                say(f"  round {k + 1} solve ended ({status}, {iterations} iterations) with "
+                    f"{int((~sat).sum())} of {sat.size} training points below the margin ε")
             # counterexample search on points training never saw
             data, added, violations, n_checked, worst, per_set = _refine(
                 network.batch(theta), check_sets, data, s)
@@ -1357,7 +1373,10 @@ def train(model: Model, network: MetricNetwork, settings: TrainingSettings,
                            solve_seconds=solve_s, evaluation_seconds=oracle.seconds,
                            external_added=external)
             rounds.append(log)
-            converged = violations == 0 and external == 0 and bool(sat.all())
+            # training points count like check points: rate above β + beta_margin/2
+            slack = _rates(network.batch(theta), oracle_data) - oracle_data.beta
+            train_bad = int(np.sum(slack <= -0.5 * s.beta_margin))
+            converged = violations == 0 and external == 0 and train_bad == 0
             k += 1
             say(f"round {k}: {log.points} points, {log.iterations} iterations, loss {loss:.2e}, "
                 f"{100 * frac:.2f}% satisfied, check {violations}/{n_checked} violations "
