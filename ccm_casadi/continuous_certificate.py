@@ -83,16 +83,20 @@ def _domain(model: Model, metric: ca.Function, robust: bool, settings: Verificat
             network, weights, starts, client, progress) -> dict:
     problem = rate_problem(model, metric, robust=robust, network=network, weights=weights)
     budget = settings.robust_max_boxes if robust else settings.max_boxes
-    res = verify(problem, tol=settings.tol, max_boxes=budget, batch=settings.batch,
-                 chunk=settings.chunk, client=client, progress=progress)
     D = problem.domain_box
     rng = np.random.default_rng(settings.seed + (1 if robust else 0))
     seeds = [rng.uniform(D[:, 0], D[:, 1], (settings.falsifier_starts, D.shape[0]))]
-    if res.worst_point:
-        seeds.append(_as_z(res.worst_point, robust)[None])
     if starts is not None and len(starts):
         seeds.append(np.atleast_2d(np.asarray(starts, float))[:, :D.shape[0]])
-    found = Falsifier(model, metric, robust=robust).search(np.vstack(seeds), problem)
+    falsifier = Falsifier(model, metric, robust=robust)
+    found = falsifier.search(np.vstack(seeds), problem)
+    upper = (found.worst_rate, found.points[0]) if found.rates.size else None
+    res = verify(problem, tol=settings.tol, max_boxes=budget, batch=settings.batch,
+                 chunk=settings.chunk, client=client, progress=progress, upper=upper)
+    if res.worst_point:   # and once more from the verifier's worst box
+        again = falsifier.search(_as_z(res.worst_point, robust)[None], problem)
+        if again.worst_rate < found.worst_rate:
+            found = again
     if found.worst_rate < res.falsified_worst:
         worst, point = found.worst_rate, found.worst_point
     else:

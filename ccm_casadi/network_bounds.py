@@ -109,11 +109,16 @@ class NetworkProgram:
         inputs = list(x) + list(r)
         scaled = [v.shift(-lo).scale(2.0 / (hi - lo)).shift(-1.0)
                   for v, lo, hi in zip(inputs, self.lo, self.hi, strict=True)]
-        h = Affine(np.stack([v.c for v in scaled], axis=1), np.stack([v.G for v in scaled], axis=1),
-                   np.stack([v.e for v in scaled], axis=1))
+        G = np.stack([v.G for v in scaled], axis=1)
+        k = G.shape[-1]
         fresh = list(fresh) if fresh is not None else []
         if fresh and len(fresh) != self.n_outputs:
             raise ValueError(f"fresh needs {self.n_outputs} unused noise symbols")
+        # compute on the live noise symbols only (the inputs' and the fresh ones), then expand
+        live = np.union1d(np.flatnonzero(np.any(G != 0, axis=(0, 1))), fresh).astype(int)
+        fresh = list(np.searchsorted(live, fresh))
+        h = Affine(np.stack([v.c for v in scaled], axis=1), G[..., live],
+                   np.stack([v.e for v in scaled], axis=1))
         first_fresh = len(self.layers) - self.fresh_depth
         for i, (W, b) in enumerate(self.layers):
             h = _linear(h, W, b)
@@ -121,7 +126,9 @@ class NetworkProgram:
                 h = h.tanh()
             if fresh and i >= first_fresh:
                 h, fresh = _errors_to_symbols(h, fresh)
-        return self._matrices(h)
+        full = np.zeros(h.G.shape[:-1] + (k,))
+        full[..., live] = h.G
+        return self._matrices(Affine(h.c, full, h.e))
 
     def _matrices(self, h: Affine) -> tuple:
         n, m = self.n, self.m

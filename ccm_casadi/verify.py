@@ -627,7 +627,7 @@ def _bisect(lo, hi, dims):
 
 def verify(problem: RateProblem, *, target: float | None = None, tol: float = 2e-3,
            max_boxes: int = 2_000_000, batch: int = 4096, chunk: int = 1024, client=None,
-           initial_split: int = 4, progress=None) -> VerificationResult:
+           initial_split: int = 4, progress=None, upper=None) -> VerificationResult:
     """Branch and bound for a sound lower bound of the contraction rate over the domain.
 
     Parameters
@@ -649,7 +649,10 @@ def verify(problem: RateProblem, *, target: float | None = None, tol: float = 2e
     initial_split : int
         Each coordinate is first cut into this many equal parts.
     progress : callable, optional
-        Receives one line per round.
+        Receives a progress line every ten seconds.
+    upper : tuple of (float, ndarray), optional
+        A rate already found at a domain point and that point ``z`` (e.g. the
+        falsifier's), so that the search aims at the right level from the start.
 
     Returns
     -------
@@ -668,6 +671,8 @@ def verify(problem: RateProblem, *, target: float | None = None, tol: float = 2e
     hi = np.stack([axes[j][cells[:, j] + 1] for j in range(d)], axis=1)
     res = map_chunks(handle, lo, hi, chunk, client)
     state = _State(problem, lo, hi, res)
+    if upper is not None and np.isfinite(upper[0]) and upper[0] < state.upper:
+        state.upper, state.worst = float(upper[0]), np.asarray(upper[1], dtype=float)
     rounds, stopped, last_said = 0, "budget", time.perf_counter()
     while True:
         goal = state.goal(target, tol)
