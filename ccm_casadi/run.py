@@ -334,7 +334,8 @@ def _say(progress, line):
 
 def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c: bool = True,
                  benchmark: bool = True, common_metric: bool = True, progress=print,
-                 command: str = "", warn=None) -> dict:
+                 command: str = "", warn=None, verify: bool = True, scheduler: str | None = None,
+                 workers: int | None = None) -> dict:
     """Run every stage of a scenario and write its report folder.
 
     Parameters
@@ -358,6 +359,13 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
     warn : callable, optional
         Receives a warning line (an unreadable cached file that is skipped);
         default: printed to stderr.
+    verify : bool
+        Verify the rates over the continuous domain (:mod:`ccm_casadi.verify`);
+        without it the report has sampled figures only and no certified rate.
+    scheduler : str, optional
+        Address of a Dask scheduler for the verification (default: a local cluster).
+    workers : int, optional
+        Workers of the local cluster (default: the machine's cores; 0: this process).
 
     Returns
     -------
@@ -384,7 +392,7 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
     timings = {}
     model = scenario.model
     tset = training_settings(scenario)
-    network = MetricNetwork.for_model(model, scenario.hidden_layers)
+    network = MetricNetwork.for_model(model, scenario.hidden_layers, scenario.m_floor)
     key = design_key(scenario, network, tset)
     lock = storage.OutputLock(out).acquire()
     try:
@@ -427,8 +435,14 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
 
             _say(progress, f"training the metric network ({network.n_weights} weights, "
                            f"β = {tset.beta}, β_ℓ = {tset.beta_relaxed})")
+            from .falsify import FalsifierCounterexamples
+
+            # besides the grid check: the falsifier's worst points of the current pair,
+            # nominal and robust, where the grid never looks (next to the face x+ ∈ ∂X)
+            falsifier = FalsifierCounterexamples(model, network, tset.beta, tset.beta_relaxed,
+                                                 seed=scenario.seed)
             result = train(model, network, tset, progress=progress, checkpoint=save_checkpoint,
-                           **_train_kwargs(state))
+                           counterexamples=falsifier, **_train_kwargs(state))
             _raise_if_signalled()
             weights = np.asarray(result.weights, dtype=float)
             if not np.all(np.isfinite(weights)):
@@ -437,6 +451,7 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
                             "seconds": result.seconds, "points": result.points,
                             "dropped": result.dropped, "converged": result.converged,
                             "solver_status": result.solver_status, "settings": result.settings,
+                            "falsifier": falsifier.log,
                             "resumed_from_checkpoint": state is not None, "reused": False}
         timings["training_s"] = time.perf_counter() - t0
         metric = network.casadi_function(weights)
@@ -457,11 +472,9 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
         cert = certify(batch, model, scenario.beta, counts["x"], counts["u"], counts["r"])
         cert_true = certify(batch, model, scenario.beta, counts["x"], counts["u"], None,
                             parameters=[scenario.true_parameter])
-        beta_certified = float(np.floor(cert.worst_rate * 1e4) / 1e4)
-        beta_run = min(scenario.beta, beta_certified) if beta_certified > 0 else scenario.beta
         timings["certificate_s"] = time.perf_counter() - t0
         _say(progress, f"  β = {scenario.beta}: {cert.held}/{cert.points} held-out points hold "
-                       f"({100 * cert.fraction:.3f}%), worst rate {cert.worst_rate:.4f}")
+                       f"({100 * cert.fraction:.3f}%), worst sampled rate {cert.worst_rate:.4f}")
         t0 = time.perf_counter()
         robust_counts = {"x": heldout_axis(tset.x_count, factor), "u": counts["u"],
                          "r": max(3, tset.robust_r_count + 2)}
@@ -475,6 +488,18 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
         t0 = time.perf_counter()
         common = _common_metric_stage(scenario, counts, progress) if common_metric else None
         timings["common_metric_s"] = time.perf_counter() - t0
+
+        # ---- verified certificate over the continuous domain ----
+        t0 = time.perf_counter()
+        verification = None
+        if verify:
+            verification = _verification_stage(
+                scenario, metric, network, weights, cert, robust, common, scheduler, workers,
+                progress, saved=_saved_verifications([source, out], warn))
+            storage.write_json(tmp / "verification.json",
+                               {"format": VERIFICATION_FORMAT, "entries": verification["entries"]})
+        timings["verification_s"] = time.perf_counter() - t0
+        beta_certified, beta_run = _certified_rates(scenario, verification)
 
         # ---- closed loops ----
         t0 = time.perf_counter()
@@ -513,7 +538,7 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
             network=network, loop=loop, loop_off=loop_off, loop_common=loop_common,
             common=common, true_ref=true_ref, c_export=c_export, timings=timings,
             command=command, batch=batch, counts=counts, robust_counts=robust_counts,
-            noise_study=noise_study)
+            noise_study=noise_study, verification=verification)
         _raise_if_signalled()
         with _signals_deferred():
             storage.write_report_marker(tmp, __version__)
@@ -555,6 +580,112 @@ def _noise_stage(scenario, controller, reference, loop, progress):
             "cramer_rao_covariance": bound,
             "full_information_estimate": full_result.estimate,
             "full_information_success": full_result.success}
+
+
+def _certified_rates(scenario, verification) -> tuple:
+    """The verified rate (rounded down) and the rate the run uses for its envelopes.
+
+    Without a verification there is no certified rate (NaN), and the envelopes
+    use none (0): a sampled grid figure is never called certified.
+    """
+    if verification is None:
+        return float("nan"), 0.0
+    vb = verification["pair"]["verified_beta"]
+    certified = float(np.floor(vb * 1e4) / 1e4) if np.isfinite(vb) else float(vb)
+    return certified, float(min(scenario.beta, max(certified, 0.0)))
+
+
+VERIFICATION_FORMAT = 1
+
+
+def _verification_key(metric, model, settings) -> str:
+    """Hash of everything a continuous certificate depends on (metric, plant, budgets)."""
+    blob = json.dumps({"metric": hashlib.sha256(metric.serialize().encode()).hexdigest(),
+                       "plant": model.source_hash, "settings": asdict(settings),
+                       "boxes": [model.state_box.tolist(), model.input_box.tolist(),
+                                 model.parameter_box.tolist()],
+                       "format": VERIFICATION_FORMAT}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def _saved_verifications(folders, warn) -> dict:
+    """Entries of ``verification.json`` in the given report folders (unreadable: skipped)."""
+    entries = {}
+    for folder in folders:
+        path = None if folder is None else Path(folder) / "verification.json"
+        if path is None or not path.is_file():
+            continue
+        try:
+            data = storage.read_json(path)
+            if data.get("format") == VERIFICATION_FORMAT and isinstance(data.get("entries"),
+                                                                         dict):
+                entries.update(data["entries"])
+        except CacheError as exc:
+            warn(f"{exc}; not reused")
+    return entries
+
+
+def _verification_stage(scenario, metric, network, weights, cert, robust, common, scheduler,
+                        workers, progress, saved=None):
+    """Verified and falsified rates of the pair and of the common metrics (one Dask cluster).
+
+    A result saved for the same metric, plant and budgets (``saved``: key ->
+    block) is reused instead of verified again; every result is returned with
+    its key under ``"entries"`` so the caller can save it.
+    """
+    from .continuous_certificate import VerificationSettings, certify_continuous
+    from .engine import dask_client
+
+    saved = saved or {}
+    settings = VerificationSettings(seed=scenario.seed, **scenario.verification)
+    model = scenario.model
+    starts = cert.failures[:16] if cert.failures.size else None
+    rw = robust.worst_point
+    robust_starts = (np.concatenate([rw["x"], rw["u"], rw["r"], rw["r_hat"]])[None]
+                     if rw else None)
+    out = {}
+    # a local cluster costs seconds to start (about 20 000 boxes' worth): small budgets run
+    # here; the result is the same either way (the chunks are fixed, see verify.py)
+    small = max(settings.max_boxes, settings.robust_max_boxes) < 50_000
+    local = scheduler is None and (small or workers == 0)
+    where = ("this process" if local else f"the Dask scheduler at {scheduler}" if scheduler
+             else "a local Dask cluster")
+    _say(progress, f"verified certificate over the continuous domain in {where}")
+    jobs = [("pair", metric, settings, dict(network=network, weights=weights, starts=starts,
+                                             robust_starts=robust_starts))]
+    if common is not None:
+        for name, res in (("common", common["result"]), ("affine", common.get("affine"))):
+            if res is not None and res.feasible:
+                # the affine-in-state metric is parameter-independent (robust = nominal) and
+                # ill-conditioned (κ = 1000): a smaller budget, reported as it ends
+                s = settings if name == "common" else replace(
+                    settings, max_boxes=min(settings.max_boxes, 200_000))
+                jobs.append((name, res.casadi_function(), s, {}))
+    out["entries"] = {}
+    todo = []
+    for name, fn, s, kw in jobs:
+        key = _verification_key(fn, model, s)
+        if key in saved:
+            _say(progress, f"  reusing the saved verification of the {name} metric "
+                           f"(key {key[:12]}…)")
+            out[name] = dict(saved[key], reused=True)
+            out["entries"][key] = saved[key]
+        else:
+            todo.append((name, fn, s, kw, key))
+    out["workers"] = None
+    if todo:
+        with contextlib.nullcontext() if local else dask_client(scheduler, workers) as client:
+            out["workers"] = 0 if client is None else len(client.scheduler_info()["workers"])
+            for name, fn, s, kw, key in todo:
+                if name != "pair":
+                    _say(progress, f"  the {'constant' if name == 'common' else 'affine-in-state'}"
+                                   " common metric, same verifier")
+                out[name] = certify_continuous(model, fn, settings=s, client=client,
+                                               progress=progress, **kw)
+                out["entries"][key] = dict(out[name], workers=out["workers"])
+    if out["workers"] is None:
+        out["workers"] = out["pair"].get("workers")
+    return out
 
 
 def _common_metric_stage(scenario, counts, progress):
@@ -655,6 +786,14 @@ def main(argv=None) -> int:
                         help="export C but skip the timing benchmark")
     parser.add_argument("--no-common", action="store_true",
                         help="skip the common-metric baseline")
+    parser.add_argument("--no-verify", action="store_true",
+                        help="skip the verified certificate (the report then has sampled "
+                             "figures only and no certified rate)")
+    parser.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                        help="Dask scheduler for the verification (default: a local cluster)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="workers of the local Dask cluster (default: the machine's "
+                             "cores; 0: verify in this process)")
     parser.add_argument("--quiet", action="store_true", help="print only errors")
     args = parser.parse_args(argv)
     out = None
@@ -670,7 +809,8 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         summary = run_scenario(scenario, out, retrain=args.retrain, export_c=not args.no_c,
                                benchmark=not (args.no_c or args.no_benchmark),
-                               common_metric=not args.no_common,
+                               common_metric=not args.no_common, verify=not args.no_verify,
+                               scheduler=args.scheduler, workers=args.workers,
                                progress=None if args.quiet else print,
                                command="python -m ccm_casadi.run " + " ".join(
                                    argv if argv is not None else sys.argv[1:]))
