@@ -81,7 +81,8 @@ def main(argv=None) -> int:
             rows += _run(problem, model, metric, deltas, robust, client, args.budget)
     lines = [f"# Verifier benchmark ({args.folder.name})", "",
              f"Command: `python {' '.join(sys.argv)}`; {workers} Dask workers on "
-             f"{platform.platform()} ({os.cpu_count()} cores); total {time.perf_counter() - t0:.0f} s."
+             f"{platform.platform()} ({os.cpu_count()} cores); "
+             f"total {time.perf_counter() - t0:.0f} s."
              " The target is the falsifier's worst rate minus δ; each row is a fresh branch and "
              "bound that stops once the target is proved everywhere (or refuted, or the budget "
              "ends).", "",
