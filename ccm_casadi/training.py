@@ -1035,14 +1035,32 @@ def _check_sets(model: Model, s: TrainingSettings) -> list:
         pairs = [(a, b) for a in Rg for b in Rg if np.any(a != b)]
         x_check = s.robust_check_x_count or 2 * s.robust_x_count - 1
         XU = grid_product(box_grid(xb, x_check), box_grid(ub, 2 * s.u_count - 1))
-        Xr = np.vstack([uniform(xb, N), uniform(xb, N, 0.5)] + [XU[0]] * len(pairs))
-        Ur = np.vstack([uniform(ub, N), uniform(ub, N, 0.5)] + [XU[1]] * len(pairs))
-        Rp = np.vstack([uniform(rb, N), uniform(rb, N, 0.5)]
-                       + [np.tile(b, (len(XU[0]), 1)) for _, b in pairs])
-        Rm = np.vstack([uniform(rb, N), uniform(rb, N, 0.5)]
-                       + [np.tile(a, (len(XU[0]), 1)) for a, _ in pairs])
-        sets.append(points_data(model, Xr, Ur, Rp, Rm, s.beta_relaxed + s.beta_margin)[0])
+        Xr = np.vstack([uniform(xb, N), uniform(xb, N, 0.5)])
+        Ur = np.vstack([uniform(ub, N), uniform(ub, N, 0.5)])
+        Rp = np.vstack([uniform(rb, N), uniform(rb, N, 0.5)])
+        Rm = np.vstack([uniform(rb, N), uniform(rb, N, 0.5)])
+        beta = s.beta_relaxed + s.beta_margin
+        parts = [points_data(model, Xr, Ur, Rp, Rm, beta)[0]]
+        # the lattice: the plant's transition depends on r only, so linearise it once per r
+        K = len(XU[0])
+        plant = {}
+        for r in Rg:
+            xn, A, B = linearise_batch(model, XU[0], XU[1], np.tile(r, (K, 1)))
+            keep = in_state_box(model, xn)
+            plant[tuple(r)] = (keep, xn[keep], A[keep], B[keep])
+        for a, b in pairs:
+            keep, xn, A, B = plant[tuple(b)]
+            k = int(keep.sum())
+            parts.append(TrainingData(XU[0][keep], xn, A, B, np.tile(a, (k, 1)),
+                                      np.tile(b, (k, 1)), XU[1][keep], np.full(k, beta)))
+        sets.append(_concat_all(parts))
     return sets
+
+
+def _concat_all(parts: list) -> TrainingData:
+    """All the point sets of ``parts`` in order (one copy per field)."""
+    return TrainingData(*[np.concatenate([getattr(d, f) for d in parts])
+                          for f in TrainingData.FIELDS])
 
 
 def _rates(batch, data: TrainingData, chunk: int = 200_000) -> np.ndarray:
