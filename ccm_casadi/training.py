@@ -1072,8 +1072,27 @@ def _rates(batch, data: TrainingData, chunk: int = 200_000) -> np.ndarray:
         sl = slice(s, s + chunk)
         M, K = batch(data.x[sl], data.r_metric[sl])
         Mn, _ = batch(data.x_next[sl], data.r_metric[sl])
-        out[sl] = _rates_from(M, Mn, data.A[sl], data.B[sl], K)
+        out[sl] = (_rates_2x2(M, Mn, data.A[sl], data.B[sl], K) if M.shape[1] == 2
+                   else _rates_from(M, Mn, data.A[sl], data.B[sl], K))
     return out
+
+
+def _rates_2x2(M, Mn, A, B, K) -> np.ndarray:
+    """``1 − λ_max(Φᵀ M+ Φ, M)`` for 2×2 stacks by the closed-form generalised eigenvalue.
+
+    ``det(S − λ M) = det M λ² − (s11 m22 + s22 m11 − 2 s12 m12) λ + det S``; ``M`` is
+    positive definite by construction, so both roots are real (the discriminant
+    is clipped at 0 against rounding).
+    """
+    Phi = A + B @ K
+    S = np.swapaxes(Phi, 1, 2) @ Mn @ Phi
+    m11, m12, m22 = M[:, 0, 0], 0.5 * (M[:, 0, 1] + M[:, 1, 0]), M[:, 1, 1]
+    s11, s12, s22 = S[:, 0, 0], 0.5 * (S[:, 0, 1] + S[:, 1, 0]), S[:, 1, 1]
+    a = m11 * m22 - m12 * m12
+    b = -(s11 * m22 + s22 * m11 - 2.0 * s12 * m12)
+    c = s11 * s22 - s12 * s12
+    disc = np.sqrt(np.maximum(b * b - 4.0 * a * c, 0.0))
+    return 1.0 - (-b + disc) / (2.0 * a)
 
 
 def _take(data: TrainingData, idx) -> TrainingData:

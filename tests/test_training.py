@@ -326,3 +326,17 @@ def test_grid_data_with_robust_pairs(cstr):
     assert packed.shape == (2 + 2 + 4 + 2 + 2 + 1, len(data))
     # CasADi's column-major vec of A in rows 4..7
     np.testing.assert_array_equal(packed[4:8, 0], data.A[0].T.reshape(-1))
+
+
+def test_closed_form_rates_match_the_eigenvalue_certificate(cstr, network):
+    from ccm_casadi.certificate import _rates_from
+    from ccm_casadi.training import _rates_2x2
+
+    data, _ = grid_data(cstr, replace(SETTINGS, beta_relaxed=0.1))
+    theta = network.initial_weights(2) + 0.2 * np.random.default_rng(1).normal(
+        size=network.n_weights)
+    batch = network.batch(theta)
+    M, K = batch(data.x, data.r_metric)
+    Mn, _ = batch(data.x_next, data.r_metric)
+    np.testing.assert_allclose(_rates_2x2(M, Mn, data.A, data.B, K),
+                               _rates_from(M, Mn, data.A, data.B, K), rtol=0, atol=1e-11)
