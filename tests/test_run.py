@@ -99,10 +99,20 @@ def test_run_writes_report_then_reuses_and_refuses_foreign_cache(tmp_path):
     assert saved["training"]["reused"] is False
     assert saved["heldout_points"] > 0 and 0 <= saved["certified_fraction"] <= 1
     assert set(saved["faults"]) >= {"geodesic_fallback", "estimator_failed", "reference_failed"}
-    # a second run with the same design reuses the saved pair
+    # the certified rate is the verified one, never above a rate found at a domain point
+    cert = saved["certificate"]
+    assert cert["verified_beta"] <= cert["falsified_worst"]
+    assert cert["verified_beta_relaxed"] <= cert["falsified_worst_relaxed"]
+    assert cert["consistent"] is True and cert["boxes"] > 0
+    assert saved["beta_certified"] <= cert["verified_beta"] + 1e-12
+    assert saved["beta_relaxed_certified"] == cert["verified_beta_relaxed"]
+    assert (out / "verification.json").is_file()
+    assert "Verified certificate over the continuous domain" in (out / "report.md").read_text()
+    # a second run with the same design reuses the saved pair and its verification
     summary2, lines2 = _run(path, out)
     assert summary2["training"]["reused"] is True
     assert any("reusing" in line for line in lines2)
+    assert any("reusing the saved verification of the pair" in line for line in lines2)
     assert summary2["beta_certified"] == summary["beta_certified"]
     # another report folder beside it reuses the pair of the same design
     summary3, _ = _run(path, tmp_path / "sibling")
