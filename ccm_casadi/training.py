@@ -34,8 +34,8 @@ Evaluation
     residuals ≈ 38 ms, against 76 ms per residual call and 64 ms per Jacobian
     call (plus 9 s of matrix copies per round) for the per-point CasADi
     ``Function.map`` this replaces; round 1 went from 62–65 s (2 592 points,
-    71 IPOPT iterations) to 9 s of solve (5 751 points with the face points,
-    31 iterations).
+    71 IPOPT iterations) to 8.5 s of solve (5 751 points with the face points,
+    34 iterations), at a load average of about 6 on the 2 cores.
 
 Solver
     One IPOPT solve per round (``hessian="gauss-newton"``, the default)
