@@ -409,7 +409,8 @@ def test_checkpoint_holds_the_whole_training_state(trained, tmp_path, monkeypatc
              "rounds": [{"round": 1, "loss": 0.5}], "nothing": None}
     seen = []
 
-    def fake_train(model, net, settings, progress=None, checkpoint=None, initial_state=None):
+    def fake_train(model, net, settings, progress=None, checkpoint=None, initial_state=None,
+                   counterexamples=None):
         seen.append(initial_state)
         if initial_state is None:
             checkpoint(state)
