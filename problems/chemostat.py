@@ -14,8 +14,11 @@ parameters are the maximal growth rate ``μ_max`` (1/h) and the yield ``Y``
 (g biomass per g substrate), whose ranges cover the values reported for
 baker's yeast and E. coli on glucose (μ_max 0.4–0.6 1/h, Y 0.4–0.6).
 
-Explicit Euler: ``x+ = x + dt (f_c(x) + g_c(x) u)`` with ``dt = 0.25`` h, well
-below the fastest time constant on the box (about 1 h).
+Explicit Euler: ``x+ = x + dt (f_c(x) + g_c(x) u)`` with ``dt = 0.25`` h. The
+slowest time constant is ``1/D`` (2–20 h); the fastest, substrate uptake at
+low ``S`` and high ``X``, is about 0.26 h at the box's corner, where
+``dt λ ≈ 0.95`` (Euler stays stable, ``dt λ < 2``, but is coarse there); near
+the operating points ``dt λ ≈ 0.3``.
 """
 
 import casadi as ca
