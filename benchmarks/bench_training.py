@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -35,7 +36,7 @@ from ccm_casadi.certificate import certify, heldout_axis, robust_rate
 from ccm_casadi.network import MetricNetwork
 from ccm_casadi.run import resolve_scenario, training_settings
 from ccm_casadi.scenario import load_scenario
-from ccm_casadi.training import _check_sets, _refine, face_data, grid_data, train
+from ccm_casadi.training import _BatchLoss, _check_sets, _refine, face_data, grid_data, train
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -104,7 +105,8 @@ def torch_loss_factory(network: MetricNetwork, epsilon: float):
     return make
 
 
-def torch_train(model, network, settings, method: str, progress=print, max_steps=None):
+def torch_train(model, network, settings, method: str, progress=print, max_steps=None,
+                time_budget=None):
     """Counterexample-guided training with a PyTorch optimiser on the package's data.
 
     Parameters
@@ -119,9 +121,12 @@ def torch_train(model, network, settings, method: str, progress=print, max_steps
         ``"lbfgs"`` or ``"adam"``.
     progress : callable
         Receives a line per round.
+    time_budget : float, optional
+        Seconds after which the peer stops (checked between steps; the pair so
+        far is judged as not converged).
     max_steps : int, optional
-        Optimiser steps per round (default: 20 × ``max_iter`` for L-BFGS
-        iterations, 20 000 for Adam).
+        Optimiser steps per round (default: 20 × ``max_iter`` L-BFGS
+        iterations, 20 000 Adam steps); the benchmark uses 2 000 and 3 000.
 
     Returns
     -------
@@ -141,6 +146,10 @@ def torch_train(model, network, settings, method: str, progress=print, max_steps
                          requires_grad=True)
     make = torch_loss_factory(network, s.epsilon)
     converged, k = False, 0
+
+    def out_of_time():
+        return time_budget is not None and time.perf_counter() - t0 > time_budget
+
     for k in range(1, s.rounds + 1):
         loss, satisfied = make(data)
         steps = 0
@@ -156,14 +165,14 @@ def torch_train(model, network, settings, method: str, progress=print, max_steps
                 f.backward()
                 return f
 
-            while steps < budget and not satisfied(theta):
+            while steps < budget and not satisfied(theta) and not out_of_time():
                 opt.step(closure)
                 steps += 20
         else:
             opt = torch.optim.Adam([theta], lr=1e-3)
             budget = max_steps or 20_000
             while steps < budget:
-                if steps % 50 == 0 and satisfied(theta):
+                if steps % 50 == 0 and (satisfied(theta) or out_of_time()):
                     break
                 opt.zero_grad()
                 f = loss(theta)
@@ -171,6 +180,7 @@ def torch_train(model, network, settings, method: str, progress=print, max_steps
                 opt.step()
                 steps += 1
         w = theta.detach().numpy().copy()
+        last_data, last_w = data, w
         data, added, violations, checked, worst, _ = _refine(network.batch(w), check_sets,
                                                              data, s)
         progress(f"  {method} round {k}: {steps} steps, satisfied={satisfied(theta)}, "
@@ -179,8 +189,14 @@ def torch_train(model, network, settings, method: str, progress=print, max_steps
         if violations == 0 and satisfied(theta):
             converged = True
             break
-    return {"weights": theta.detach().numpy().copy(), "seconds": time.perf_counter() - t0,
-            "rounds": k, "converged": converged, "points": len(data)}
+        if out_of_time():
+            progress(f"  {method}: time budget of {time_budget:.0f} s spent")
+            break
+    w = theta.detach().numpy().copy()
+    return {"weights": w, "seconds": time.perf_counter() - t0, "rounds": k,
+            "converged": converged, "points": len(data),
+            "fraction_satisfied": float(_BatchLoss(network, last_data, s.epsilon)
+                                        .satisfied(last_w).mean())}
 
 
 def judge(model, network, weights, scenario, settings) -> dict:
@@ -242,6 +258,10 @@ def main(argv=None) -> int:
     parser.add_argument("scenario", nargs="?", default="paper_example")
     parser.add_argument("--out", default=None, help="folder for the table and json")
     parser.add_argument("--methods", default="ipopt,torch-lbfgs,torch-adam")
+    parser.add_argument("--time-budget", type=float, default=300.0,
+                        help="seconds after which a PyTorch peer stops (default 300)")
+    parser.add_argument("--keep-weights", action="store_true",
+                        help="also save each method's weights next to the table")
     args = parser.parse_args(argv)
     path = resolve_scenario(args.scenario)
     scenario = load_scenario(path)
@@ -259,12 +279,18 @@ def main(argv=None) -> int:
             res = train(model, network, settings, progress=lambda line: print("  " + line))
             run = {"weights": res.weights, "seconds": time.perf_counter() - t0,
                    "rounds": len(res.rounds), "converged": res.converged,
-                   "points": res.points}
+                   "points": res.points, "fraction_satisfied": res.rounds[-1].fraction_satisfied}
         else:
-            run = torch_train(model, network, settings, method.split("-", 1)[1])
+            kind = method.split("-", 1)[1]
+            run = torch_train(model, network, settings, kind,
+                              max_steps=2000 if kind == "lbfgs" else 3000,
+                              time_budget=args.time_budget)
         verdict = judge(model, network, run["weights"], scenario, resolved)
         row = {"method": method, "seconds": run["seconds"], "rounds": run["rounds"],
-               "converged": run["converged"], "points": run["points"], **verdict}
+               "converged": run["converged"], "points": run["points"],
+               "fraction_satisfied": run["fraction_satisfied"], **verdict}
+        if args.keep_weights:
+            np.save(out / f".bench_weights_{method}.npy", run["weights"])
         print("  ", {k: v for k, v in row.items()}, flush=True)
         rows.append(row)
     info = {"scenario": str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path),
@@ -281,12 +307,16 @@ def main(argv=None) -> int:
              "same grid, face points, check sets, initial weights and refinement for every "
              "method, one process, 2 cores. Held-out grid and robust rate from "
              "`ccm_casadi.certificate`; verified β from `ccm_casadi.verify` when present.", "",
+             "Fraction satisfied: training points of the last solve with λ_min(Ω) ≥ ε at the "
+             f"training rate. PyTorch peers stop after {args.time_budget:.0f} s (2 000 L-BFGS "
+             "iterations or 3 000 Adam steps per round). Wall times depend on the machine's "
+             f"load (1-minute load average at the end: {os.getloadavg()[0]:.1f}).", "",
              "| method | wall time (s) | rounds | converged | fraction satisfied | "
              "held-out fraction | held-out worst | verified β | robust β |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['method']} | {r['seconds']:.1f} | {r['rounds']} | {r['converged']} | "
-                     f"{'1.000' if r['converged'] else '<1'} | {r['heldout_fraction']:.5f} | "
+                     f"{r['fraction_satisfied']:.4f} | {r['heldout_fraction']:.5f} | "
                      f"{r['heldout_worst']:.4f} | {fmt(r['verified_beta'], '.4f')} | "
                      f"{r['robust_beta']:.4f} |")
     (out / "bench_training.md").write_text("\n".join(lines) + "\n")
