@@ -90,9 +90,9 @@ Interruption and resumption
     IPOPT's Python callbacks would swallow a ``KeyboardInterrupt`` (CasADi
     turns it into an evaluation failure). So while ``train`` runs in the main
     thread the first Ctrl-C only sets a flag (a ``KeyboardInterrupt`` caught in
-    a callback does the same elsewhere); the next callback raises a failure
-    CasADi reports to IPOPT (``eval_errors_fatal``) and the iteration callback
-    asks IPOPT to stop; ``train`` then writes a checkpoint and raises
+    a callback does the same elsewhere); IPOPT's iteration callback then
+    returns "stop" at the end of the current iteration (``User_Requested_Stop``,
+    nothing printed), ``train`` writes a checkpoint and raises
     ``KeyboardInterrupt``. A second Ctrl-C raises at once. After every round the
     checkpoint receives the whole state (:func:`train`, ``checkpoint``) and
     ``train(..., initial_state=state)`` continues from it with the same weights,
@@ -435,10 +435,6 @@ def face_data(model: Model, X, R_plant, R_metric, beta) -> TrainingData:
     return out
 
 
-class _Interrupted(Exception):
-    """Raised inside a callback after a Ctrl-C so that IPOPT stops."""
-
-
 class _InterruptFlag:
     """Turns the first Ctrl-C (SIGINT) during training into a flag.
 
@@ -717,13 +713,13 @@ class _OracleCallback(ca.Callback):
         return self._out[i]
 
     def eval(self, arg):
-        if self.oracle.interrupted:
-            raise _Interrupted("training interrupted")
+        # after a Ctrl-C the values are still computed (so that IPOPT sees no failure
+        # and prints nothing); the iteration callback then asks IPOPT to stop
         try:
             return self._eval(arg)
         except KeyboardInterrupt:
             self.oracle.interrupted = True
-            raise _Interrupted("training interrupted") from None
+            return self._eval(arg)
 
 
 class _Loss(_OracleCallback):
