@@ -10,6 +10,7 @@ import json
 import platform
 from pathlib import Path
 
+import casadi as ca
 import matplotlib
 
 matplotlib.use("Agg")
@@ -19,7 +20,7 @@ import numpy as np  # noqa: E402
 from .certificate import box_grid, contraction_rates  # noqa: E402
 from .reference import ReferenceGenerator  # noqa: E402
 
-__all__ = ["loop_metrics", "lemma1_bound", "write_report"]
+__all__ = ["loop_metrics", "lemma1_bound", "plant_at_setpoint", "write_report"]
 
 
 def _versions() -> dict:
@@ -174,13 +175,49 @@ def _fig_estimates(path, scenario, loop):
     plt.close(fig)
 
 
+def plant_at_setpoint(scenario, true_ref) -> dict:
+    """Facts of the linearised plant at the last setpoint, with the true parameter.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The scenario.
+    true_ref : ReferenceResult
+        Reference ``(x*, u*)`` of the last setpoint with the true parameter.
+
+    Returns
+    -------
+    dict
+        ``eigenvalues`` of ``A`` (as ``[re, im]`` pairs), ``slowest`` (largest
+        modulus), ``controllability`` (smallest over largest singular value of
+        ``[B, AB, …, Aⁿ⁻¹B]``) and ``unmatched`` (the part of ``∂x+/∂r`` outside
+        the range of ``B``, relative: 0 when an input can absorb any parameter
+        error, the matched case of the paper's Lemma 1).
+    """
+    model = scenario.model
+    x, u = np.asarray(true_ref.x_ref, float), np.asarray(true_ref.u_ref, float)
+    r = np.asarray(scenario.true_parameter, float)
+    _, A, B = (np.array(v) for v in model.linearisation(x, u, r))
+    xs, us, rs = ca.SX.sym("x", model.n), ca.SX.sym("u", model.m), ca.SX.sym("r", model.l)
+    Jr = np.array(ca.Function("jr", [xs, us, rs], [ca.jacobian(model.step(xs, us, rs), rs)])(
+        x, u, r))
+    ctrb = np.hstack([np.linalg.matrix_power(A, k) @ B for k in range(model.n)])
+    sv = np.linalg.svd(ctrb, compute_uv=False)
+    outside = Jr - B @ np.linalg.lstsq(B, Jr, rcond=None)[0]
+    eig = np.linalg.eigvals(A)
+    return {"eigenvalues": [[float(e.real), float(e.imag)] for e in eig],
+            "slowest": float(np.max(np.abs(eig))),
+            "controllability": float(sv[-1] / sv[0]) if sv[0] > 0 else 0.0,
+            "unmatched": float(np.linalg.norm(outside) / max(np.linalg.norm(Jr), 1e-300))}
+
+
 def lemma1_bound(scenario, loop, batch, beta, x_count: int = 16) -> np.ndarray:
     """A bound in the manner of the paper's Lemma 1 along a run with a fixed estimate.
 
     Lemma 1 bounds the disturbance by ``‖g‖ ‖u* − û*‖``, which presumes that an
     input ``u*`` makes the *same* reference state feasible for the true plant
     (matched uncertainty). Where the parameter enters rows that ``g`` does not
-    reach (the CSTR's Da₁ in the x₁ row) no such input exists, so this function
+    reach (unmatched uncertainty) no such input exists, so this function
     evaluates the general form: the reference is a trajectory of the true plant
     up to the mismatch ``w_k = x*_{k+1} − f(r, x*_k) − g(r, x*_k) û*_k``, and
 
@@ -528,6 +565,7 @@ def write_report(out: Path, *, scenario, cert, cert_true, robust, beta_certified
                       "reference_median": float(np.nanmedian(tm["reference"])),
                       "control_step_median": float(np.nanmedian(tm["control_step"]))},
         "faults": loop.faults, "fault_steps": loop.fault_steps(),
+        "plant_at_setpoint": plant_at_setpoint(scenario, true_ref),
         "stage_seconds": timings,
     }
     if common is not None:
@@ -810,13 +848,13 @@ def _markdown(scenario, s, cert, cert_true, robust, tlog, network, counts, robus
                 f"hold, worst rate {ccert.worst_rate:.4f} |")
         lo, hi = sweep.beta_range
         add(f"| β_SDP(r), best constant metric at one parameter value, over "
-            f"{len(sweep.beta)} values incl. the corners and the true Da | "
+            f"{len(sweep.beta)} values incl. the corners and the true parameter | "
             f"[{lo:.4f}, {hi:.4f}] |")
         i_true = int(np.argmin(np.linalg.norm(sweep.R - scenario.true_parameter, axis=1)))
         add(f"| β_SDP at the true parameter | {sweep.beta[i_true]:.4f} |")
         add(f"| learned pair: certified β at the true parameter / over the whole box | "
             f"{cert_true.worst_rate:.4f} / {cert.worst_rate:.4f} |")
-        add(f"| **certified rate ratio** (learned at true Da / β_common) | "
+        add(f"| **certified rate ratio** (learned, sampled at the true parameter / β_common) | "
             f"{_fmt(cm['certified_rate_ratio'], '.3f')} |")
         aff, acert = common.get("affine"), common.get("affine_certificate")
         if aff is not None and aff.feasible and acert is not None:
@@ -860,23 +898,34 @@ def _markdown(scenario, s, cert, cert_true, robust, tlog, network, counts, robus
                     f"{acert.worst_rate:.4f} over the whole box on the held-out grid, more than "
                     f"the learned pair's worst case {cert.worst_rate:.4f}: on this plant the "
                     "state dependence, not the parameter dependence, buys most of the rate.\n")
-            if model.name == "cstr":
-                add("Near the setpoint the x₁ pole of the plant is about 0.84 per step "
-                    "(A₁₁ = 0.99 − 0.1·Da₁·e(x₂)) and nearly uncontrollable (A₁₂ ≈ 0.006), so "
-                    "both closed loops settle at a pace the plant sets there; the observed ratio "
-                    "answers how fast the loops actually converge, the certified ratio what "
-                    "each certificate guarantees over its box.\n")
+            ps = s["plant_at_setpoint"]
+            if ps["controllability"] < 0.05:
+                add(f"At the last setpoint the plant's slowest open-loop pole is "
+                    f"{ps['slowest']:.3f} per step and the plant is nearly uncontrollable "
+                    f"there (smallest/largest singular value of [B, AB, …] = "
+                    f"{ps['controllability']:.2g}), so both closed loops settle at a pace the "
+                    "plant sets; the observed ratio answers how fast the loops actually "
+                    "converge, the certified ratio what each certificate guarantees over its "
+                    "box.\n")
     add("## Online: the closed loop\n")
     add(f"Plant with the true parameter r = {np.round(scenario.true_parameter, 4).tolist()}, "
         f"initial estimate {np.round(scenario.initial_estimate, 4).tolist()}, estimator from "
         f"step {scenario.estimator_start} (horizon {scenario.horizon}), setpoints "
         + ", ".join(f"{list(sp.x)} from step {sp.step}" for sp in scenario.setpoints)
         + f", {scenario.steps} steps of {model.dt} {model.time_unit}.\n")
-    add(f"The paper's figure covers the first {scenario.paper_steps * model.dt:g} "
-        f"{model.time_unit}; near the setpoint the x₁ pole is ≈ 0.84 per step whatever the "
-        "controller does, so 10 steps leave x₁ visibly short of its target. The run is "
-        "therefore longer; the left column shows the paper's window, the right the whole "
-        "run.\n")
+    ps = s["plant_at_setpoint"]
+    add(f"The left column of the figures shows the first {scenario.paper_steps} steps "
+        f"({scenario.paper_steps * model.dt:g} {model.time_unit}, the paper's window), the "
+        f"right the whole run. At the last setpoint the linearised plant's eigenvalues are "
+        + ", ".join(f"{complex(a, b):.3f}".replace("+0.000j", "").replace("(", "").replace(
+            ")", "") for a, b in ps["eigenvalues"])
+        + f" (slowest modulus {ps['slowest']:.3f} per step); smallest/largest singular value "
+        f"of the controllability matrix [B, AB, …]: {ps['controllability']:.2g}"
+        + (" — nearly uncontrollable there, so part of the state settles at the plant's own "
+           "pace whatever the controller does" if ps["controllability"] < 0.05 else "")
+        + ".\n")
+    for note in scenario.report_notes:
+        add(f"{note}\n")
     add("Per-step logs (x, measured y, x*, u*, u, r̂, d_k, d_(k+1)/d_k and the fault flags): "
         "`log_estimator_on.csv`, `log_estimator_off.csv`"
         + (", `log_common_metric.csv`" if has_common_loop else "") + ".\n")
@@ -934,8 +983,10 @@ def _markdown(scenario, s, cert, cert_true, robust, tlog, network, counts, robus
             "wrong estimate), a bound in the manner of the paper's Lemma 1. The lemma's own "
             "form, with ‖g‖‖u* − û*‖, presumes matched uncertainty (an input that makes the same "
             "reference state feasible for the true plant); "
-            + ("on the CSTR Da₁ enters the unactuated x₁ row, so no such input exists and "
-               if model.name == "cstr" else "where that fails, ")
+            + (f"here the parameter moves the successor in directions no input reaches "
+               f"({100 * s['plant_at_setpoint']['unmatched']:.0f} % of ∂x+/∂r is outside the "
+               "range of B at the last setpoint), so no such input exists and "
+               if s["plant_at_setpoint"]["unmatched"] > 1e-6 else "where that fails, ")
             + "the general form is evaluated instead: the reference's model mismatch "
             f"w_k = x*_(k+1) − f(r, x*_k) − g(r, x*_k) û*_k, the robust rate β_ℓ = "
             f"{lb['beta_robust']:.4f} and α₂ from M over a state grid. It ends at "

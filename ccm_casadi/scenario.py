@@ -100,6 +100,9 @@ class Scenario:
         ``[verification]`` and :class:`~ccm_casadi.continuous_certificate.VerificationSettings`).
     m_floor : float
         Smallest eigenvalue of the metric, ``M = m I + L Lᵀ`` (``[design] m_floor``).
+    report_notes : list of str
+        Paragraphs the scenario's author adds to the report (``[report] notes``);
+        everything else in the report is computed from the run.
     paper_steps : int
         Steps shown as the paper's figure (its 1.0 h).
     noise_std : ndarray
@@ -132,6 +135,7 @@ class Scenario:
     training: dict = field(default_factory=dict)
     verification: dict = field(default_factory=dict)
     m_floor: float = 0.05
+    report_notes: list = field(default_factory=list)
     paper_steps: int = 10
     noise_std: np.ndarray = None
     noise_seed: int = 0
@@ -187,8 +191,9 @@ _SCHEMA = {
     "verification": {"tol": (float, False), "max_boxes": (int, False),
                      "robust_max_boxes": (int, False), "falsifier_starts": (int, False),
                      "robust": (bool, False)},
+    "report": {"notes": ("str_list", False)},
 }
-_OPTIONAL_SECTIONS = {"reference", "noise", "training", "verification"}
+_OPTIONAL_SECTIONS = {"reference", "noise", "training", "verification", "report"}
 
 
 def _fail(path, key, expected, got=None):
@@ -230,6 +235,10 @@ def _check_value(path, key, kind, v):
         if not isinstance(v, list) or not v:
             _fail(path, key, "a non-empty list of numbers", v)
         return np.array([_finite(path, key, e) for e in v])
+    if kind == "str_list":
+        if not isinstance(v, list) or any(not isinstance(e, str) for e in v):
+            _fail(path, key, "a list of strings", v)
+        return list(v)
     if kind == "int_list":
         if not isinstance(v, list) or not v or any(
                 isinstance(e, bool) or not isinstance(e, int) or e < 1 for e in v):
@@ -407,7 +416,8 @@ def parse_scenario(data: dict, path) -> Scenario:
         steps=steps, x0=v["simulation.x0"], setpoints=setpoints, reference_weights=weights,
         beta=beta, beta_relaxed=beta_l, hidden_layers=v["design.hidden_layers"],
         seed=v.get("design.seed", 0), training=training, verification=verification,
-        m_floor=float(m_floor), paper_steps=paper_steps,
+        m_floor=float(m_floor), report_notes=v.get("report.notes", []),
+        paper_steps=paper_steps,
         noise_std=noise, noise_seed=v.get("noise.seed", 0), estimator_method=method,
         arrival_cost=arrival, noise_realisations=realisations)
 
