@@ -1092,7 +1092,7 @@ def common_metric(model: Model, settings: CommonMetricSettings | None = None,
     _check_progress(progress)
     affine = bool(model.affine_in_parameter())
     if s.degree == 0:
-        exact_ok, why = affine, "A, B affine in r"
+        exact_ok, why = affine, "A, B affine in r" if affine else "A, B not affine in r"
     elif s.degree == 1:
         exact_ok = model.affine_in_parameter(include_successor=True)
         why = "A, B and x+ affine in r" if exact_ok else "x+ or A, B not affine in r"

@@ -239,6 +239,9 @@ def test_common_metric_sdp():
     # direction of g(x) turns too much; W(x) affine in x can
     constant = common_metric(chemostat, CommonMetricSettings(x_count=4, tol=2e-2), check=False)
     assert not constant.feasible
+    # A depends on 1/Y and μ_max/Y: the parameter box is gridded, and the message says why
+    assert not chemostat.affine_in_parameter()
+    assert constant.message.startswith("A, B not affine in r: LMIs on a grid"), constant.message
     affine = common_metric(chemostat, CommonMetricSettings(x_count=4, degree=1, tol=2e-2,
                                                            r_mode="grid", r_count=2),
                            check=False)
