@@ -125,6 +125,23 @@ class Falsifier:
         except np.linalg.LinAlgError:
             return np.ones(n) / np.sqrt(max(np.trace(M0), 1e-12))
 
+    def _vertex_starts(self, limit: int = 256) -> np.ndarray:
+        """Starts at the vertices of the state and parameter boxes (inputs at their centre).
+
+        Worst rates often sit at corners (found so by an independent review: a
+        robust minimum at x and r both at vertices); at most ``limit`` of them.
+        """
+        n, m = self.model.n, self.model.m
+        corner_dims = [j for j in range(self.box.shape[0]) if not n <= j < n + m]
+        if 2 ** len(corner_dims) > limit:
+            return np.zeros((0, self.box.shape[0]))
+        grids = np.meshgrid(*[[0, 1]] * len(corner_dims), indexing="ij")
+        bits = np.stack([g.ravel() for g in grids], axis=1)
+        out = np.tile(self.box.mean(axis=1), (bits.shape[0], 1))
+        for col, j in enumerate(corner_dims):
+            out[:, j] = self.box[j, 0] + bits[:, col] * (self.box[j, 1] - self.box[j, 0])
+        return out
+
     def _into_domain(self, z):
         """Move ``u`` (``x+`` is affine in it) so that a nearly feasible successor lies in ``X``."""
         n, m, l = self.model.n, self.model.m, self.model.l
@@ -159,6 +176,7 @@ class Falsifier:
         from .verify import rate_problem
 
         t0 = time.perf_counter()
+        starts = np.vstack([np.atleast_2d(np.asarray(starts, float)), self._vertex_starts()])
         p = np.zeros(0)
         if self.network is not None:
             if weights is None:

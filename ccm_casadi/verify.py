@@ -30,22 +30,33 @@ Why the bound is sound, step by step
    an independent form covering ``hull(x+) ∩ X`` on noise symbols of its own.
    Every domain point of the box has its successor in that set, so the bound
    covers the part of the box inside the domain (and no more is claimed).
-4. **From matrices to a rate.** With affine forms of ``S = Φᵀ M(x+) Φ`` and
-   ``M = M(x)``, choose any invertible ``P`` (computed in floating point from
-   the centres: ``P M_c Pᵀ ≈ I`` and ``P S_c Pᵀ`` nearly diagonal). Since
-   ``λ_max(S, M) = λ_max(P S Pᵀ, P M Pᵀ)`` for every invertible ``P``, and
-   for any symmetric ``C`` in an affine family ``C_0 + Σ ε_i C_i ± E``
-   Gershgorin's theorem and Weyl's inequality give
-   ``λ_max(C) ≤ max_i (C_0,ii + Σ_{j≠i} |C_0,ij|) + ρ̄(Σ_i |C_i| + E)``
-   with ``ρ̄`` the smaller of the largest row sum and the Frobenius norm
-   (both bound the spectral radius of a non-negative matrix), we get
-   ``λ_max(S, M) ≤ max(0, λ̄(PSPᵀ)) / λ̲(PMPᵀ)`` whenever ``λ̲ > 0``. The
-   products ``P S Pᵀ`` are formed with their rounding error bounded by
-   Higham's ``γ_k`` (:func:`ccm_casadi.interval.gamma`) and every sum is
-   rounded up. The box's bound is ``1 − that`` (rounded down).
-5. **Not proved is never proved.** A NaN or infinite value anywhere, a
-   metric centre that is not positive definite, or ``λ̲ ≤ 0`` gives the box
-   the bound ``−inf``; it can only be split, never counted as proved.
+4. **Positive definite metrics.** A symmetric matrix is positive definite
+   when all pivots of its LDLᵀ factorisation are positive. The factorisation
+   is carried out in affine arithmetic on the whole family of ``M(x)`` over
+   the box, and on that of ``M(x+)``, after a congruence ``P M_c Pᵀ ≈ I``
+   (any invertible ``P`` keeps definiteness, so ``P`` is an ordinary float
+   computation). Only when every pivot's lower bound is positive is a rate
+   claimed for the box.
+5. **From matrices to a rate.** With affine forms of ``S = Φᵀ M(x+) Φ`` and
+   ``M = M(x)`` and any invertible ``P`` (from the centres: ``P M_c Pᵀ ≈ I``
+   and ``P S_c Pᵀ`` nearly diagonal), ``λ_max(S, M) = λ_max(PSPᵀ, PMPᵀ)``.
+   For ``M ≻ 0`` (step 4), ``λ_max(S, M) < t`` exactly when
+   ``t M − S ≻ 0``, and that is proved, as in step 4, by an LDLᵀ in affine
+   arithmetic of ``t PMPᵀ − PSPᵀ`` whose entries carry every rounding error
+   (the congruences by Higham's ``γ_k``, :func:`ccm_casadi.interval.gamma`;
+   the centre and coefficients of ``t N − C`` by ``4u`` of their
+   magnitudes). The smallest such ``t`` is found by bisection, started from
+   a Gershgorin/Weyl bound (plus a relative margin of 10⁻⁹) or, where that is
+   not finite, from a bracket above the centre's eigenvalue. The largest
+   eigenvalue's direction comes last in the factorisation, so the spread of
+   the off-diagonal entries enters its pivot only at second order. The box's
+   bound is ``1 − t`` (rounded down).
+6. **Not proved is never proved.** A NaN or infinite value anywhere, a
+   metric that is not proved positive definite on the box, or a bracket that
+   LDLᵀ does not confirm gives the box the bound ``−inf``; it can only be
+   split, never counted as proved. Libm's ``exp``, ``tanh``, ``log`` are
+   assumed accurate to 16 ulps (:data:`ccm_casadi.interval.TRANSCENDENTAL_ULPS`),
+   a stated margin well above their documented error.
 
 Search
 ------
@@ -389,19 +400,45 @@ def _ldl_positive(C, G, E) -> np.ndarray:
 
 
 def _family_positive(t, N2, NG, NE, C2, CG, CE):
-    """Whether ``t N − C ≻ 0`` for every member of both affine families (per box)."""
+    """Whether ``t N − C ≻ 0`` for every member of both affine families (per box).
+
+    The centre and coefficients of ``t N − C`` are computed in floating point;
+    their rounding (at most two roundings each, ``2u`` of the magnitudes) is
+    added to the error radius together with ``|t| E_N + E_C``.
+    """
     with np.errstate(all="ignore"):
-        return _ldl_positive(t[:, None, None] * N2 - C2, t[:, None, None, None] * NG - CG,
-                             round_up(np.abs(t)[:, None, None] * NE + CE) * (1 + 4 * _U_))
+        ta = np.abs(t)
+        centre = t[:, None, None] * N2 - C2
+        gens = t[:, None, None, None] * NG - CG
+        rounding = 4 * _U_ * (ta[:, None, None] * np.abs(N2) + np.abs(C2) + np.sum(
+            ta[:, None, None, None] * np.abs(NG) + np.abs(CG), axis=-1))
+        err = round_up((ta[:, None, None] * NE + CE + rounding) * (1 + 4 * _U_) + 1e-300)
+        return _ldl_positive(centre, gens, err)
 
 
-def _rate_bound(M0, S, N, k, steps: int = 12):
+def _positive_definite(Mf, N, k) -> np.ndarray:
+    """Whether every member of the affine matrix family ``Mf`` is positive definite.
+
+    A congruence with ``P`` from the centre (``P M_c Pᵀ ≈ I``, any invertible
+    ``P`` is allowed) keeps LDLᵀ well conditioned; NaN anywhere is "not proved".
+    """
+    Mc, MG, ME = _stack(Mf, N, k)
+    P = _congruence(Mc, Mc)
+    N2, NG, NE = _transform_forms(P, Mc, MG, ME)
+    with np.errstate(all="ignore"):
+        return _ldl_positive(N2, NG, NE) & np.all(np.isfinite(N2), axis=(1, 2))
+
+
+def _rate_bound(M0, S, M1, N, k, steps: int = 12):
     """Lower bound of ``1 − λ_max(S, M0)`` over each box, and each noise symbol's weight.
 
-    ``t`` is a proved upper bound of ``λ_max(S, M0)`` when ``t M0 − S ≻ 0`` for
-    every member of the affine families; the smallest such ``t`` is found by
-    bisection between a Gershgorin/Weyl bound (always valid when finite) and
-    the centre's largest eigenvalue (below which nothing can be proved).
+    With ``M0 ≻ 0`` proved on the box (LDLᵀ of its affine family), ``t`` is a
+    proved upper bound of ``λ_max(S, M0)`` when ``t M0 − S ≻ 0`` for every
+    member of the affine families (LDLᵀ again); the smallest such ``t`` is
+    found by bisection between the centre's largest eigenvalue (below which
+    nothing can be proved) and a Gershgorin/Weyl bound, or a bracket from
+    above when that is not finite. ``M(x+) ≻ 0`` is proved too, so a rate is
+    only claimed where both metrics are positive definite.
     """
     Mc, MG, ME = _stack(M0, N, k)
     Sc, SG, SE = _stack(S, N, k)
@@ -422,6 +459,9 @@ def _rate_bound(M0, S, N, k, steps: int = 12):
     t_lo = np.where(finite, np.maximum(t_lo, 0.0), 0.0)
     # no finite Gershgorin bound (the box is wide): bracket from above and let LDLᵀ decide
     t_hi = np.where(np.isfinite(t_hi), np.maximum(t_hi, t_lo), 4.0 * t_lo + 4.0)
+    t_hi = round_up(t_hi * (1 + 1e-9) + 1e-12)   # a margin: the bracket is not borderline
+    metrics_pd = _ldl_positive(N2, NG, NE) & _positive_definite(M1, N, k)
+    finite &= metrics_pd
     t_hi = np.where(_family_positive(t_hi, N2, NG, NE, C2, CG, CE) & finite, t_hi, np.inf)
     finite &= np.isfinite(t_hi)
     for _ in range(steps):
@@ -484,7 +524,7 @@ def box_bounds(problem: RateProblem, lo: np.ndarray, hi: np.ndarray) -> dict:
                  _as_matrix(M1, (n, n), N, k))
     Phi = _add(A, _matmul(B, K))
     S = _matmul(_transpose(Phi), _matmul(M1, Phi))
-    lower, weight = _rate_bound(M0, S, N, k)
+    lower, weight = _rate_bound(M0, S, M1, N, k)
     lower = np.where(bad, -np.inf, np.where(empty, np.inf, lower))
     split = _split_choice(weight, xn, cut, d, y_slots)
     # nothing proved: the weights mean nothing, so halve the longest side (relative to the domain)
@@ -527,7 +567,7 @@ def centre_rates(problem: RateProblem, Z: np.ndarray) -> np.ndarray:
     -------
     ndarray, shape (N,)
     """
-    from .certificate import _rates_from, casadi_metric_batch
+    from .certificate import casadi_metric_batch
 
     n, m, l = problem.n, problem.m, problem.l
     X, U, R = Z[:, :n], Z[:, n:n + m], Z[:, n + m:n + m + l]
@@ -540,10 +580,29 @@ def centre_rates(problem: RateProblem, Z: np.ndarray) -> np.ndarray:
     metric = casadi_metric_batch(problem.function("metric"))
     M0, K = metric(X, Q)
     M1, _ = metric(xn, Q)
-    rates = _rates_from(M0, M1, A, B, K)
     box = problem.state_box
     inside = np.all((xn >= box[:, 0]) & (xn <= box[:, 1]), axis=1)
-    return np.where(inside, rates, np.nan)
+    return np.where(inside, _point_rates(M0, M1, A, B, K), np.nan)
+
+
+def _point_rates(M0, M1, A, B, K) -> np.ndarray:
+    """``1 − λ_max(Φᵀ M1 Φ, M0)`` per point; ``−inf`` only where a metric is not positive
+    definite (at that point, not for the whole batch)."""
+    out = np.full(M0.shape[0], -np.inf)
+    with np.errstate(all="ignore"):
+        sym = lambda a: 0.5 * (a + np.swapaxes(a, 1, 2))  # noqa: E731
+        ok = np.all(np.isfinite(M0), axis=(1, 2)) & np.all(np.isfinite(M1), axis=(1, 2))
+        ok &= np.all(np.isfinite(A), axis=(1, 2)) & np.all(np.isfinite(K), axis=(1, 2))
+        M0s, M1s = sym(np.where(ok[:, None, None], M0, np.eye(M0.shape[1]))), sym(
+            np.where(ok[:, None, None], M1, np.eye(M1.shape[1])))
+        ok &= (np.linalg.eigvalsh(M0s)[:, 0] > 0) & (np.linalg.eigvalsh(M1s)[:, 0] > 0)
+        if not np.any(ok):
+            return out
+        Phi = A[ok] + B[ok] @ K[ok]
+        Li = np.linalg.inv(np.linalg.cholesky(M0s[ok]))
+        T = Li @ np.swapaxes(Phi, 1, 2) @ M1s[ok] @ Phi @ np.swapaxes(Li, 1, 2)
+        out[ok] = 1.0 - np.linalg.eigvalsh(sym(T))[:, -1]
+    return out
 
 
 # ---------------------------------------------------------------- branch and bound

@@ -159,3 +159,36 @@ def test_result_does_not_depend_on_the_number_of_workers():
         assert res.verified_beta == local.verified_beta
         assert res.falsified_worst == local.falsified_worst
         assert res.boxes == local.boxes and res.frontier == local.frontier
+
+
+def test_metric_that_is_negative_at_domain_points_is_never_proved():
+    """Found by review: M positive at every box centre but negative at x = −0.1."""
+    def dynamics(x, r):
+        return 0.004 * x - 0.5989 + 0 * r[0], ca.DM([[1.0]])
+    model = Model(dynamics=dynamics, state_box=[[-0.6, 1.0]], input_box=[[-1e-4, 1e-4]],
+                  parameter_box=[[0.0, 1.0]], dt=1.0, name="indefinite")
+    x, r = ca.SX.sym("x", 1), ca.SX.sym("r", 1)
+    M = ca.fmin(ca.fabs(x + 0.1) - 0.01, 100 * (x + 0.59))
+    metric = ca.Function("metric", [x, r], [M, ca.DM([[1.496]])], ["x", "r"], ["M", "K"])
+    res = verify(rate_problem(model, metric), target=0.5, max_boxes=50_000)
+    assert not res.proved
+    assert res.verified_beta < 0.5
+
+
+def test_near_deadbeat_loop_gets_a_finite_bound():
+    """Found by review: a bracket tested with no margin failed by rounding at every scale."""
+    def dynamics(x, r):
+        return 0.8 * x + 0.3 * x ** 2 * r[0], ca.DM([[1.0]])
+    model = Model(dynamics=dynamics, state_box=[[-1, 1]], input_box=[[-0.3, 0.3]],
+                  parameter_box=[[0.5, 1.5]], dt=1.0, name="deadbeat")
+    x, r = ca.SX.sym("x", 1), ca.SX.sym("r", 1)
+    metric = ca.Function("metric", [x, r], [ca.exp(0.5 * x) + 0.2 * ca.tanh(3 * x),
+                                            -0.3 + 0.1 * x * r], ["x", "r"], ["M", "K"])
+    prob = rate_problem(model, metric)
+    res = verify(prob, tol=1e-3, max_boxes=60_000)
+    assert np.isfinite(res.verified_beta)
+    rng = np.random.default_rng(0)
+    D = prob.domain_box
+    rates = centre_rates(prob, rng.uniform(D[:, 0], D[:, 1], (50_000, 3)))
+    assert res.verified_beta <= np.nanmin(rates)
+    assert res.verified_beta <= res.falsified_worst <= res.verified_beta + 0.05
