@@ -465,8 +465,10 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
         # ---- certificate on a held-out grid ----
         t0 = time.perf_counter()
         factor = int(scenario.training.get("certify_factor", 3))
-        counts = {"x": heldout_axis(tset.x_count, factor), "u": heldout_axis(tset.u_count, factor),
-                  "r": heldout_axis(tset.r_count, factor)}
+        sizes = tset.resolved(model)     # sizes left at None derive from the plant
+        counts = {"x": heldout_axis(sizes.x_count, factor),
+                  "u": heldout_axis(sizes.u_count, factor),
+                  "r": heldout_axis(sizes.r_count, factor)}
         _say(progress, f"certifying on a held-out grid ({counts['x']}^{model.n} states × "
                        f"{counts['u']}^{model.m} inputs × {counts['r']}^{model.l} parameters)")
         cert = certify(batch, model, scenario.beta, counts["x"], counts["u"], counts["r"])
@@ -476,8 +478,8 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
         _say(progress, f"  β = {scenario.beta}: {cert.held}/{cert.points} held-out points hold "
                        f"({100 * cert.fraction:.3f}%), worst sampled rate {cert.worst_rate:.4f}")
         t0 = time.perf_counter()
-        robust_counts = {"x": heldout_axis(tset.x_count, factor), "u": counts["u"],
-                         "r": max(3, tset.robust_r_count + 2)}
+        robust_counts = {"x": heldout_axis(sizes.x_count, factor), "u": counts["u"],
+                         "r": max(3, sizes.robust_r_count + 2)}
         robust = robust_rate(batch, model, robust_counts["x"], robust_counts["u"],
                              robust_counts["r"])
         timings["robust_s"] = time.perf_counter() - t0
