@@ -1,0 +1,27 @@
+/*
+ * example_main.c -- demo of ccm_control for plant "fermenter".
+ *
+ * Reads groups of 10 numbers from stdin,
+ *   x[3] x_ref[3] u_ref[2] r_hat[2]
+ * (whitespace separated; "nan", "inf" accepted), and prints for each group
+ *   code u[0 .. 1]
+ * Build: make   (or: cc -std=c99 -O2 -o example example_main.c ccm_controller.c -lm)
+ * Try:   echo "6 5.5 19.5 6.3 6.2 20.4 0.2 0.05 0.48 0.4" | ./example
+ */
+#include <stdio.h>
+
+#include "ccm_controller.h"
+
+int main(void) {
+  double in[2 * CCM_NX + CCM_NU + CCM_NR], u[CCM_NU];
+  int i, code;
+  for (;;) {
+    for (i = 0; i < 2 * CCM_NX + CCM_NU + CCM_NR; ++i) {
+      if (scanf("%lf", &in[i]) != 1) return i == 0 ? 0 : 1;
+    }
+    code = ccm_control(in, in + CCM_NX, in + 2 * CCM_NX, in + 2 * CCM_NX + CCM_NU, u);
+    printf("%d", code);
+    for (i = 0; i < CCM_NU; ++i) printf(" %.17g", u[i]);
+    printf("\n");
+  }
+}
