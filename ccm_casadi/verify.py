@@ -706,7 +706,8 @@ def verify(problem: RateProblem, *, target: float | None = None, tol: float = 2e
     client : dask.distributed.Client, optional
         Evaluate the chunks on this cluster; in this process when None.
     initial_split : int
-        Each coordinate is first cut into this many equal parts.
+        Each coordinate is first cut into this many equal parts (fewer when
+        ``initial_split ** d`` would exceed an eighth of ``max_boxes``).
     progress : callable, optional
         Receives a progress line every ten seconds.
     upper : tuple of (float, ndarray), optional
@@ -723,6 +724,9 @@ def verify(problem: RateProblem, *, target: float | None = None, tol: float = 2e
     handle = share(problem, client)
     D = problem.domain_box
     d = D.shape[0]
+    # the first partition must leave room in the budget (4⁹ boxes would exceed 200 000)
+    while initial_split > 1 and initial_split ** d > max(1, max_boxes // 8):
+        initial_split -= 1
     axes = [np.linspace(a, b, initial_split + 1) for a, b in D]
     grids = np.meshgrid(*[np.arange(initial_split)] * d, indexing="ij")
     cells = np.stack([g.reshape(-1) for g in grids], axis=1)
