@@ -15,7 +15,7 @@ table and a json next to the scenario's report.
 
 Usage::
 
-    python benchmarks/bench_training.py [scenario] [--out reports/paper_example]
+    python benchmarks/bench_training.py [scenario] [--out reports/benchmarks/paper_example]
 
 PyTorch is an optional dependency (``pip install -e .[bench]``).
 """
@@ -266,7 +266,8 @@ def main(argv=None) -> int:
     path = resolve_scenario(args.scenario)
     scenario = load_scenario(path)
     model = scenario.model
-    out = Path(args.out) if args.out else ROOT / "reports" / path.stem
+    # not the run's report folder: that one holds only what the run command writes
+    out = Path(args.out) if args.out else ROOT / "reports" / "benchmarks" / path.stem
     out.mkdir(parents=True, exist_ok=True)
     network = MetricNetwork.for_model(model, scenario.hidden_layers)
     settings = training_settings(scenario)

@@ -7,7 +7,8 @@ Run from the repository root::
 It loads the pair saved in the report folder (``weights.npz``), finds the
 worst rate with the falsifier, then proves targets ``β* − δ`` for decreasing
 ``δ`` on the nominal domain (and on the robust one with ``--robust``) and
-writes ``bench_verify.md`` and ``bench_verify.json`` into the folder: wall
+writes ``bench_verify.md`` and ``bench_verify.json`` into
+``reports/benchmarks/NAME/``: wall
 time, boxes, boxes per second and the outcome per target, all measured in
 this run.
 """
@@ -92,8 +93,11 @@ def main(argv=None) -> int:
         lines.append(f"| {r['domain']} | {r['delta']} | {r['target']:.4f} | {r['proved']} | "
                      f"{r['stopped']} | {r['verified_beta']:.4f} | {r['boxes']} | "
                      f"{r['seconds']:.1f} | {r['boxes_per_second']:.0f} |")
-    (args.folder / "bench_verify.md").write_text("\n".join(lines) + "\n")
-    (args.folder / "bench_verify.json").write_text(json.dumps(rows, indent=1))
+    # beside, not inside, the run's report folder (that one holds only what the run writes)
+    out = Path(__file__).resolve().parents[1] / "reports" / "benchmarks" / args.folder.name
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench_verify.md").write_text("\n".join(lines) + "\n")
+    (out / "bench_verify.json").write_text(json.dumps(rows, indent=1))
     return 0
 
 
