@@ -32,6 +32,14 @@ extern "C" {
 #define CCM_ERR_NONFINITE_CONTROL 3 /* even the straight-line control is not finite
                                        (metric overflow at extreme inputs);
                                        u = u_ref saturated */
+#define CCM_FLAG_OUTSIDE_BOX 4      /* added (bitwise or) to codes 0, 2 and 3 when x, x_ref
+                                       or r_hat is finite but outside its certified box
+                                         x1 in [0.1, 1.1], x2 in [-0.1, 1.1]
+                                         r1 in [1.15, 3.125], r2 in [1.275, 3.438]
+                                       where the contraction certificate does not hold;
+                                       u is computed as without the flag (finite and
+                                       saturated). Codes 4, 6 and 7 occur therefore;
+                                       code & 3 is the outcome of the solve */
 
 /*
  * Compute the control for state x and reference (x_ref, u_ref) at the
