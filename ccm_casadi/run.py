@@ -819,8 +819,8 @@ def main(argv=None) -> int:
     except CcmError as exc:
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        return _interrupted(out, list(_SIGNALLED))
+    except KeyboardInterrupt as exc:   # training's own handler records which signal it was
+        return _interrupted(out, list(_SIGNALLED) or [getattr(exc, "signum", signal.SIGINT)])
     except Exception:
         if _SIGNALLED:  # a solver turned the interrupt into its own error
             return _interrupted(out, list(_SIGNALLED))

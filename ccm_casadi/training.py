@@ -436,36 +436,48 @@ def face_data(model: Model, X, R_plant, R_metric, beta) -> TrainingData:
 
 
 class _InterruptFlag:
-    """Turns the first Ctrl-C (SIGINT) during training into a flag.
+    """Turns the first Ctrl-C (SIGINT) or SIGTERM during training into a flag.
 
     Inside IPOPT a ``KeyboardInterrupt`` raised in a Python callback is turned
     into an evaluation failure by CasADi, and one raised inside CasADi's own
     code can be lost; so while training runs in the main thread the first
     SIGINT only sets this flag (the callbacks then stop IPOPT and ``train``
     raises ``KeyboardInterrupt`` after its checkpoint). A second SIGINT raises
-    at once.
+    at once. The ``KeyboardInterrupt`` that ``train`` raises carries the
+    signal's number as ``signum`` (the command line exits 128 + signum).
     """
+
+    _SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self):
         self.set = False
-        self._previous = None
+        self.signum = None
+        self._previous = {}
 
     def _handler(self, signum, frame):
         if self.set:
-            raise KeyboardInterrupt
-        self.set = True
+            raise self.interrupt()
+        self.set, self.signum = True, signum
+
+    def interrupt(self) -> KeyboardInterrupt:
+        """The exception to raise, with ``signum`` set."""
+        exc = KeyboardInterrupt()
+        exc.signum = self.signum or signal.SIGINT
+        return exc
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():
-            try:
-                self._previous = signal.signal(signal.SIGINT, self._handler)
-            except (ValueError, OSError):
-                self._previous = None
+            for s in self._SIGNALS:
+                try:
+                    self._previous[s] = signal.signal(s, self._handler)
+                except (ValueError, OSError):
+                    pass
         return self
 
     def __exit__(self, *exc):
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+        self._previous = {}
         return False
 
 
@@ -1380,7 +1392,7 @@ def train(model: Model, network: MetricNetwork, settings: TrainingSettings,
                         theta = trial
                     interrupt_saved[0] = True
                     save(k, False, interrupted=True)
-                    raise KeyboardInterrupt
+                    raise flag.interrupt()
                 if np.all(np.isfinite(trial)) and oracle.loss(trial) <= oracle.loss(theta):
                     theta = trial
             solve_s = time.perf_counter() - t_solve
@@ -1418,7 +1430,7 @@ def train(model: Model, network: MetricNetwork, settings: TrainingSettings,
                 f"by check set: {', '.join(per_set)}")
             save(k, converged)
             if flag.set:
-                raise KeyboardInterrupt
+                raise flag.interrupt()
     except KeyboardInterrupt:
         if not interrupt_saved[0]:
             interrupt_saved[0] = True
