@@ -672,7 +672,10 @@ def _certificate_section(scenario, s) -> list:
         "arithmetic through the plant's and the network's CasADi graphs with outward rounding "
         f"(`ccm_casadi/verify.py` says why each step is sound), on {c.get('workers')} Dask "
         "workers. The worst point is the lowest rate at a concrete domain point, from the box "
-        "centres and a multi-start IPOPT falsifier: a *sampled* upper bound of the minimum.\n")
+        "centres and a multi-start IPOPT falsifier: a *sampled* upper bound of the minimum."
+        + (" These figures (and their seconds) were computed by an earlier run with the same "
+           "metric, plant and budgets and reused from its `verification.json`."
+           if c.get("reused") else "") + "\n")
     lines.append("| domain | verified β (sound lower bound) | worst point found (sampled) | "
                  "gap | boxes | boxes/s | seconds | stopped |")
     lines.append("|---|---|---|---|---|---|---|---|")
@@ -725,7 +728,7 @@ def _certificate_block(verification) -> dict | None:
     pair = verification["pair"]
     keys = ("verified_beta", "verified_beta_relaxed", "falsified_worst", "falsified_point",
             "falsified_worst_relaxed", "falsified_point_relaxed", "boxes", "evaluations",
-            "seconds", "consistent")
+            "seconds", "consistent", "reused")
     block = {k: pair[k] for k in keys if k in pair}
     block["workers"] = verification.get("workers")
     for name in ("nominal", "robust"):
