@@ -37,7 +37,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import casadi as ca
 import numpy as np
 
 from .errors import VerificationError
@@ -398,15 +397,6 @@ def _int_pow(a, b):
         if k:
             base = base.sq()
     return out
-
-
-# CasADi operation code -> method name of Interval and Affine.
-_UNARY_NAMES = {ca.OP_NEG: "__neg__", ca.OP_SQ: "sq", ca.OP_TWICE: "twice",
-                ca.OP_INV: "reciprocal", ca.OP_EXP: "exp", ca.OP_LOG: "log",
-                ca.OP_SQRT: "sqrt", ca.OP_TANH: "tanh", ca.OP_FABS: "fabs"}
-_BINARY_NAMES = {ca.OP_ADD: "__add__", ca.OP_SUB: "__sub__", ca.OP_MUL: "__mul__",
-                 ca.OP_DIV: "__truediv__", ca.OP_FMIN: "fmin", ca.OP_FMAX: "fmax"}
-_POW = (ca.OP_POW, ca.OP_CONSTPOW)
 
 
 def _log(a):

@@ -472,18 +472,16 @@ def _rate_bound(M0, S, M1, N, k, steps: int = 12):
     with np.errstate(all="ignore"):
         lb = round_down(1.0 - t_hi)
     lb = np.where(np.isfinite(lb), lb, -np.inf)
-    weight = _symbol_weights(P, SG, MG, t_hi)
+    weight = _symbol_weights(CG, NG, t_hi)
     return lb, weight
 
 
-def _symbol_weights(P, SG, MG, t):
-    """How much each noise symbol widens the bound (Frobenius norms after the congruence)."""
-    Pt = np.swapaxes(P, 1, 2)[:, None]
+def _symbol_weights(CG, NG, t):
+    """How much each noise symbol widens the bound: Frobenius norms of the generators of
+    ``P S Pᵀ`` and ``P M Pᵀ`` (already transformed by :func:`_transform_forms`)."""
     with np.errstate(all="ignore"):
-        S2 = P[:, None] @ np.moveaxis(SG, 3, 1) @ Pt
-        M2 = P[:, None] @ np.moveaxis(MG, 3, 1) @ Pt
-        w = np.sqrt(np.sum(S2 * S2, axis=(2, 3))) + np.abs(t)[:, None] * np.sqrt(
-            np.sum(M2 * M2, axis=(2, 3)))
+        w = np.sqrt(np.sum(CG * CG, axis=(1, 2))) + np.abs(t)[:, None] * np.sqrt(
+            np.sum(NG * NG, axis=(1, 2)))
     return np.where(np.isfinite(w), w, 1.0)
 
 
