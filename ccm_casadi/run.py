@@ -652,7 +652,7 @@ def _verification_stage(scenario, metric, network, weights, cert, robust, common
     local = scheduler is None and (small or workers == 0)
     where = ("this process" if local else f"the Dask scheduler at {scheduler}" if scheduler
              else "a local Dask cluster")
-    _say(progress, f"verified certificate over the continuous domain in {where}")
+    _say(progress, "verified certificate over the continuous domain")
     jobs = [("pair", metric, settings, dict(network=network, weights=weights, starts=starts,
                                              robust_starts=robust_starts))]
     if common is not None:
@@ -676,6 +676,7 @@ def _verification_stage(scenario, metric, network, weights, cert, robust, common
             todo.append((name, fn, s, kw, key))
     out["workers"] = None
     if todo:
+        _say(progress, f"  branch and bound in {where}")
         with contextlib.nullcontext() if local else dask_client(scheduler, workers) as client:
             out["workers"] = 0 if client is None else len(client.scheduler_info()["workers"])
             for name, fn, s, kw, key in todo:
