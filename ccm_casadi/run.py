@@ -48,6 +48,7 @@ from .network import MetricNetwork
 from .reference import ReferenceGenerator
 from .scenario import Scenario, load_scenario, resolve_scenario  # noqa: F401 (old import path)
 from .training import TrainingSettings, train
+from .verify import VERIFIER_VERSION
 
 __all__ = ["main", "resolve_scenario", "design_key", "training_settings", "run_scenario"]
 
@@ -606,7 +607,8 @@ def _verification_key(metric, model, settings) -> str:
                        "plant": model.source_hash, "settings": asdict(settings),
                        "boxes": [model.state_box.tolist(), model.input_box.tolist(),
                                  model.parameter_box.tolist()],
-                       "format": VERIFICATION_FORMAT}, sort_keys=True)
+                       "format": VERIFICATION_FORMAT,
+                       "verifier": VERIFIER_VERSION}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 

@@ -94,7 +94,12 @@ from .model import Model
 
 _U_ = np.finfo(float).eps / 2
 
-__all__ = ["RateProblem", "box_bounds", "VerificationResult", "verify", "rate_problem"]
+# Part of every cached verification's key: bump it whenever a change here (or in
+# the arithmetic it uses) can change a bound, so no report reuses an older verdict.
+VERIFIER_VERSION = 2
+
+__all__ = ["VERIFIER_VERSION", "RateProblem", "box_bounds", "VerificationResult", "verify",
+           "rate_problem"]
 
 
 @dataclass
