@@ -28,7 +28,7 @@ from .mhe import MheSettings, MovingHorizonEstimator
 from .reference import ReferenceGenerator
 from .scenario import Scenario
 
-__all__ = ["ClosedLoopResult", "estimator_settings", "simulate"]
+__all__ = ["ClosedLoopResult", "estimator_settings", "simulate", "simulate_scenario"]
 
 
 _FAULTS = ("geodesic_fallback", "estimator_failed", "reference_failed", "measurement_invalid",
@@ -122,7 +122,7 @@ def estimator_settings(scenario: Scenario) -> MheSettings:
                        arrival_cost=scenario.arrival_cost)
 
 
-def simulate(scenario: Scenario, controller, estimator_on: bool = True,
+def simulate_scenario(scenario: Scenario, controller, estimator_on: bool = True,
              mhe_settings: MheSettings | None = None, estimator=None,
              reference=None, measurement=None) -> ClosedLoopResult:
     """Run the scenario's closed loop.
@@ -246,3 +246,8 @@ class _Held:
 def _hold(x, model):
     """A stand-in reference when none was ever feasible: the state itself, mid input."""
     return _Held(np.asarray(x, float).copy(), model.input_box.mean(axis=1))
+
+
+# The parts-based simulate(model, controller, estimator, reference, ...) replaces
+# this alias (issue 12); run.py and the tests already call simulate_scenario.
+simulate = simulate_scenario

@@ -41,7 +41,7 @@ import numpy as np
 
 from . import __version__, storage
 from .certificate import box_grid, certify, grid_product, heldout_axis, robust_rate
-from .closed_loop import estimator_settings, simulate
+from .closed_loop import estimator_settings, simulate_scenario
 from .errors import CacheError, CcmError, ModelError, SolverError
 from .geodesic import GeodesicController, GeodesicSettings
 from .network import MetricNetwork
@@ -510,14 +510,14 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
         reference = ReferenceGenerator(model, weights=scenario.reference_weights)
         controller = GeodesicController(model, metric, geo)
         _say(progress, "closed loop: learned metric, estimator on")
-        loop = simulate(scenario, controller, estimator_on=True, reference=reference)
+        loop = simulate_scenario(scenario, controller, estimator_on=True, reference=reference)
         _say(progress, "closed loop: learned metric, estimator off")
-        loop_off = simulate(scenario, controller, estimator_on=False, reference=reference)
+        loop_off = simulate_scenario(scenario, controller, estimator_on=False, reference=reference)
         loop_common = None
         if common is not None and common["result"].feasible:
             _say(progress, "closed loop: common metric, estimator on")
             common_ctrl = GeodesicController(model, common["result"].casadi_function(), geo)
-            loop_common = simulate(scenario, common_ctrl, estimator_on=True,
+            loop_common = simulate_scenario(scenario, common_ctrl, estimator_on=True,
                                    reference=reference)
         true_ref = ReferenceGenerator(model, weights=scenario.reference_weights).solve(
             scenario.setpoints[-1].x, scenario.true_parameter)
@@ -570,7 +570,7 @@ def _noise_stage(scenario, controller, reference, loop, progress):
                    f"{seeds[0]}–{seeds[-1]})")
     finals, failures = [], 0
     for seed in seeds:
-        run = simulate(replace(s, noise_seed=seed), controller, estimator=estimator,
+        run = simulate_scenario(replace(s, noise_seed=seed), controller, estimator=estimator,
                        reference=reference)
         finals.append(run.estimate[-1])
         failures += int(run.estimator_failed.sum())

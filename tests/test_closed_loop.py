@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ccm_casadi.closed_loop import simulate
+from ccm_casadi.closed_loop import simulate_scenario
 from ccm_casadi.common_metric import CommonMetricSettings, common_metric, state_line
 from ccm_casadi.geodesic import GeodesicController, GeodesicSettings
 from ccm_casadi.mhe import MheSettings
@@ -106,7 +106,7 @@ def assert_certified_decrease(result, beta, at_least=20):
 def test_known_parameter_converges_at_the_certified_rate(scenario, controller, constant_pair,
                                                          true_equilibrium, x0):
     s = known_parameter(scenario, x0=x0)
-    result = simulate(s, controller)
+    result = simulate_scenario(s, controller)
     assert not result.estimator_on
     np.testing.assert_array_equal(result.estimate, np.tile(TRUE_DA, (s.steps, 1)))
     np.testing.assert_allclose(result.x_ref, np.tile(true_equilibrium, (s.steps, 1)),
@@ -125,14 +125,14 @@ def test_known_parameter_converges_at_the_certified_rate(scenario, controller, c
 def test_curved_geodesic_converges_at_the_certified_rate(scenario, model, affine_pair,
                                                          true_equilibrium):
     ctrl = GeodesicController(model, affine_pair.casadi_function())
-    result = simulate(known_parameter(scenario), ctrl)
+    result = simulate_scenario(known_parameter(scenario), ctrl)
     assert result.faults["geodesic_fallback"] == 0
     assert_certified_decrease(result, affine_pair.beta)
     assert np.linalg.norm(result.x[-1] - true_equilibrium) < 1e-3
 
 
 def test_estimator_removes_the_offset(scenario, controller, true_equilibrium):
-    result = simulate(scenario, controller)
+    result = simulate_scenario(scenario, controller)
     assert result.estimator_on and result.faults["estimator_failed"] == 0
     # the estimate is held until the estimator starts at step 2
     np.testing.assert_array_equal(result.estimate[:2], np.tile(scenario.initial_estimate, (2, 1)))
@@ -144,18 +144,18 @@ def test_estimator_removes_the_offset(scenario, controller, true_equilibrium):
 @pytest.mark.parametrize("estimate", [(3.0, 3.0), (1.2, 3.3)])
 def test_wrong_estimate_offset_and_its_removal(scenario, controller, true_equilibrium, estimate):
     s = replace(scenario, initial_estimate=np.array(estimate))
-    held = simulate(s, controller, estimator_on=False)
+    held = simulate_scenario(s, controller, estimator_on=False)
     assert not held.estimator_on
     np.testing.assert_array_equal(held.estimate[-1], estimate)
     assert np.linalg.norm(held.x[-1] - true_equilibrium) > 1e-3  # the biased equilibrium
-    adaptive = simulate(s, controller)
+    adaptive = simulate_scenario(s, controller)
     np.testing.assert_allclose(adaptive.estimate[-1], TRUE_DA, rtol=1e-3)
     assert np.linalg.norm(adaptive.x[-1] - true_equilibrium) < 1e-4
 
 
 def test_failing_estimator_is_counted_and_the_loop_continues(scenario, controller):
     s = replace(scenario, steps=20)
-    result = simulate(s, controller, mhe_settings=MheSettings(max_iter=0))
+    result = simulate_scenario(s, controller, mhe_settings=MheSettings(max_iter=0))
     assert result.fault_steps()["estimator_failed"] == list(range(2, 20))
     assert result.faults["estimator_failed"] == 18
     np.testing.assert_array_equal(result.estimate, np.tile(s.initial_estimate, (20, 1)))
@@ -168,7 +168,7 @@ def test_failing_geodesic_falls_back_and_the_loop_converges(scenario, model, aff
                                                             true_equilibrium):
     ctrl = GeodesicController(model, affine_pair.casadi_function(), GeodesicSettings(max_iter=0))
     s = known_parameter(scenario)
-    result = simulate(s, ctrl)
+    result = simulate_scenario(s, ctrl)
     assert result.faults["geodesic_fallback"] == s.steps
     assert result.fault_steps()["geodesic_fallback"] == list(range(s.steps))
     assert np.linalg.norm(result.x[-1] - true_equilibrium) < 1e-3
@@ -196,7 +196,7 @@ class FailingAfter:
 def test_failing_reference_keeps_the_last_feasible_one(scenario, model, controller):
     s = replace(scenario, steps=30)
     reference = FailingAfter(ReferenceGenerator(model, weights=[0.0, 1.0]), 5)
-    result = simulate(s, controller, reference=reference)
+    result = simulate_scenario(s, controller, reference=reference)
     assert result.fault_steps()["reference_failed"] == list(range(5, 30))
     np.testing.assert_array_equal(result.x_ref[5:], np.tile(result.x_ref[4], (25, 1)))
     np.testing.assert_array_equal(result.u_ref[5:], np.tile(result.u_ref[4], (25, 1)))
@@ -213,7 +213,7 @@ def test_poisoned_measurement_is_counted_and_the_loop_continues(scenario, contro
             y[0] = np.nan
         return y
 
-    result = simulate(s, controller, measurement=sensor)
+    result = simulate_scenario(s, controller, measurement=sensor)
     assert result.fault_steps()["measurement_invalid"] == sorted(poisoned)
     assert result.faults["estimator_failed"] >= 1  # windows holding the bad sample
     np.testing.assert_array_equal(result.u[10], result.u[9])  # input held
@@ -225,7 +225,7 @@ def test_poisoned_measurement_is_counted_and_the_loop_continues(scenario, contro
 def test_wrong_estimate_stays_within_the_lemma1_bound(scenario, controller, constant_pair):
     from ccm_casadi.report import lemma1_bound
     s = replace(scenario, estimator_start=None, initial_estimate=np.array([3.0, 3.0]))
-    result = simulate(s, controller)
+    result = simulate_scenario(s, controller)
     # the constant pair contracts the plant at every r of the box at its β
     bound = lemma1_bound(s, result, constant_pair.metric_batch(), constant_pair.beta)
     assert np.all(np.isfinite(bound))

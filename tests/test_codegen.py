@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 import ccm_casadi.codegen
-from ccm_casadi.closed_loop import simulate
+from ccm_casadi.closed_loop import simulate_scenario
 from ccm_casadi.codegen import (
     OUTSIDE_BOX_FLAG,
     RETURN_CODES,
@@ -180,8 +180,8 @@ def test_paper_scenario_closed_loop_with_c_controller(c_controller, python_contr
     reference = ReferenceGenerator(model, weights=scenario.reference_weights)
     c_rec = _Recorder(CClosedLoopController(c_controller))
     py_rec = _Recorder(python_controller)
-    loop_c = simulate(scenario, c_rec, estimator=estimator, reference=reference)
-    loop_py = simulate(scenario, py_rec, estimator=estimator, reference=reference)
+    loop_c = simulate_scenario(scenario, c_rec, estimator=estimator, reference=reference)
+    loop_py = simulate_scenario(scenario, py_rec, estimator=estimator, reference=reference)
     assert loop_c.u.shape[0] == loop_py.u.shape[0] == scenario.steps  # the full run
     assert len(c_rec.results) == scenario.steps
     assert all(r.code == RETURN_CODES["CCM_OK"] for r in c_rec.results)

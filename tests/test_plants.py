@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from ccm_casadi.certificate import casadi_metric_batch, certify
-from ccm_casadi.closed_loop import simulate
+from ccm_casadi.closed_loop import simulate_scenario
 from ccm_casadi.codegen import (
     RETURN_CODES,
     CController,
@@ -219,7 +219,7 @@ def test_moving_horizon_estimator_recovers_the_parameter(plant):
 def test_closed_loop_runs_with_the_estimator(plant):
     scenario = replace(plant["scenario"], steps=15, setpoints=plant["scenario"].setpoints[:1])
     controller = GeodesicController(scenario.model, plant["metric"])
-    result = simulate(scenario, controller)
+    result = simulate_scenario(scenario, controller)
     assert result.estimator_on
     assert result.x.shape == (16, scenario.model.n) and result.u.shape == (15, scenario.model.m)
     assert np.all(np.isfinite(result.x)) and np.all(np.isfinite(result.distance))

@@ -457,7 +457,7 @@ def test_non_finite_dynamics_on_the_grid_is_an_error_before_training(tmp_path, c
 
 
 def test_inputs_outside_the_boxes_are_flagged_and_counted(trained):
-    from ccm_casadi.closed_loop import simulate
+    from ccm_casadi.closed_loop import simulate_scenario
     from ccm_casadi.geodesic import GeodesicController, GeodesicSettings
     scenario = load_scenario(trained / "tiny.toml")
     model = scenario.model
@@ -478,7 +478,7 @@ def test_inputs_outside_the_boxes_are_flagged_and_counted(trained):
             y[1] = model.state_box[1, 1] + 0.05
         return y
 
-    loop = simulate(scenario, ctrl, estimator_on=False, measurement=excursion)
+    loop = simulate_scenario(scenario, ctrl, estimator_on=False, measurement=excursion)
     assert loop.faults["outside_box"] == 1 and loop.fault_steps()["outside_box"] == [4]
     assert np.all(np.isfinite(loop.u))
 
