@@ -7,7 +7,9 @@ parameter ``r``. The rate achieved at that point is the largest ``β`` with
 
     Φᵀ M(x+, r̂) Φ − (1 − β) M(x, r̂) ≺ 0,
 
-i.e. ``β = 1 − λ_max(M(x)^{-1/2} Φᵀ M(x+) Φ M(x)^{-1/2})``. With ``r̂ = r``
+i.e. ``β = 1 − λ_max(M(x)^{-1/2} Φᵀ M(x+) Φ M(x)^{-1/2})``, computed by
+:func:`ccm_casadi.rates.point_rates` (``−inf`` at a point whose metric is not
+positive definite). With ``r̂ = r``
 this is the nominal condition of the paper's eq. (unc ctr con); with
 ``r̂ ≠ r`` it is the robust condition of Proposition 1.
 
@@ -27,6 +29,7 @@ import casadi as ca
 import numpy as np
 
 from .model import Model
+from .rates import point_rates
 
 __all__ = ["box_grid", "heldout_axis", "linearise_batch", "casadi_metric_batch",
            "contraction_rates", "grid_product", "in_state_box", "successor_inside",
@@ -138,20 +141,6 @@ def casadi_metric_batch(metric: ca.Function) -> MetricBatch:
     return evaluate
 
 
-def _rates_from(M, M_next, A, B, K) -> np.ndarray:
-    """``1 − λ_max(M^{-1/2} Φᵀ M+ Φ M^{-1/2})`` for stacks of matrices."""
-    Phi = A + B @ K
-    S = np.swapaxes(Phi, 1, 2) @ M_next @ Phi
-    try:
-        L = np.linalg.cholesky(M)
-    except np.linalg.LinAlgError:
-        return np.full(M.shape[0], -np.inf)  # a metric that is not positive definite
-    Linv = np.linalg.inv(L)
-    T = Linv @ S @ np.swapaxes(Linv, 1, 2)
-    T = 0.5 * (T + np.swapaxes(T, 1, 2))
-    return 1.0 - np.linalg.eigvalsh(T)[:, -1]
-
-
 def contraction_rates(metric: MetricBatch, model: Model, X, U, R_plant, R_metric=None,
                       chunk: int = 200_000, linearisation=None) -> np.ndarray:
     """Contraction rate achieved at each point.
@@ -190,7 +179,7 @@ def contraction_rates(metric: MetricBatch, model: Model, X, U, R_plant, R_metric
                     else (v[sl] for v in linearisation))
         M, K = metric(X[sl], R_metric[sl])
         M_next, _ = metric(xn, R_metric[sl])
-        out[sl] = _rates_from(M, M_next, A, B, K)
+        out[sl] = point_rates(M, M_next, A, B, K)
     return out
 
 
@@ -417,7 +406,7 @@ def robust_rate(metric: MetricBatch, model: Model, x_count, u_count: int,
             if N == 0:
                 continue
             M_next, _ = metric(xn, np.tile(r_hat, (N, 1)))
-            rates = _rates_from(M0[keep], M_next, A, B, K0[keep])
+            rates = point_rates(M0[keep], M_next, A, B, K0[keep])
             total += N
             i = int(np.argmin(rates))
             rows.append(np.concatenate([r_hat, r, [rates[i]]]))

@@ -71,17 +71,18 @@ from __future__ import annotations
 import itertools
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import casadi as ca
 import cvxpy as cp
 import numpy as np
 
-from .certificate import Certificate, box_grid, certify, contraction_rates, heldout_axis
+from .certificate import Certificate, box_grid, certify, grid_product, heldout_axis
 from .certificate import linearise_batch as _linearise_batch
-from .errors import SolverError
+from .errors import ConfigError, SolverError
 from .model import Model
+from .rates import closed_loop_rates
 
 __all__ = [
     "CommonMetricSettings",
@@ -161,6 +162,9 @@ class CommonMetricSettings:
         Inputs per direction of the held-out certificate.
     heldout_r_count : int or sequence of int
         Parameters per direction of the held-out certificate.
+
+    Every value is checked when the settings are made; a bad one raises
+    :class:`ccm_casadi.errors.ConfigError` naming the field.
     """
 
     x_count: object = 15
@@ -183,21 +187,49 @@ class CommonMetricSettings:
 
     def __post_init__(self):
         if self.r_mode not in _REDUCTIONS:
-            raise ValueError(f"r_mode must be one of {_REDUCTIONS}, got {self.r_mode!r}")
-        if np.any(np.asarray(self.r_count) < 2):
-            raise ValueError("r_count must be at least 2 so that the box's corners are included")
-        if np.any(np.asarray(self.x_count) < 1) or self.u_count < 1:
-            raise ValueError("x_count and u_count must be positive")
-        if int(self.degree) != self.degree or self.degree < 0:
-            raise ValueError(f"degree must be a non-negative integer, got {self.degree}")
-        if not (np.isfinite(self.kappa) and self.kappa > 1.0):
-            raise ValueError(f"kappa must be a finite number larger than 1, got {self.kappa}")
-        if not (0.0 < self.tol < 1.0):
-            raise ValueError(f"tol must lie in (0, 1), got {self.tol}")
-        if not (self.beta_low < self.beta_high <= 1.0):
-            raise ValueError("need beta_low < beta_high <= 1")
-        if self.max_steps < 1:
-            raise ValueError("max_steps must be positive")
+            raise ConfigError(f"r_mode must be one of {_REDUCTIONS}, got {self.r_mode!r}")
+        for name, least in (("x_count", 1), ("r_count", 2), ("heldout_r_count", 1)):
+            _check_counts(name, getattr(self, name), least)
+        if self.heldout_x_count is not None:
+            _check_counts("heldout_x_count", self.heldout_x_count, 1)
+        for name in ("u_count", "heldout_u_count", "max_steps"):
+            if not (_is_integer(getattr(self, name)) and getattr(self, name) >= 1):
+                raise ConfigError(f"{name} must be a positive integer, got "
+                                  f"{getattr(self, name)!r}")
+        if not (_is_integer(self.degree) and self.degree >= 0):
+            raise ConfigError(f"degree must be a non-negative integer, got {self.degree!r}")
+        if not (_is_number(self.kappa) and self.kappa > 1.0):
+            raise ConfigError(f"kappa must be a finite number larger than 1, got {self.kappa!r}")
+        if not (_is_number(self.tol) and 0.0 < self.tol < 1.0):
+            raise ConfigError(f"tol must lie in (0, 1), got {self.tol!r}")
+        if not (_is_number(self.beta_low) and _is_number(self.beta_high)
+                and self.beta_low < self.beta_high <= 1.0):
+            raise ConfigError(f"need beta_low < beta_high <= 1, got beta_low = "
+                              f"{self.beta_low!r}, beta_high = {self.beta_high!r}")
+        if not (_is_number(self.witness_tol) and self.witness_tol >= 0):
+            raise ConfigError(f"witness_tol must be a number ≥ 0, got {self.witness_tol!r}")
+        if not isinstance(self.solver, str) or not self.solver:
+            raise ConfigError(f"solver must be a CVXPY solver name, got {self.solver!r}")
+        if not isinstance(self.solver_options, dict):
+            raise ConfigError(f"solver_options must be a dict, got {self.solver_options!r}")
+
+
+def _is_integer(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def _is_number(v) -> bool:
+    return (isinstance(v, (int, float, np.integer, np.floating))
+            and not isinstance(v, (bool, np.bool_)) and bool(np.isfinite(v)))
+
+
+def _check_counts(name: str, value, least: int) -> None:
+    """An int or a sequence of ints, each at least ``least``; ConfigError otherwise."""
+    values = list(value) if isinstance(value, (list, tuple, np.ndarray)) else [value]
+    if not values or not all(_is_integer(v) and v >= least for v in values):
+        what = " (so that the box's corners are included)" if least == 2 else ""
+        raise ConfigError(f"{name} must be an integer ≥ {least} or a sequence of them{what}, "
+                          f"got {value!r}")
 
 
 @dataclass
@@ -299,16 +331,18 @@ def _basis(X, exponents, center, scale) -> np.ndarray:
     return np.prod(Z[:, None, :] ** exponents[None, :, :], axis=2)
 
 
-def _rates(M, M_next, Phi) -> np.ndarray:
-    """``1 − λ_max(L⁻¹ Φᵀ M+ Φ L⁻ᵀ)`` with ``M = L Lᵀ``, for stacks; -inf if M is not PD."""
+def _inverse_per_point(W) -> np.ndarray:
+    """``W⁻¹`` of each matrix of a stack, NaN where one is singular (that point only)."""
     try:
-        L = np.linalg.cholesky(M)
-        Ln = np.linalg.cholesky(M_next)
+        return np.linalg.inv(W)
     except np.linalg.LinAlgError:
-        return np.full(Phi.shape[0], -np.inf)
-    G = np.swapaxes(Ln, 1, 2) @ Phi @ np.swapaxes(np.linalg.inv(L), 1, 2)  # Ln^T Φ L^-T
-    T = np.swapaxes(G, 1, 2) @ G
-    return 1.0 - np.linalg.eigvalsh(0.5 * (T + np.swapaxes(T, 1, 2)))[:, -1]
+        out = np.full(W.shape, np.nan)
+        for i, w in enumerate(W):
+            try:
+                out[i] = np.linalg.inv(w)
+            except np.linalg.LinAlgError:
+                pass
+        return out
 
 
 def pair_rates(W, Y, A, B) -> np.ndarray:
@@ -340,7 +374,7 @@ def pair_rates(W, Y, A, B) -> np.ndarray:
     except np.linalg.LinAlgError:
         return np.full(A.shape[0], -np.inf)
     M = np.broadcast_to(0.5 * (M + M.T), A.shape)
-    return _rates(M, M, A + B @ (np.asarray(Y, float) @ np.linalg.inv(W)))
+    return closed_loop_rates(M, M, A + B @ (np.asarray(Y, float) @ np.linalg.inv(W)))
 
 
 @dataclass
@@ -516,17 +550,16 @@ class CommonLmi:
         Returns
         -------
         ndarray, shape (N,)
-            ``-inf`` where ``W`` is not positive definite.
+            ``-inf`` where ``W(x)`` or ``W(x+)`` is not positive definite (at
+            that point only).
         """
         Wx, Wn, Yx, _ = self._maps
         z = np.asarray(z, float)
         Wv, Wnv, Yv = Wx @ z, Wn @ z, Yx @ z
-        try:
-            M, Mn = np.linalg.inv(Wv), np.linalg.inv(Wnv)
-        except np.linalg.LinAlgError:
-            return np.full(self.n_lmis, -np.inf)
-        Phi = self.A + self.B @ (Yv @ M)
-        return _rates(0.5 * (M + np.swapaxes(M, 1, 2)), 0.5 * (Mn + np.swapaxes(Mn, 1, 2)), Phi)
+        M, Mn = _inverse_per_point(Wv), _inverse_per_point(Wnv)
+        with np.errstate(invalid="ignore"):
+            Phi = self.A + self.B @ (Yv @ M)
+        return closed_loop_rates(M, Mn, Phi)
 
     def condition_number(self, z) -> float:
         """Largest ``cond(W(x))`` over the bound states.
@@ -713,9 +746,8 @@ def lmi_points(model: Model, settings: CommonMetricSettings, r_points) -> tuple:
     Rg = np.atleast_2d(np.asarray(r_points, float))
     if Rg.shape[1] != model.l:
         raise ValueError(f"parameter points must have {model.l} columns, got {Rg.shape}")
-    ix, iu, ir = (g.reshape(-1) for g in np.meshgrid(np.arange(len(Xg)), np.arange(len(Ug)),
-                                                     np.arange(len(Rg)), indexing="ij"))
-    return Xg[ix], Ug[iu], Rg[ir]
+    X, U, R = grid_product(Xg, Ug, Rg)
+    return X, U, R
 
 
 def lmi_data(model: Model, X, U, R, constant: bool = True) -> LmiData:
@@ -1168,8 +1200,29 @@ class RateSweep:
     results: list
 
     @property
+    def feasible(self) -> np.ndarray:
+        """Mask of the values where a pair was found at ``settings.beta_low`` or above."""
+        return np.isfinite(self.beta)
+
+    @property
+    def feasible_count(self) -> int:
+        """Number of values where a pair was found (``beta_range`` covers only these)."""
+        return int(np.sum(self.feasible))
+
+    @property
+    def beta_low(self) -> float:
+        """Lower end of the bisection bracket: an infeasible value has ``β_SDP`` below it."""
+        return float(self.results[0].settings.beta_low) if self.results else float("nan")
+
+    @property
+    def resolution(self) -> float:
+        """Largest final bracket width ``hi − lo`` over the feasible values."""
+        widths = [r.bracket[1] - r.bracket[0] for r in self.results if r.feasible]
+        return float(max(widths)) if widths else float("nan")
+
+    @property
     def beta_range(self) -> tuple:
-        """``(min, max)`` of ``β_SDP`` over the feasible values."""
+        """``(min, max)`` of ``β_SDP`` over the feasible values (see :attr:`feasible_count`)."""
         b = self.beta[np.isfinite(self.beta)]
         return (float(b.min()), float(b.max())) if b.size else (float("nan"), float("nan"))
 
@@ -1260,20 +1313,7 @@ def heldout_certificate(result: CommonMetricResult, model: Model, beta: float | 
     metric = result.metric_batch()
     if result.reduction != "fixed":
         return certify(metric, model, beta, x_count, u_count, r_count)
-    Xg = box_grid(model.state_box, x_count)
-    Ug = box_grid(model.input_box, u_count)
-    ix, iu = (g.reshape(-1) for g in np.meshgrid(np.arange(len(Xg)), np.arange(len(Ug)),
-                                                 indexing="ij"))
-    X, U = Xg[ix], Ug[iu]
-    R = np.tile(result.parameter_points[0], (X.shape[0], 1))
-    rates = contraction_rates(metric, model, X, U, R)
-    order = np.argsort(rates)
-    fail = order[rates[order] <= beta][:50]
-    w = order[0]
-    return Certificate(
-        beta=beta, points=int(rates.size), held=int(np.sum(rates > beta)),
-        fraction=float(np.mean(rates > beta)), worst_rate=float(rates[w]),
-        worst_point={"x": X[w].tolist(), "u": U[w].tolist(), "r": R[w].tolist()},
-        failures=np.hstack([X[fail], U[fail], R[fail]]),
-        counts={"x": np.broadcast_to(x_count, (model.n,)).tolist(), "u": int(u_count),
-                "r": "fixed"})
+    # one parameter value, every transition of the state and input grid
+    fixed = certify(metric, model, beta, x_count, u_count, None, successor_in_box=False,
+                    parameters=result.parameter_points[:1])
+    return replace(fixed, counts=dict(fixed.counts, r="fixed"))

@@ -23,6 +23,7 @@ import casadi as ca
 import numpy as np
 
 from .model import Model
+from .solvers import ipopt_options
 from .verify import RateProblem, _point_dict, centre_rates
 
 __all__ = ["FalsifierResult", "Falsifier"]
@@ -96,8 +97,8 @@ class Falsifier:
         S = ca.mtimes([Phi.T, M1, Phi])
         nlp = {"x": ca.vertcat(z, v), "p": theta, "f": 1 - ca.bilin(S, v, v),
                "g": ca.vertcat(ca.bilin(M0, v, v) - 1, xn)}
-        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": int(max_iter),
-                "ipopt.tol": 1e-9, "ipopt.sb": "yes", "ipopt.bound_relax_factor": 0.0}
+        opts = ipopt_options(tol=1e-9, max_iter=int(max_iter),
+                             extra={"bound_relax_factor": 0.0})
         self.solver = ca.nlpsol("falsifier", "ipopt", nlp, opts)
         parts = [model.state_box, model.input_box, model.parameter_box]
         if robust:

@@ -118,8 +118,11 @@ from .certificate import (
     in_state_box,
     linearise_batch,
 )
+from .errors import ConfigError
 from .model import Model
 from .network import MetricNetwork
+from .rates import point_rates
+from .solvers import SolverStats, ipopt_options
 
 __all__ = ["TrainingSettings", "TrainingData", "points_data", "grid_data", "face_data",
            "RoundLog", "TrainingResult", "train"]
@@ -130,13 +133,32 @@ STATE_FORMAT = 1
 _STALL_WINDOW = 25
 
 
+_HESSIANS = ("gauss-newton", "limited-memory", "proximal")
+
+
+def _is_integer(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def _is_number(v) -> bool:
+    return (isinstance(v, (int, float, np.integer, np.floating))
+            and not isinstance(v, (bool, np.bool_)) and bool(np.isfinite(v)))
+
+
+def _check_rate(name: str, value) -> None:
+    if not (_is_number(value) and 0 < value < 1):
+        raise ConfigError(f"{name} must be a number in (0, 1), got {value!r}")
+
+
 @dataclass(frozen=True)
 class TrainingSettings:
     """Settings of the training.
 
     Every size and budget left at ``None`` is derived from the model's
     dimensions by :meth:`resolved` (which :func:`train` calls), so a plant
-    trains without a ``[training]`` table.
+    trains without a ``[training]`` table. The values are checked when the
+    settings are made: a bad one raises :class:`ccm_casadi.errors.ConfigError`
+    naming the field.
 
     Attributes
     ----------
@@ -207,6 +229,37 @@ class TrainingSettings:
     hessian: str = "gauss-newton"
     seed: int = 0
     jit: bool = True
+
+    def __post_init__(self):
+        _check_rate("beta", self.beta)
+        if self.beta_relaxed is not None:
+            _check_rate("beta_relaxed", self.beta_relaxed)
+        if not (_is_number(self.epsilon) and self.epsilon > 0):
+            raise ConfigError(f"epsilon must be a positive number, got {self.epsilon!r}")
+        if not (_is_number(self.beta_margin) and self.beta_margin >= 0):
+            raise ConfigError(f"beta_margin must be a number ≥ 0, got {self.beta_margin!r}")
+        if self.beta + self.beta_margin >= 1:
+            raise ConfigError(f"beta + beta_margin must be below 1, got "
+                              f"{self.beta} + {self.beta_margin}")
+        for name, least in (("x_count", 1), ("u_count", 1), ("r_count", 1),
+                            ("robust_r_count", 2), ("robust_x_count", 1),
+                            ("robust_check_x_count", 1), ("rounds", 1), ("max_iter", 1),
+                            ("check_points", 1), ("add_per_round", 1)):
+            value = getattr(self, name)
+            if value is not None and not (_is_integer(value) and value >= least):
+                raise ConfigError(f"{name} must be an integer ≥ {least} or None, got {value!r}")
+        if not (_is_integer(self.inner_iter) and self.inner_iter >= 1):
+            raise ConfigError(f"inner_iter must be an integer ≥ 1, got {self.inner_iter!r}")
+        if not (_is_number(self.damping) and self.damping > 0):
+            raise ConfigError(f"damping must be a positive number, got {self.damping!r}")
+        if self.hessian not in _HESSIANS:
+            raise ConfigError(f"hessian must be one of {', '.join(map(repr, _HESSIANS))}, "
+                              f"got {self.hessian!r}")
+        if not (_is_integer(self.seed) and self.seed >= 0):
+            raise ConfigError(f"seed must be an integer ≥ 0, got {self.seed!r}")
+        for name in ("face_points", "jit"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
 
     def resolved(self, model: Model) -> "TrainingSettings":
         """These settings with every ``None`` size and budget derived from the plant.
@@ -632,7 +685,7 @@ class _BatchLoss:
         rows, cols = self.tril
         delta = np.zeros((2 * R, rows.size + self.m * n))
         delta[:R, :rows.size] = (2.0 * (G_M @ Lx))[:, rows, cols]
-        delta[:R, rows.size:] = G_K.reshape(R, -1)
+        delta[:R, rows.size:] = G_K.reshape(R, self.m * n)  # R = 0: no active residual
         delta[R:, :rows.size] = (2.0 * (G_Mn @ Ln))[:, rows, cols]
         return pi, res[pi, ri], delta
 
@@ -1072,16 +1125,14 @@ def _concat_all(parts: list) -> TrainingData:
 
 
 def _rates(batch, data: TrainingData, chunk: int = 200_000) -> np.ndarray:
-    """Contraction rate at linearised points (see :mod:`ccm_casadi.certificate`)."""
-    from .certificate import _rates_from
-
+    """Contraction rate at linearised points (see :mod:`ccm_casadi.rates`)."""
     out = np.empty(len(data))
     for s in range(0, len(data), chunk):
         sl = slice(s, s + chunk)
         M, K = batch(data.x[sl], data.r_metric[sl])
         Mn, _ = batch(data.x_next[sl], data.r_metric[sl])
         out[sl] = (_rates_2x2(M, Mn, data.A[sl], data.B[sl], K) if M.shape[1] == 2
-                   else _rates_from(M, Mn, data.A[sl], data.B[sl], K))
+                   else point_rates(M, Mn, data.A[sl], data.B[sl], K))
     return out
 
 
@@ -1158,20 +1209,18 @@ def _proximal_solve(oracle, theta, s: TrainingSettings, iter_cb) -> tuple:
     loss_cb = _Loss(oracle, P)
     prox = loss_cb(x) + 0.5 * p[P] * ca.sumsqr(x - p[:P])
     keep = (_ProxGradient(oracle, P), _ProxHessian(oracle, P))  # alive while IPOPT runs
-    solver = ca.nlpsol("training", "ipopt", {"x": x, "p": p, "f": prox}, {
-        "grad_f": keep[0], "hess_lag": keep[1],
-        "print_time": False, "eval_errors_fatal": True, "ipopt.print_level": 0,
-        "ipopt.sb": "yes", "ipopt.max_iter": s.inner_iter, "ipopt.tol": 1e-14,
-        "ipopt.acceptable_iter": 0, "error_on_fail": False})
+    solver = ca.nlpsol("training", "ipopt", {"x": x, "p": p, "f": prox}, ipopt_options(
+        tol=1e-14, max_iter=s.inner_iter, extra={"acceptable_iter": 0}, grad_f=keep[0],
+        hess_lag=keep[1], eval_errors_fatal=True, error_on_fail=False))
     loss = oracle.loss(theta)
     mu, iterations, steps, status = s.damping, 0, 0, "Solve_Succeeded"
     while iterations < s.max_iter and not oracle.done(theta):
         sol = solver(x0=theta, p=np.append(theta, mu))
         if oracle.interrupted:
             break
-        st = solver.stats()
-        iterations += max(1, int(st.get("iter_count", 0)))
-        status = str(st.get("return_status", "unknown"))
+        st = SolverStats.from_casadi(solver.stats())
+        iterations += max(1, st.iterations)
+        status = st.status
         steps += 1
         trial = np.array(sol["x"]).ravel()
         trial_loss = oracle.loss(trial) if np.all(np.isfinite(trial)) else np.inf
@@ -1254,6 +1303,202 @@ def _external_points(model: Model, rows, s: TrainingSettings) -> TrainingData:
     return points_data(model, X, U, Rp, Rm, beta)[0]
 
 
+
+def _solve_round(oracle, theta, s: TrainingSettings, monitor) -> tuple:
+    """One round's IPOPT solve from ``theta``.
+
+    Returns
+    -------
+    tuple
+        ``(theta, trial, iterations, status, calls)``: ``theta`` is the
+        proximal loop's result (``hessian="proximal"``) or the start,
+        ``trial`` the candidate (the oracle's best point when IPOPT ended
+        worse than it), the IPOPT iterations, the status and a text of the
+        callback counts.
+    """
+    P = oracle.P
+    x = ca.MX.sym("theta", P)
+    loss_cb = _Loss(oracle, P)
+    grad_cb = _Gradient(oracle, P)
+    iter_cb = _Iteration(oracle, P, monitor)
+    if s.hessian == "proximal":
+        theta, iterations, status, calls = _proximal_solve(oracle, theta, s, iter_cb)
+        trial = theta
+    else:
+        extra = {"acceptable_iter": 0}
+        casadi = {"grad_f": grad_cb, "iteration_callback": iter_cb, "eval_errors_fatal": True,
+                  "error_on_fail": False}
+        if s.hessian == "limited-memory":
+            extra["hessian_approximation"] = "limited-memory"
+        else:
+            casadi["hess_lag"] = _Hessian(oracle, P, s.damping)
+        solver = ca.nlpsol("training", "ipopt", {"x": x, "f": loss_cb(x)},
+                           ipopt_options(tol=1e-12, max_iter=s.max_iter, extra=extra, **casadi))
+        sol = solver(x0=theta)
+        raw = solver.stats()
+        stats = SolverStats.from_casadi(raw)
+        iterations = stats.iterations
+        calls = (f"f {raw.get('n_call_nlp_f', 0)}, grad {raw.get('n_call_nlp_grad_f', 0)}, "
+                 f"hess {raw.get('n_call_nlp_hess_l', 0)}")
+        status = "Stalled" if iter_cb.stalled else stats.status
+        trial = np.array(sol["x"]).ravel()
+    if oracle.best is not None and not (
+            np.all(np.isfinite(trial)) and oracle.loss(trial) <= oracle.best[0]):
+        trial = oracle.best[1]  # e.g. after IPOPT's L-BFGS diverged
+    return theta, trial, iterations, status, calls
+
+
+class _Trainer:
+    """The state of one :func:`train` call and its rounds (Algorithm 1)."""
+
+    def __init__(self, model, network, s, progress, checkpoint, counterexamples):
+        self.model, self.network, self.s = model, network, s
+        self.say = progress or (lambda line: None)
+        self.checkpoint, self.counterexamples = checkpoint, counterexamples
+        self.old_style = checkpoint is not None and _positional_arity(checkpoint) >= 2
+        self.t_start = time.perf_counter()
+        self.interrupt_saved = False
+        self.flag = None
+
+    def start(self, initial_weights, initial_state):
+        """Weights, training points and round logs: fresh or from a saved state."""
+        s, model = self.s, self.model
+        if initial_state is not None:
+            self.theta, self.data, self.k, self.dropped, self.rounds = _from_state(
+                initial_state, model)
+            self.t_start -= float(np.asarray(initial_state.get("seconds", 0.0)))
+        else:
+            self.theta = (self.network.initial_weights(s.seed) if initial_weights is None
+                          else np.asarray(initial_weights, dtype=float).copy())
+            data, self.dropped = grid_data(model, s)
+            if s.face_points:
+                data = data.concat(face_data(model, data.x, data.r_plant, data.r_metric,
+                                             data.beta))
+            self.data, self.k, self.rounds = data, 0, []
+        P = self.network.n_weights
+        if self.theta.shape != (P,):
+            raise ValueError(f"weights of shape {self.theta.shape}, the network has {P}")
+        self.check_sets = _check_sets(model, s)
+        self.converged = bool(self.rounds) and bool(
+            initial_state is not None and int(np.asarray(initial_state.get("converged", 0))))
+
+    def save(self, k_next, converged, interrupted=False):
+        """Hand the whole state to the checkpoint callable (if any)."""
+        if self.checkpoint is None:
+            return
+        if self.old_style:
+            self.checkpoint(np.array(self.theta), self.rounds)
+            return
+        self.checkpoint(_state(self.theta, self.data, k_next, self.dropped, self.rounds,
+                               self.s, converged, interrupted,
+                               time.perf_counter() - self.t_start))
+
+    def run(self):
+        """Rounds until the check is clean or the budget ends; checkpoint on Ctrl-C."""
+        self.flag = _InterruptFlag().__enter__()
+        try:
+            while not self.converged and self.k < self.s.rounds:
+                self.round()
+                if self.flag.set:
+                    raise self.flag.interrupt()
+        except KeyboardInterrupt:
+            if not self.interrupt_saved:
+                self.interrupt_saved = True
+                self.save(self.k, False, interrupted=True)
+            raise
+        finally:
+            self.flag.__exit__(None, None, None)
+        if not self.converged:
+            s = self.s
+            self.say(f"warning: the budget of {s.rounds} rounds ended before the design rate "
+                     f"β = {s.beta} (+{s.beta_margin} margin) was met on the training and "
+                     "check points")
+
+    def _monitor(self, k):
+        ticker = {"last": time.perf_counter(), "iter": 0}
+
+        def monitor(f, sat):
+            ticker["iter"] += 1
+            now = time.perf_counter()
+            if now - ticker["last"] >= 2.0:
+                ticker["last"] = now
+                self.say(f"  round {k + 1} iter {ticker['iter']:4d}  loss {f:.3e}  "
+                         f"satisfied {100 * sat.mean():6.2f}%  ({now - self.t_start:.0f} s)")
+
+        return monitor
+
+    def _solve(self, oracle) -> tuple:
+        """Solve of this round, the interrupt handled: ``(iterations, status, calls)``."""
+        if oracle.done(self.theta):
+            return 0, "Satisfied", ""
+        self.theta, trial, iterations, status, calls = _solve_round(
+            oracle, self.theta, self.s, self._monitor(self.k))
+        if oracle.interrupted:
+            if np.all(np.isfinite(trial)):
+                self.theta = trial
+            self.interrupt_saved = True
+            self.save(self.k, False, interrupted=True)
+            raise self.flag.interrupt()
+        if np.all(np.isfinite(trial)) and oracle.loss(trial) <= oracle.loss(self.theta):
+            self.theta = trial
+        return iterations, status, calls
+
+    def round(self):
+        """One round: solve, check, add counterexamples, log and checkpoint."""
+        s, k = self.s, self.k
+        t_round = time.perf_counter()
+        oracle = _BatchLoss(self.network, self.data, s.epsilon, self.flag)
+        oracle_data = self.data
+        t_solve = time.perf_counter()
+        iterations, status, calls = self._solve(oracle)
+        solve_s = time.perf_counter() - t_solve
+        res = oracle.residuals(self.theta).ravel()
+        loss = 0.5 * float(res @ res)
+        sat = oracle.satisfied(self.theta)
+        frac = float(sat.mean()) if sat.size else 1.0
+        if not sat.all():
+            self.say(f"  round {k + 1} solve ended ({status}, {iterations} iterations) with "
+                     f"{int((~sat).sum())} of {sat.size} training points below the margin ε")
+        # counterexample search on points training never saw
+        self.data, added, violations, n_checked, worst, per_set = _refine(
+            self.network.batch(self.theta), self.check_sets, self.data, s)
+        external = 0
+        if self.counterexamples is not None:
+            more = _external_points(self.model,
+                                    self.counterexamples(np.array(self.theta), k + 1), s)
+            self.data = self.data.concat(more)
+            external = len(more)
+        log = RoundLog(round=k + 1, points=oracle.N, iterations=iterations,
+                       seconds=time.perf_counter() - t_round, loss=loss,
+                       fraction_satisfied=frac, status=status, check_points=n_checked,
+                       violations=violations, worst_check_rate=worst, added=added,
+                       solve_seconds=solve_s, evaluation_seconds=oracle.seconds,
+                       external_added=external)
+        self.rounds.append(log)
+        # training points count like check points: rate above β + beta_margin/2
+        slack = _rates(self.network.batch(self.theta), oracle_data) - oracle_data.beta
+        train_bad = int(np.sum(slack <= -0.5 * s.beta_margin))
+        self.converged = violations == 0 and external == 0 and train_bad == 0
+        self.k = k + 1
+        self.say(f"round {self.k}: {log.points} points, {log.iterations} iterations, loss "
+                 f"{loss:.2e}, {100 * frac:.2f}% satisfied, check {violations}/{n_checked} "
+                 f"violations (worst margin {worst:+.4f}), {external} external points, "
+                 f"{log.seconds:.1f} s (solve {solve_s:.1f} s, {calls}) [{log.status}]; "
+                 f"by check set: {', '.join(per_set)}")
+        self.save(self.k, self.converged)
+
+    def result(self) -> "TrainingResult":
+        """The :class:`TrainingResult` of the rounds run."""
+        s = self.s
+        final = _state(self.theta, self.data, self.k, self.dropped, self.rounds, s,
+                       self.converged, seconds=time.perf_counter() - self.t_start)
+        return TrainingResult(weights=self.theta, rounds=self.rounds,
+                              seconds=time.perf_counter() - self.t_start,
+                              points=self.rounds[-1].points if self.rounds else len(self.data),
+                              dropped=self.dropped, converged=self.converged,
+                              settings=asdict(s), state=final)
+
+
 def train(model: Model, network: MetricNetwork, settings: TrainingSettings,
           initial_weights=None, progress: Callable[[str], None] | None = None,
           checkpoint: Callable | None = None, counterexamples: Callable | None = None,
@@ -1304,145 +1549,7 @@ def train(model: Model, network: MetricNetwork, settings: TrainingSettings,
         After a Ctrl-C, once the checkpoint of the current state is written.
     """
     s = settings.resolved(model)
-    say = progress or (lambda line: None)
-    t_start = time.perf_counter()
-    if initial_state is not None:
-        theta, data, k0, dropped, rounds = _from_state(initial_state, model)
-        t_start -= float(np.asarray(initial_state.get("seconds", 0.0)))
-    else:
-        theta = (network.initial_weights(s.seed) if initial_weights is None
-                 else np.asarray(initial_weights, dtype=float).copy())
-        data, dropped = grid_data(model, s)
-        if s.face_points:
-            data = data.concat(face_data(model, data.x, data.r_plant, data.r_metric,
-                                         data.beta))
-        k0, rounds = 0, []
-    P = network.n_weights
-    if theta.shape != (P,):
-        raise ValueError(f"weights of shape {theta.shape}, the network has {P}")
-    old_style = checkpoint is not None and _positional_arity(checkpoint) >= 2
-
-    def save(k_next, converged, interrupted=False):
-        if checkpoint is None:
-            return None
-        state = _state(theta, data, k_next, dropped, rounds, s, converged, interrupted,
-                       time.perf_counter() - t_start)
-        if old_style:
-            checkpoint(np.array(theta), rounds)
-        else:
-            checkpoint(state)
-        return state
-
-    check_sets = _check_sets(model, s)
-    converged = bool(rounds) and bool(initial_state is not None
-                                      and int(np.asarray(initial_state.get("converged", 0))))
-    k = k0
-    interrupt_saved = [False]
-    flag = _InterruptFlag().__enter__()
-    try:
-        while not converged and k < s.rounds:
-            t_round = time.perf_counter()
-            oracle = _BatchLoss(network, data, s.epsilon, flag)
-            oracle_data = data
-            ticker = {"last": time.perf_counter(), "iter": 0}
-
-            def monitor(f, sat, ticker=ticker, k=k):
-                ticker["iter"] += 1
-                now = time.perf_counter()
-                if now - ticker["last"] >= 2.0:
-                    ticker["last"] = now
-                    say(f"  round {k + 1} iter {ticker['iter']:4d}  loss {f:.3e}  "
-                        f"satisfied {100 * sat.mean():6.2f}%  ({now - t_start:.0f} s)")
-
-            iterations, status, calls = 0, "Satisfied", ""
-            t_solve = time.perf_counter()
-            if not oracle.done(theta):
-                x = ca.MX.sym("theta", P)
-                loss_cb = _Loss(oracle, P)
-                grad_cb = _Gradient(oracle, P)
-                iter_cb = _Iteration(oracle, P, monitor)
-                opts = {"grad_f": grad_cb, "iteration_callback": iter_cb,
-                        "print_time": False, "eval_errors_fatal": True,
-                        "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": s.max_iter,
-                        "ipopt.tol": 1e-12, "ipopt.acceptable_iter": 0, "error_on_fail": False}
-                if s.hessian == "proximal":
-                    theta, iterations, status, calls = _proximal_solve(oracle, theta, s, iter_cb)
-                    trial = theta
-                else:
-                    if s.hessian == "limited-memory":
-                        opts["ipopt.hessian_approximation"] = "limited-memory"
-                    else:
-                        opts["hess_lag"] = hess_cb = _Hessian(oracle, P, s.damping)  # noqa: F841
-                    solver = ca.nlpsol("training", "ipopt", {"x": x, "f": loss_cb(x)}, opts)
-                    sol = solver(x0=theta)
-                    stats = solver.stats()
-                    iterations = int(stats.get("iter_count", 0))
-                    calls = (f"f {stats.get('n_call_nlp_f', 0)}, "
-                             f"grad {stats.get('n_call_nlp_grad_f', 0)}, "
-                             f"hess {stats.get('n_call_nlp_hess_l', 0)}")
-                    status = str(stats.get("return_status", "unknown"))
-                    if iter_cb.stalled:
-                        status = "Stalled"
-                    trial = np.array(sol["x"]).ravel()
-                if oracle.best is not None and not (
-                        np.all(np.isfinite(trial)) and oracle.loss(trial) <= oracle.best[0]):
-                    trial = oracle.best[1]  # e.g. after IPOPT's L-BFGS diverged
-                if oracle.interrupted:
-                    if np.all(np.isfinite(trial)):
-                        theta = trial
-                    interrupt_saved[0] = True
-                    save(k, False, interrupted=True)
-                    raise flag.interrupt()
-                if np.all(np.isfinite(trial)) and oracle.loss(trial) <= oracle.loss(theta):
-                    theta = trial
-            solve_s = time.perf_counter() - t_solve
-            res = oracle.residuals(theta).ravel()
-            loss = 0.5 * float(res @ res)
-            sat = oracle.satisfied(theta)
-            frac = float(sat.mean()) if sat.size else 1.0
-            if not sat.all():
-                say(f"  round {k + 1} solve ended ({status}, {iterations} iterations) with "
-                    f"{int((~sat).sum())} of {sat.size} training points below the margin ε")
-            # counterexample search on points training never saw
-            data, added, violations, n_checked, worst, per_set = _refine(
-                network.batch(theta), check_sets, data, s)
-            external = 0
-            if counterexamples is not None:
-                more = _external_points(model, counterexamples(np.array(theta), k + 1), s)
-                data = data.concat(more)
-                external = len(more)
-            log = RoundLog(round=k + 1, points=oracle.N, iterations=iterations,
-                           seconds=time.perf_counter() - t_round, loss=loss,
-                           fraction_satisfied=frac, status=status, check_points=n_checked,
-                           violations=violations, worst_check_rate=worst, added=added,
-                           solve_seconds=solve_s, evaluation_seconds=oracle.seconds,
-                           external_added=external)
-            rounds.append(log)
-            # training points count like check points: rate above β + beta_margin/2
-            slack = _rates(network.batch(theta), oracle_data) - oracle_data.beta
-            train_bad = int(np.sum(slack <= -0.5 * s.beta_margin))
-            converged = violations == 0 and external == 0 and train_bad == 0
-            k += 1
-            say(f"round {k}: {log.points} points, {log.iterations} iterations, loss {loss:.2e}, "
-                f"{100 * frac:.2f}% satisfied, check {violations}/{n_checked} violations "
-                f"(worst margin {worst:+.4f}), {external} external points, "
-                f"{log.seconds:.1f} s (solve {solve_s:.1f} s, {calls}) [{log.status}]; "
-                f"by check set: {', '.join(per_set)}")
-            save(k, converged)
-            if flag.set:
-                raise flag.interrupt()
-    except KeyboardInterrupt:
-        if not interrupt_saved[0]:
-            interrupt_saved[0] = True
-            save(k, False, interrupted=True)
-        raise
-    finally:
-        flag.__exit__(None, None, None)
-    if not converged:
-        say(f"warning: the budget of {s.rounds} rounds ended before the design rate "
-            f"β = {s.beta} (+{s.beta_margin} margin) was met on the training and check points")
-    final = _state(theta, data, k, dropped, rounds, s, converged,
-                   seconds=time.perf_counter() - t_start)
-    return TrainingResult(weights=theta, rounds=rounds, seconds=time.perf_counter() - t_start,
-                          points=rounds[-1].points if rounds else len(data), dropped=dropped,
-                          converged=converged, settings=asdict(s), state=final)
+    run = _Trainer(model, network, s, progress, checkpoint, counterexamples)
+    run.start(initial_weights, initial_state)
+    run.run()
+    return run.result()

@@ -18,7 +18,7 @@ from ccm_casadi.common_metric import (
     state_line,
     unique_jacobians,
 )
-from ccm_casadi.errors import SolverError
+from ccm_casadi.errors import ConfigError, SolverError
 from ccm_casadi.model import Model, load_model
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -191,12 +191,22 @@ def test_affine_metric_contains_the_constant_one(cstr):
     assert "not exact" in quadratic.message
 
 
-def test_settings_are_validated():
-    with pytest.raises(ValueError):
-        CommonMetricSettings(r_mode="sometimes")
-    with pytest.raises(ValueError):
-        CommonMetricSettings(r_count=1)
-    with pytest.raises(ValueError):
-        CommonMetricSettings(kappa=1.0)
-    with pytest.raises(ValueError):
-        CommonMetricSettings(beta_low=0.5, beta_high=0.4)
+@pytest.mark.parametrize("bad, field", [
+    ({"r_mode": "sometimes"}, "r_mode"), ({"r_count": 1}, "r_count"),
+    ({"r_count": [2, 1]}, "r_count"), ({"x_count": 0}, "x_count"),
+    ({"x_count": 2.5}, "x_count"), ({"u_count": 0}, "u_count"),
+    ({"heldout_x_count": 0}, "heldout_x_count"), ({"heldout_u_count": 0}, "heldout_u_count"),
+    ({"degree": -1}, "degree"), ({"degree": 1.5}, "degree"), ({"kappa": 1.0}, "kappa"),
+    ({"kappa": float("inf")}, "kappa"), ({"tol": 0.0}, "tol"), ({"tol": float("nan")}, "tol"),
+    ({"beta_low": 0.5, "beta_high": 0.4}, "beta_low"), ({"beta_high": 1.5}, "beta_high"),
+    ({"max_steps": 0}, "max_steps"), ({"witness_tol": -1e-9}, "witness_tol"),
+    ({"solver": ""}, "solver"), ({"solver_options": None}, "solver_options")])
+def test_settings_are_validated(bad, field):
+    with pytest.raises(ConfigError, match=field):
+        CommonMetricSettings(**bad)
+    assert issubclass(ConfigError, ValueError)  # older callers catch ValueError
+
+
+def test_default_settings_and_sequences_are_accepted():
+    CommonMetricSettings()
+    CommonMetricSettings(x_count=[3, 4], r_count=(2, 3), heldout_x_count=[5, 7], beta_low=-1.0)

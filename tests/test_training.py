@@ -17,6 +17,7 @@ from ccm_casadi.certificate import (
     linearise_batch,
     successor_inside,
 )
+from ccm_casadi.errors import ConfigError
 from ccm_casadi.model import Model, load_model
 from ccm_casadi.network import MetricNetwork
 from ccm_casadi.training import (
@@ -329,7 +330,7 @@ def test_grid_data_with_robust_pairs(cstr):
 
 
 def test_closed_form_rates_match_the_eigenvalue_certificate(cstr, network):
-    from ccm_casadi.certificate import _rates_from
+    from ccm_casadi.rates import point_rates
     from ccm_casadi.training import _rates_2x2
 
     data, _ = grid_data(cstr, replace(SETTINGS, beta_relaxed=0.1))
@@ -339,4 +340,44 @@ def test_closed_form_rates_match_the_eigenvalue_certificate(cstr, network):
     M, K = batch(data.x, data.r_metric)
     Mn, _ = batch(data.x_next, data.r_metric)
     np.testing.assert_allclose(_rates_2x2(M, Mn, data.A, data.B, K),
-                               _rates_from(M, Mn, data.A, data.B, K), rtol=0, atol=1e-11)
+                               point_rates(M, Mn, data.A, data.B, K), rtol=0, atol=1e-11)
+
+
+@pytest.mark.parametrize("bad, field", [
+    ({"beta": 0.0}, "beta"), ({"beta": 1.2}, "beta"), ({"beta": float("nan")}, "beta"),
+    ({"beta_relaxed": -0.1}, "beta_relaxed"), ({"epsilon": 0.0}, "epsilon"),
+    ({"beta_margin": -0.01}, "beta_margin"), ({"beta": 0.99, "beta_margin": 0.02}, "beta_margin"),
+    ({"x_count": 0}, "x_count"), ({"u_count": 2.5}, "u_count"), ({"r_count": True}, "r_count"),
+    ({"robust_r_count": 1}, "robust_r_count"), ({"robust_x_count": 0}, "robust_x_count"),
+    ({"robust_check_x_count": -3}, "robust_check_x_count"), ({"rounds": 0}, "rounds"),
+    ({"max_iter": 0}, "max_iter"), ({"inner_iter": 0}, "inner_iter"),
+    ({"damping": 0.0}, "damping"), ({"check_points": 0}, "check_points"),
+    ({"add_per_round": 0}, "add_per_round"), ({"hessian": "newton"}, "hessian"),
+    ({"seed": -1}, "seed"), ({"face_points": "yes"}, "face_points")])
+def test_settings_refuse_bad_values(bad, field):
+    kw = {"beta": 0.2, **bad}
+    with pytest.raises(ConfigError, match=field):
+        TrainingSettings(**kw)
+
+
+def test_none_sizes_stay_allowed_and_resolve(cstr):
+    s = TrainingSettings(beta=0.2, beta_relaxed=None)
+    assert s.x_count is None and s.rounds is None
+    r = s.resolved(cstr)
+    assert all(isinstance(getattr(r, f), int) for f in ("x_count", "rounds", "add_per_round"))
+    with pytest.raises(ConfigError, match="rounds"):
+        replace(r, rounds=0)
+
+
+def test_limited_memory_survives_a_gradient_with_no_active_residual(cstr):
+    # L-BFGS can step to a point where every hinge is inactive: the gradient is then zero
+    # (it used to fail with a reshape error, which IPOPT reported as Invalid_Number_Detected)
+    net = MetricNetwork.for_model(cstr, (6, 6))
+    s = TrainingSettings(beta=0.15, beta_relaxed=0.1, x_count=3, u_count=2, r_count=2,
+                         robust_r_count=2, robust_x_count=3, rounds=1, max_iter=30,
+                         check_points=300, hessian="limited-memory")
+    result = train(cstr, net, s)
+    assert result.rounds[0].status != "Invalid_Number_Detected"
+    oracle = _BatchLoss(net, grid_data(cstr, s)[0], s.epsilon)
+    theta = result.weights
+    assert np.all(np.isfinite(oracle.gradient(theta)))
