@@ -15,6 +15,11 @@ Each step ``k`` (the paper's Section 4.3, "In summary"):
 Every solver failure is survived and counted: the estimator keeps its last
 estimate, the reference generator its last feasible reference, and the
 controller falls back to the straight line.
+
+:func:`simulate` takes the parts (any :class:`~ccm_casadi.protocols.Controller`,
+:class:`~ccm_casadi.protocols.Estimator` and
+:class:`~ccm_casadi.protocols.Reference`); :func:`simulate_scenario` builds
+them from a :class:`~ccm_casadi.scenario.Scenario` and calls it.
 """
 
 from __future__ import annotations
@@ -24,11 +29,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .mhe import MheSettings, MovingHorizonEstimator
+from .mhe import HeldEstimate, MheSettings, MovingHorizonEstimator
+from .model import Model
 from .reference import ReferenceGenerator
-from .scenario import Scenario
+from .scenario import Scenario, Setpoint
 
-__all__ = ["ClosedLoopResult", "estimator_settings", "simulate", "simulate_scenario"]
+__all__ = ["ClosedLoopResult", "estimator_settings", "simulate", "simulate_scenario",
+           "step_timings"]
 
 
 _FAULTS = ("geodesic_fallback", "estimator_failed", "reference_failed", "measurement_invalid",
@@ -123,28 +130,136 @@ def estimator_settings(scenario: Scenario) -> MheSettings:
 
 
 def simulate_scenario(scenario: Scenario, controller, estimator_on: bool = True,
-             mhe_settings: MheSettings | None = None, estimator=None,
-             reference=None, measurement=None) -> ClosedLoopResult:
-    """Run the scenario's closed loop.
+                      mhe_settings: MheSettings | None = None, estimator=None,
+                      reference=None, measurement=None) -> ClosedLoopResult:
+    """Run the scenario's closed loop (builds the parts and calls :func:`simulate`).
 
     Parameters
     ----------
     scenario : Scenario
         Plant, true parameter, setpoints, estimator settings and noise.
-    controller : object
-        Anything with ``control(x, x_ref, u_ref, r_hat)`` returning an object
-        with ``u``, ``distance``, ``saturated`` and ``fallback`` (e.g.
-        :class:`~ccm_casadi.geodesic.GeodesicController`). It is reset first
-        if it has a ``reset`` method.
+    controller : Controller
+        E.g. :class:`~ccm_casadi.geodesic.GeodesicController`.
     estimator_on : bool
         Run the moving-horizon estimator from ``scenario.estimator_start``
-        (``False``: hold the initial estimate for the whole run).
+        (``False``: hold the initial estimate for the whole run, with
+        :class:`~ccm_casadi.mhe.HeldEstimate`).
     mhe_settings : MheSettings, optional
         Settings of the estimator (default: :func:`estimator_settings`).
-    estimator : MovingHorizonEstimator, optional
-        A prebuilt estimator (built once, reused across runs).
-    reference : ReferenceGenerator, optional
-        A prebuilt reference generator.
+    estimator : Estimator, optional
+        A prebuilt estimator (built once, reused across runs); default a
+        :class:`~ccm_casadi.mhe.MovingHorizonEstimator` of the scenario.
+    reference : Reference, optional
+        A prebuilt reference generator; default a
+        :class:`~ccm_casadi.reference.ReferenceGenerator` with the scenario's
+        weights.
+    measurement : callable, optional
+        ``measurement(k, y) -> y`` applied to each (noisy) measurement (see
+        :func:`simulate`).
+
+    Returns
+    -------
+    ClosedLoopResult
+    """
+    s = scenario
+    run_mhe = estimator_on and s.estimator_start is not None
+    if not run_mhe:
+        estimator = HeldEstimate(s.model)
+    elif estimator is None:
+        estimator = MovingHorizonEstimator(s.model, s.horizon,
+                                           mhe_settings or estimator_settings(s))
+    if reference is None:
+        reference = ReferenceGenerator(s.model, weights=s.reference_weights)
+    return simulate(s.model, controller, estimator, reference, s.x0, s.setpoints,
+                    s.true_parameter, s.steps, initial_estimate=s.initial_estimate,
+                    estimator_start=s.estimator_start if run_mhe else None,
+                    noise_std=s.noise_std, noise_seed=s.noise_seed, measurement=measurement)
+
+
+def _setpoint_schedule(setpoints, n: int):
+    """``k -> x_sp`` of a constant setpoint or a list of ``Setpoint`` / ``(step, x)``."""
+    a = np.asarray(setpoints, dtype=object) if not isinstance(setpoints, np.ndarray) \
+        else setpoints
+    if a.dtype != object and a.shape == (n,):
+        constant = np.asarray(setpoints, dtype=float)
+        return lambda k: constant
+    table = []
+    for sp in setpoints:
+        if isinstance(sp, Setpoint):
+            step, x = sp.step, sp.x
+        elif isinstance(sp, dict):
+            step, x = sp["step"], sp["x"]
+        else:
+            step, x = sp
+        x = np.asarray(x, dtype=float).reshape(-1)
+        if x.shape != (n,) or not np.all(np.isfinite(x)):
+            raise ValueError(f"setpoint {x.tolist()} at step {step} is not {n} finite numbers")
+        table.append((int(step), x))
+    if not table or min(step for step, _ in table) != 0:
+        raise ValueError("setpoints must include one at step 0")
+    table.sort(key=lambda item: item[0])
+
+    def at(k):
+        current = table[0][1]
+        for step, x in table:
+            if step <= k:
+                current = x
+        return current
+    return at
+
+
+def _verb(part, name: str, old: str):
+    """The part's ``step`` method, or its pre-protocol verb (``control``, ``update``, ``solve``)."""
+    method = getattr(part, "step", None) or getattr(part, old, None)
+    if method is None:
+        raise TypeError(f"the {name} {type(part).__name__} has no step() method")
+    return method
+
+
+def simulate(model: Model, controller, estimator, reference, x0, setpoints, true_parameter,
+             steps: int, initial_estimate=None, estimator_start: int | None = 1,
+             noise_std=None, noise_seed: int = 0, measurement=None) -> ClosedLoopResult:
+    """Run the adaptive closed loop from its parts.
+
+    Each step measures the state (with optional noise), updates the estimate
+    (from ``estimator_start`` on), computes the reference for the setpoint in
+    force, the control, and moves the plant with the true parameter. The parts
+    are reset first.
+
+    Parameters
+    ----------
+    model : Model
+        The plant (simulated with ``true_parameter``).
+    controller : Controller
+        ``step(x, x_ref, u_ref, r_hat)`` returning ``u``, ``distance``,
+        ``saturated``, ``fallback`` (and optionally ``outside_box``), e.g.
+        :class:`~ccm_casadi.geodesic.GeodesicController`.
+    estimator : Estimator or None
+        ``step(states, inputs, previous_estimate)`` returning ``success`` and
+        ``estimate``, e.g. :class:`~ccm_casadi.mhe.MovingHorizonEstimator`;
+        None or :class:`~ccm_casadi.mhe.HeldEstimate` holds the initial estimate.
+    reference : Reference
+        ``step(x_sp, estimate)`` returning ``success``, ``x_ref`` and
+        ``u_ref``, e.g. :class:`~ccm_casadi.reference.ReferenceGenerator`.
+    x0 : array_like, shape (n,)
+        Initial state of the plant.
+    setpoints : array_like or sequence
+        One setpoint ``(n,)`` for the whole run, or a sequence of
+        :class:`~ccm_casadi.scenario.Setpoint`, ``(step, x)`` pairs or
+        ``{"step", "x"}`` dicts, one of them at step 0.
+    true_parameter : array_like, shape (l,)
+        ``r`` of the simulated plant.
+    steps : int
+        Number of steps ``K``.
+    initial_estimate : array_like, shape (l,), optional
+        ``r̂`` before the estimator runs; default the centre of the parameter box.
+    estimator_start : int or None
+        First step at which the estimator is called (never before step 1,
+        which has the first input); None never calls it.
+    noise_std : array_like, shape (n,), optional
+        Standard deviation of the measurement noise per state (default none).
+    noise_seed : int
+        Seed of the measurement noise.
     measurement : callable, optional
         ``measurement(k, y) -> y`` applied to each (noisy) measurement, e.g. to
         model a sensor fault. A measurement that is not finite is not used: the
@@ -155,86 +270,141 @@ def simulate_scenario(scenario: Scenario, controller, estimator_on: bool = True,
     -------
     ClosedLoopResult
     """
-    s = scenario
-    model = s.model
-    n, m, l, K = model.n, model.m, model.l, s.steps
-    run_mhe = estimator_on and s.estimator_start is not None
-    if run_mhe and estimator is None:
-        estimator = MovingHorizonEstimator(model, s.horizon,
-                                           mhe_settings or estimator_settings(s))
-    if run_mhe:
-        estimator.reset()  # a prebuilt estimator may hold the arrival cost of a previous run
-    if reference is None:
-        reference = ReferenceGenerator(model, weights=s.reference_weights)
-    reference.reset()
-    if hasattr(controller, "reset"):
-        controller.reset()
-    rng = np.random.default_rng(s.noise_seed)
-    noise_std = np.zeros(n) if s.noise_std is None else np.asarray(s.noise_std, float)
-
-    x = np.zeros((K + 1, n))
-    y = np.zeros((K + 1, n))
-    x[0] = s.x0
-    x_ref, u_ref = np.zeros((K, n)), np.zeros((K, m))
-    u, est = np.zeros((K, m)), np.zeros((K, l))
-    dist = np.zeros(K)
-    flags = {k: np.zeros(K, dtype=bool) for k in _FAULTS}
-    timing = {k: np.full(K, np.nan) for k in ("geodesic", "mhe", "reference", "control_step")}
-    r_hat = np.asarray(s.initial_estimate, dtype=float).copy()
+    n, K = model.n, int(steps)
+    estimator = HeldEstimate(model) if estimator is None else estimator
+    parts = (_verb(controller, "controller", "control"),
+             _verb(estimator, "estimator", "update"), _verb(reference, "reference", "solve"))
+    for part in (estimator, reference, controller):
+        if hasattr(part, "reset"):
+            part.reset()  # a prebuilt estimator may hold the arrival cost of a previous run
+    setpoint_at = _setpoint_schedule(setpoints, n)
+    rng = np.random.default_rng(noise_seed)
+    noise = np.zeros(n) if noise_std is None else np.asarray(noise_std, float)
+    r_true = np.asarray(true_parameter, float).reshape(-1)
+    r_hat = (model.parameter_box.mean(axis=1) if initial_estimate is None
+             else np.asarray(initial_estimate, dtype=float).reshape(-1).copy())
+    log = _Log.empty(model, K)
+    log.x[0] = np.asarray(x0, float).reshape(-1)
     last_ref = None
     for k in range(K):
-        y[k] = x[k] + noise_std * rng.standard_normal(n)
+        log.y[k] = log.x[k] + noise * rng.standard_normal(n)
         if measurement is not None:
-            y[k] = measurement(k, y[k].copy())
-        t0 = time.perf_counter()
-        if not np.all(np.isfinite(y[k])):
-            # a sensor fault: nothing to estimate or control from; hold the last input
-            flags["measurement_invalid"][k] = True
-            est[k] = r_hat
-            if last_ref is not None:
-                x_ref[k], u_ref[k] = last_ref.x_ref, last_ref.u_ref
-            u[k] = u[k - 1] if k > 0 else model.input_box.mean(axis=1)
-            dist[k] = np.nan
-            x[k + 1] = np.array(model.step(x[k], u[k], s.true_parameter)).ravel()
-            continue
-        if run_mhe and k >= s.estimator_start and k >= 1:
-            t = time.perf_counter()
-            res = estimator.update(y[:k + 1], u[:k], r_hat)
-            timing["mhe"][k] = 1e3 * (time.perf_counter() - t)
-            if res.success and np.all(np.isfinite(res.estimate)):
-                r_hat = np.asarray(res.estimate, dtype=float)
-            else:
-                flags["estimator_failed"][k] = True
-        est[k] = r_hat
+            log.y[k] = measurement(k, log.y[k].copy())
+        run_estimator = estimator_start is not None and k >= max(estimator_start, 1)
+        r_hat, last_ref = _step(model, parts, log, k, r_hat, last_ref, setpoint_at(k),
+                                run_estimator)
+        log.x[k + 1] = np.array(model.step(log.x[k], log.u[k], r_true)).ravel()
+    log.y[K] = log.x[K] + noise * rng.standard_normal(n)
+    held = isinstance(estimator, HeldEstimate) or estimator_start is None
+    return log.result(r_true, estimator_on=not held)
+
+
+def _step(model, parts, log, k, r_hat, last_ref, x_sp, run_estimator):
+    """One step of the loop, written into ``log``; returns ``(r_hat, last_ref)``."""
+    control, estimate, reference = parts
+    y, flags, timing = log.y, log.flags, log.timing
+    t0 = time.perf_counter()
+    if not np.all(np.isfinite(y[k])):
+        # a sensor fault: nothing to estimate or control from; hold the last input
+        flags["measurement_invalid"][k] = True
+        log.estimate[k] = r_hat
+        if last_ref is not None:
+            log.x_ref[k], log.u_ref[k] = last_ref.x_ref, last_ref.u_ref
+        log.u[k] = log.u[k - 1] if k > 0 else model.input_box.mean(axis=1)
+        log.distance[k] = np.nan
+        return r_hat, last_ref
+    if run_estimator:
         t = time.perf_counter()
-        ref = reference.solve(s.setpoint_at(k), r_hat)
-        timing["reference"][k] = 1e3 * (time.perf_counter() - t)
-        if ref.success:
-            last_ref = ref
+        res = estimate(y[:k + 1], log.u[:k], r_hat)
+        timing["mhe"][k] = 1e3 * (time.perf_counter() - t)
+        if res.success and np.all(np.isfinite(res.estimate)):
+            r_hat = np.asarray(res.estimate, dtype=float)
         else:
-            flags["reference_failed"][k] = True
-            if last_ref is None:  # no feasible reference yet: hold the measured state
-                last_ref = _hold(y[k], model)
-        x_ref[k], u_ref[k] = last_ref.x_ref, last_ref.u_ref
-        t = time.perf_counter()
-        ctrl = controller.control(y[k], x_ref[k], u_ref[k], r_hat)
-        timing["geodesic"][k] = 1e3 * (time.perf_counter() - t)
-        timing["control_step"][k] = 1e3 * (time.perf_counter() - t0)
-        u[k] = ctrl.u
-        dist[k] = ctrl.distance
-        flags["saturated"][k] = bool(ctrl.saturated)
-        flags["geodesic_fallback"][k] = bool(ctrl.fallback)
-        flags["outside_box"][k] = bool(getattr(ctrl, "outside_box", False))
-        x[k + 1] = np.array(model.step(x[k], u[k], s.true_parameter)).ravel()
-    y[K] = x[K] + noise_std * rng.standard_normal(n)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(dist[:-1] > 0, dist[1:] / dist[:-1], np.nan)
-    if K and np.any(flags["measurement_invalid"]):
-        y = np.where(np.isfinite(y), y, np.nan)
-    return ClosedLoopResult(x=x, y=y, x_ref=x_ref, u_ref=u_ref, u=u, estimate=est,
-                            distance=dist, ratio=ratio, timing_ms=timing,
-                            true_parameter=np.asarray(s.true_parameter, float),
-                            estimator_on=run_mhe, **flags)
+            flags["estimator_failed"][k] = True
+    log.estimate[k] = r_hat
+    t = time.perf_counter()
+    ref = reference(x_sp, r_hat)
+    timing["reference"][k] = 1e3 * (time.perf_counter() - t)
+    if ref.success:
+        last_ref = ref
+    else:
+        flags["reference_failed"][k] = True
+        if last_ref is None:  # no feasible reference yet: hold the measured state
+            last_ref = _hold(y[k], model)
+    log.x_ref[k], log.u_ref[k] = last_ref.x_ref, last_ref.u_ref
+    t = time.perf_counter()
+    ctrl = control(y[k], log.x_ref[k], log.u_ref[k], r_hat)
+    timing["geodesic"][k] = 1e3 * (time.perf_counter() - t)
+    timing["control_step"][k] = 1e3 * (time.perf_counter() - t0)
+    log.u[k] = ctrl.u
+    log.distance[k] = ctrl.distance
+    flags["saturated"][k] = bool(ctrl.saturated)
+    flags["geodesic_fallback"][k] = bool(ctrl.fallback)
+    flags["outside_box"][k] = bool(getattr(ctrl, "outside_box", False))
+    return r_hat, last_ref
+
+
+@dataclass
+class _Log:
+    """The arrays a run fills step by step."""
+
+    x: np.ndarray
+    y: np.ndarray
+    x_ref: np.ndarray
+    u_ref: np.ndarray
+    u: np.ndarray
+    estimate: np.ndarray
+    distance: np.ndarray
+    flags: dict
+    timing: dict
+
+    @classmethod
+    def empty(cls, model, K):
+        n, m, l = model.n, model.m, model.l
+        return cls(x=np.zeros((K + 1, n)), y=np.zeros((K + 1, n)), x_ref=np.zeros((K, n)),
+                   u_ref=np.zeros((K, m)), u=np.zeros((K, m)), estimate=np.zeros((K, l)),
+                   distance=np.zeros(K), flags={k: np.zeros(K, dtype=bool) for k in _FAULTS},
+                   timing={k: np.full(K, np.nan)
+                           for k in ("geodesic", "mhe", "reference", "control_step")})
+
+    def result(self, true_parameter, estimator_on):
+        K = self.u.shape[0]
+        dist = self.distance
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(dist[:-1] > 0, dist[1:] / dist[:-1], np.nan)
+        y = self.y
+        if K and np.any(self.flags["measurement_invalid"]):
+            y = np.where(np.isfinite(y), y, np.nan)
+        return ClosedLoopResult(x=self.x, y=y, x_ref=self.x_ref, u_ref=self.u_ref, u=self.u,
+                                estimate=self.estimate, distance=dist, ratio=ratio,
+                                timing_ms=self.timing, true_parameter=true_parameter,
+                                estimator_on=estimator_on, **self.flags)
+
+
+def step_timings(result: ClosedLoopResult) -> dict:
+    """Median and 90th percentile wall time of each part of a run's steps, in ms.
+
+    Parameters
+    ----------
+    result : ClosedLoopResult
+        A run of :func:`simulate`.
+
+    Returns
+    -------
+    dict
+        ``{part: {"median": ms, "p90": ms, "steps": count}}`` for ``"mhe"``
+        (the estimator), ``"reference"``, ``"geodesic"`` (geodesic + control)
+        and ``"control_step"`` (the whole online step: all three and the
+        loop's bookkeeping); a part never timed has NaN figures and 0 steps.
+    """
+    out = {}
+    for part in ("mhe", "reference", "geodesic", "control_step"):
+        t = np.asarray(result.timing_ms.get(part, []), dtype=float)
+        t = t[np.isfinite(t)]
+        out[part] = {"median": float(np.median(t)) if t.size else float("nan"),
+                     "p90": float(np.percentile(t, 90)) if t.size else float("nan"),
+                     "steps": int(t.size)}
+    return out
 
 
 @dataclass
@@ -246,8 +416,3 @@ class _Held:
 def _hold(x, model):
     """A stand-in reference when none was ever feasible: the state itself, mid input."""
     return _Held(np.asarray(x, float).copy(), model.input_box.mean(axis=1))
-
-
-# The parts-based simulate(model, controller, estimator, reference, ...) replaces
-# this alias (issue 12); run.py and the tests already call simulate_scenario.
-simulate = simulate_scenario

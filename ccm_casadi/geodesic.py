@@ -53,13 +53,17 @@ at the lowest cost (the exported C controller's run time is proportional to
 
 from __future__ import annotations
 
+import time
+import warnings
 from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
 from numpy.polynomial import chebyshev as cheb
 
+from .errors import BuildError, ConfigError
 from .model import Model
+from .solvers import SolverStats, ipopt_options
 
 __all__ = [
     "GeodesicSettings",
@@ -73,6 +77,7 @@ __all__ = [
 ]
 
 _QUADRATURES = ("gauss-legendre", "clenshaw-curtis")
+_SOLVERS = ("ipopt", "newton")
 
 
 @dataclass(frozen=True)
@@ -100,6 +105,12 @@ class GeodesicSettings:
         from the straight line).
     ipopt_options : dict
         Further IPOPT options (without the ``ipopt.`` prefix), applied last.
+    solver : str
+        ``"ipopt"`` (default): every geodesic is solved by IPOPT. ``"newton"``:
+        by the compiled damped-Newton C kernel of :mod:`ccm_casadi.codegen`
+        (exported and compiled once, when the controller is built; needs a C
+        compiler), with IPOPT as the fallback whenever the kernel does not
+        converge; without a compiler every solve uses IPOPT (one warning).
     """
 
     degree: int = 4
@@ -109,20 +120,46 @@ class GeodesicSettings:
     max_iter: int = 100
     warm_start: bool = True
     ipopt_options: dict = field(default_factory=dict)
+    solver: str = "ipopt"
 
     def __post_init__(self):
-        if int(self.degree) != self.degree or self.degree < 2:
-            raise ValueError(f"degree must be an integer >= 2, got {self.degree}")
+        if not _is_int(self.degree) or self.degree < 2:
+            raise ConfigError(f"GeodesicSettings.degree must be an integer >= 2, got "
+                              f"{self.degree!r}")
         if self.quadrature not in _QUADRATURES:
-            raise ValueError(f"quadrature must be one of {_QUADRATURES}, got {self.quadrature!r}")
+            raise ConfigError(f"GeodesicSettings.quadrature must be one of {_QUADRATURES}, "
+                              f"got {self.quadrature!r}")
         needed = self.degree if self.quadrature == "gauss-legendre" else 2 * self.degree - 1
-        if int(self.nodes) != self.nodes or self.nodes < needed:
-            raise ValueError(f"{self.quadrature} with degree {self.degree} needs at least "
-                             f"{needed} nodes, got {self.nodes}")
-        if not (self.tol > 0):
-            raise ValueError(f"tol must be positive, got {self.tol}")
-        if int(self.max_iter) != self.max_iter or self.max_iter < 0:
-            raise ValueError(f"max_iter must be a non-negative integer, got {self.max_iter}")
+        if not _is_int(self.nodes) or self.nodes < needed:
+            raise ConfigError(f"GeodesicSettings: {self.quadrature} with degree {self.degree} "
+                              f"needs at least {needed} nodes, got {self.nodes!r}")
+        if not (_is_real(self.tol) and self.tol > 0):
+            raise ConfigError(f"GeodesicSettings.tol must be a positive number, got "
+                              f"{self.tol!r}")
+        if not _is_int(self.max_iter) or self.max_iter < 0:
+            raise ConfigError(f"GeodesicSettings.max_iter must be a non-negative integer, got "
+                              f"{self.max_iter!r}")
+        if not isinstance(self.warm_start, (bool, np.bool_)):
+            raise ConfigError(f"GeodesicSettings.warm_start must be True or False, got "
+                              f"{self.warm_start!r}")
+        if not isinstance(self.ipopt_options, dict):
+            raise ConfigError("GeodesicSettings.ipopt_options must be a dict, got "
+                              f"{type(self.ipopt_options).__name__}")
+        if self.solver not in _SOLVERS:
+            raise ConfigError(f"GeodesicSettings.solver must be one of {_SOLVERS}, got "
+                              f"{self.solver!r}")
+
+
+def _is_int(v) -> bool:
+    """Whether ``v`` is an integer value (a bool is not)."""
+    return (isinstance(v, (int, np.integer, float, np.floating))
+            and not isinstance(v, (bool, np.bool_)) and float(v).is_integer())
+
+
+def _is_real(v) -> bool:
+    """Whether ``v`` is a finite real number (a bool is not)."""
+    return (isinstance(v, (int, float, np.integer, np.floating))
+            and not isinstance(v, (bool, np.bool_)) and bool(np.isfinite(v)))
 
 
 @dataclass(frozen=True)
@@ -165,18 +202,24 @@ class GeodesicResult:
     interior : numpy.ndarray, shape (n (D - 1),)
         The decision vector ``z = vec(c_2, …, c_D)`` of the curve used.
     success : bool
-        Whether IPOPT converged (``True`` also for ``x == x*``, solved exactly).
+        Whether the geodesic solve converged (``True`` also for ``x == x*``,
+        solved exactly).
     iterations : int
-        IPOPT iterations spent in this call (all attempts).
+        Solver iterations spent in this call (all attempts, Newton and IPOPT).
     fallback : bool
         Whether the straight line replaced a failed or non-finite geodesic.
     status : str
-        IPOPT's return status of the last attempt (``"x_equals_reference"`` when
-        no solve was needed).
+        The solver's status of the last attempt (``"x_equals_reference"`` when
+        no solve was needed, ``"newton: converged"`` for the compiled kernel).
     outside_box : bool
         Whether ``x`` or ``x_ref`` lay outside the state box or ``r_hat``
         outside the parameter box, where the metric is not certified (the
         control is still computed, finite and saturated).
+    seconds : float
+        Wall time of the call.
+    stats : SolverStats or None
+        What the solver that produced the curve did (``solver`` is
+        ``"newton"``, ``"ipopt"`` or ``"none"`` when no solve was needed).
     """
 
     u: np.ndarray
@@ -191,6 +234,8 @@ class GeodesicResult:
     fallback: bool
     status: str
     outside_box: bool = False
+    seconds: float = 0.0
+    stats: SolverStats | None = None
 
 
 def quadrature_rule(nodes: int, kind: str = "gauss-legendre") -> tuple[np.ndarray, np.ndarray]:
@@ -373,12 +418,25 @@ class GeodesicController:
     def _build_solver(self):
         z, x, xr, r, energy = self._sym
         st = self.settings
-        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
-                "ipopt.tol": st.tol, "ipopt.max_iter": int(st.max_iter),
-                "error_on_fail": False}
-        opts.update({f"ipopt.{k}": v for k, v in st.ipopt_options.items()})
+        opts = ipopt_options(tol=st.tol, max_iter=st.max_iter, extra=st.ipopt_options,
+                             error_on_fail=False)
         nlp = {"x": z, "p": ca.vertcat(x, xr, r), "f": energy}
         self._solver = ca.nlpsol("geodesic", "ipopt", nlp, opts)
+        self._fast = None
+        self.fast_error = None
+        if st.solver == "newton":
+            self._build_fast()
+
+    def _build_fast(self):
+        """Export and compile the damped-Newton C kernel (IPOPT stays the fallback)."""
+        from .codegen.wrapper import CClosedLoopController  # codegen imports this module
+
+        try:
+            self._fast = CClosedLoopController.build(self.model, self.metric, self.settings)
+        except (BuildError, OSError, RuntimeError) as exc:
+            self.fast_error = str(exc)
+            warnings.warn(f"geodesic: the compiled Newton kernel is not available ({exc}); "
+                          "every geodesic is solved by IPOPT", RuntimeWarning, stacklevel=3)
 
     # ------------------------------------------------------------------- use
     def reset(self) -> None:
@@ -432,8 +490,11 @@ class GeodesicController:
         """
         return self.evaluate_curve(np.zeros(self.n_interior), x, x_ref, r_hat)
 
-    def control(self, x, x_ref, u_ref, r_hat) -> GeodesicResult:
+    def step(self, x, x_ref, u_ref, r_hat) -> GeodesicResult:
         """Solve the geodesic from ``x*`` to ``x`` and return the saturated control.
+
+        With ``solver="newton"`` the compiled kernel solves first (from the
+        straight line) and IPOPT only when it does not converge.
 
         Parameters
         ----------
@@ -456,6 +517,7 @@ class GeodesicController:
         ValueError
             If an input has the wrong size or a non-finite entry.
         """
+        start = time.perf_counter()
         n, m, l = self.model.n, self.model.m, self.model.l
         x, x_ref, u_ref, r_hat = _vec(x), _vec(x_ref), _vec(u_ref), _vec(r_hat)
         for name, v, size in (("x", x, n), ("x_ref", x_ref, n), ("u_ref", u_ref, m),
@@ -466,13 +528,21 @@ class GeodesicController:
                 raise ValueError(f"{name} has a non-finite entry: {v.tolist()}")
         zero = np.zeros(self.n_interior)
         if np.array_equal(x, x_ref):
-            return self._result(zero, x, x_ref, u_ref, r_hat, True, 0, False,
-                                "x_equals_reference")
+            stats = SolverStats("none", True, "x_equals_reference", 0, 0.0)
+            return self._result(zero, x, x_ref, u_ref, r_hat, True, False, stats, start)
+        newton_iterations, failed = 0, ""
+        if self._fast is not None:
+            fast = self._fast.controller.control(x, x_ref, u_ref, r_hat)
+            newton_iterations = max(fast.newton_steps, 0)
+            if fast.solve_code == 0 and np.all(np.isfinite(fast.interior)):
+                self._z_prev = fast.interior.copy()
+                return self._fast_result(fast, x, x_ref, u_ref, r_hat, start)
+            failed = f"newton: return code {fast.code}; "
         line = self.straight_line(x, x_ref, r_hat)
         starts = [self._z_prev, zero] if self.settings.warm_start else [zero]
         if np.array_equal(starts[0], zero):
             starts = [zero]
-        iterations, status = 0, ""
+        iterations, status = newton_iterations, ""
         for z0 in starts:
             sol = self._solver(x0=z0, p=np.concatenate([x, x_ref, r_hat]))
             stats = self._solver.stats()
@@ -485,11 +555,52 @@ class GeodesicController:
             # a warm start may land in a worse local minimum than the straight line
             if good and energy <= line.energy + 1e-12 * (1.0 + abs(line.energy)):
                 self._z_prev = z
-                return self._result(z, x, x_ref, u_ref, r_hat, True, iterations, False, status)
+                record = SolverStats("ipopt", True, failed + status, iterations,
+                                     time.perf_counter() - start)
+                return self._result(z, x, x_ref, u_ref, r_hat, True, False, record, start)
         self._z_prev = zero
-        return self._result(zero, x, x_ref, u_ref, r_hat, False, iterations, True, status)
+        record = SolverStats("ipopt", False, failed + status, iterations,
+                             time.perf_counter() - start)
+        return self._result(zero, x, x_ref, u_ref, r_hat, False, True, record, start)
 
-    def _result(self, z, x, x_ref, u_ref, r_hat, success, iterations, fallback, status):
+    def control(self, x, x_ref, u_ref, r_hat) -> GeodesicResult:
+        """The same as :meth:`step` (the name the closed loop used before the protocols).
+
+        Parameters
+        ----------
+        x : array_like, shape (n,)
+            Current state.
+        x_ref : array_like, shape (n,)
+            Reference state ``x*``.
+        u_ref : array_like, shape (m,)
+            Reference input ``u*``.
+        r_hat : array_like, shape (l,)
+            Current parameter estimate ``r̂``.
+
+        Returns
+        -------
+        GeodesicResult
+            The control and the geodesic behind it.
+        """
+        return self.step(x, x_ref, u_ref, r_hat)
+
+    def _fast_result(self, fast, x, x_ref, u_ref, r_hat, start):
+        """A :class:`GeodesicResult` of a converged compiled Newton solve."""
+        z, u_raw = fast.interior.copy(), fast.u_unsaturated.copy()
+        box = self.model.input_box
+        outside = not (self.model.contains_state(x) and self.model.contains_state(x_ref)
+                       and self.model.contains_parameter(r_hat))
+        seconds = time.perf_counter() - start
+        return GeodesicResult(
+            u=fast.u.copy(), u_unsaturated=u_raw,
+            saturated=bool(np.any(u_raw < box[:, 0]) or np.any(u_raw > box[:, 1])),
+            energy=fast.energy, distance=float(np.sqrt(max(fast.energy, 0.0))),
+            coefficients=_full_coefficients(z, x, x_ref, self.settings.degree), interior=z,
+            success=True, iterations=int(fast.newton_steps), fallback=False,
+            status="newton: converged", outside_box=outside, seconds=seconds,
+            stats=SolverStats("newton", True, "converged", int(fast.newton_steps), seconds))
+
+    def _result(self, z, x, x_ref, u_ref, r_hat, success, fallback, stats, start):
         ev = self.evaluate_curve(z, x, x_ref, r_hat)
         u_raw = u_ref + ev.du
         u = self.model.clip_input(u_raw)
@@ -504,8 +615,9 @@ class GeodesicController:
             u=u, u_unsaturated=u_raw, saturated=saturated, energy=ev.energy,
             distance=ev.distance,
             coefficients=_full_coefficients(z, x, x_ref, self.settings.degree),
-            interior=np.array(z, dtype=float), success=success, iterations=iterations,
-            fallback=fallback, status=status, outside_box=outside)
+            interior=np.array(z, dtype=float), success=success, iterations=stats.iterations,
+            fallback=fallback, status=stats.status, outside_box=outside,
+            seconds=time.perf_counter() - start, stats=stats)
 
 
 def _vec(v) -> np.ndarray:

@@ -28,6 +28,14 @@ The decision variable is the parameter normalised to the unit box,
 ``z = (r̂ − r_min) / (r_max − r_min) ∈ [0, 1]^ℓ``. The IPOPT ``nlpsol`` is
 built once for the fixed horizon; each call only sets the parameter vector
 (window data, step weights, previous estimate).
+
+With ``MheSettings(solver="newton")`` each call first runs the projected
+Newton method of :mod:`ccm_casadi.newton` on the same objective (exact
+gradient and Hessian from one CasADi Function, warm-started at the previous
+estimate), and IPOPT only when it fails. The problem being a small smooth
+bound-constrained least-squares fit, both reach the same minimiser (tested to
+1e-9); Newton needs two to four evaluations where IPOPT's setup alone costs
+more.
 """
 
 from __future__ import annotations
@@ -38,10 +46,15 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from .errors import ModelError, ScenarioError
+from .errors import ConfigError, ModelError
 from .model import Model
+from .newton import projected_newton
+from .solvers import SolverStats, ipopt_options
 
-__all__ = ["MheSettings", "EstimateResult", "MovingHorizonEstimator", "cramer_rao_bound"]
+__all__ = ["MheSettings", "EstimateResult", "MovingHorizonEstimator", "HeldEstimate",
+           "cramer_rao_bound"]
+
+_SOLVERS = ("ipopt", "newton")
 
 
 @dataclass(frozen=True)
@@ -99,6 +112,17 @@ class MheSettings:
     ipopt_options : dict
         Further IPOPT options (names without the ``ipopt.`` prefix); they
         override the ones above.
+    solver : str
+        ``"ipopt"`` (default) or ``"newton"``: the projected Newton method
+        first, IPOPT when it fails (see the module docstring).
+    newton_max_iter : int
+        Iterations of the projected Newton method before IPOPT takes over.
+
+    Raises
+    ------
+    ConfigError
+        If a value is out of range or the arrival cost is asked for without
+        the output-error form or with forgetting.
     """
 
     prior_weight: float = 1e-10
@@ -113,6 +137,52 @@ class MheSettings:
     output_error: bool = False
     arrival_cost: bool = False
     arrival_state_noise: float = 1e-2
+    solver: str = "ipopt"
+    newton_max_iter: int = 30
+
+    def __post_init__(self):
+        def bad(name, expected):
+            raise ConfigError(f"MheSettings.{name} must be {expected}, got "
+                              f"{getattr(self, name)!r}")
+
+        if not (_real(self.prior_weight) and self.prior_weight >= 0):
+            bad("prior_weight", "a number >= 0")
+        if not (_real(self.forgetting) and 0 < self.forgetting <= 1):
+            bad("forgetting", "a number in (0, 1]")
+        for name in ("min_steps", "newton_max_iter"):
+            if not (_integer(getattr(self, name)) and getattr(self, name) >= 1):
+                bad(name, "a positive integer")
+        if not (_integer(self.max_iter) and self.max_iter >= 0):
+            bad("max_iter", "a non-negative integer")
+        if not (_integer(self.print_level) and 0 <= self.print_level <= 12):
+            bad("print_level", "an integer in [0, 12]")
+        for name in ("tol", "acceptable_tol", "arrival_state_noise"):
+            if not (_real(getattr(self, name)) and getattr(self, name) > 0):
+                bad(name, "a positive number")
+        for name in ("output_error", "arrival_cost"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                bad(name, "True or False")
+        if not isinstance(self.ipopt_options, dict):
+            bad("ipopt_options", "a dict")
+        if self.solver not in _SOLVERS:
+            bad("solver", f"one of {_SOLVERS}")
+        if self.arrival_cost and not self.output_error:
+            raise ConfigError("MheSettings.arrival_cost needs the output-error form "
+                              "(output_error=True, method = 'output_error')")
+        if self.arrival_cost and self.forgetting != 1:
+            raise ConfigError("MheSettings.arrival_cost assumes a constant parameter: "
+                              f"forgetting must be 1, got {self.forgetting}")
+
+
+def _real(v) -> bool:
+    """Whether ``v`` is a finite real number (a bool is not)."""
+    return (isinstance(v, (int, float, np.integer, np.floating))
+            and not isinstance(v, (bool, np.bool_)) and bool(np.isfinite(v)))
+
+
+def _integer(v) -> bool:
+    """Whether ``v`` is an integer value (a bool is not)."""
+    return _real(v) and float(v).is_integer()
 
 
 #: Initial covariance of the arrival cost's filter, in box-scaled units (std 100 box widths:
@@ -130,27 +200,34 @@ class EstimateResult:
         The new estimate (inside the parameter box), or the previous estimate
         when ``success`` is false.
     success : bool
-        Whether IPOPT converged to a finite point from valid data.
+        Whether the solver converged to a finite point from valid data.
     iterations : int
-        IPOPT iterations.
+        Solver iterations (Newton and IPOPT).
     seconds : float
         Wall time of the call.
-    message : str
-        IPOPT return status or the reason of a failure.
+    status : str
+        The solver's return status or the reason of a failure.
     cost : float
-        Value of the objective at ``estimate`` as returned by IPOPT (NaN on
-        failure).
+        Value of the objective at ``estimate`` (NaN on failure).
     steps : int
         Number of measured steps used (at most the horizon).
+    stats : SolverStats or None
+        What the solver did (None when no solve was attempted).
     """
 
     estimate: np.ndarray
     success: bool
     iterations: int
     seconds: float
-    message: str
+    status: str
     cost: float = float("nan")
     steps: int = 0
+    stats: SolverStats | None = None
+
+    @property
+    def message(self) -> str:
+        """The same as :attr:`status` (the field's name before the protocols)."""
+        return self.status
 
 
 class MovingHorizonEstimator:
@@ -167,37 +244,25 @@ class MovingHorizonEstimator:
 
     Raises
     ------
-    ScenarioError
-        If the horizon or a setting is out of range.
+    ConfigError
+        If the horizon, ``min_steps`` or the state weights do not fit the model.
     """
 
     def __init__(self, model: Model, horizon: int, settings: MheSettings | None = None):
         self.model = model
         self.settings = settings if settings is not None else MheSettings()
         s = self.settings
-        if int(horizon) != horizon or horizon < 1:
-            raise ScenarioError(f"MHE horizon must be a positive integer, got {horizon}")
+        if not (_integer(horizon) and horizon >= 1):
+            raise ConfigError(f"MHE horizon must be a positive integer, got {horizon!r}")
         self.horizon = N = int(horizon)
-        if not (0 < s.forgetting <= 1):
-            raise ScenarioError(f"MHE forgetting must be in (0, 1], got {s.forgetting}")
-        if not (np.isfinite(s.prior_weight) and s.prior_weight >= 0):
-            raise ScenarioError(f"MHE prior_weight must be >= 0, got {s.prior_weight}")
-        if not (np.isfinite(s.arrival_state_noise) and s.arrival_state_noise > 0):
-            raise ScenarioError("MHE arrival_state_noise must be > 0, got "
-                                f"{s.arrival_state_noise}")
-        if s.arrival_cost and not s.output_error:
-            raise ScenarioError("MHE arrival_cost needs the output-error form "
-                                "(method = 'output_error')")
-        if s.arrival_cost and s.forgetting != 1:
-            raise ScenarioError("MHE arrival_cost assumes a constant parameter: forgetting must "
-                                f"be 1, got {s.forgetting}")
-        if not (1 <= s.min_steps <= N):
-            raise ScenarioError(f"MHE min_steps must be in [1, {N}], got {s.min_steps}")
+        if not s.min_steps <= N:
+            raise ConfigError(f"MheSettings.min_steps must be in [1, horizon = {N}], got "
+                              f"{s.min_steps}")
         n, m, l = model.n, model.m, model.l
         sw = np.ones(n) if s.state_weights is None else np.asarray(s.state_weights, float)
         if sw.shape != (n,) or not np.all(np.isfinite(sw)) or np.any(sw < 0):
-            raise ScenarioError(f"MHE state_weights must be {n} non-negative numbers, "
-                                f"got {s.state_weights}")
+            raise ConfigError(f"MheSettings.state_weights must be {n} non-negative numbers, "
+                              f"got {s.state_weights}")
         self._lo = model.parameter_box[:, 0].copy()
         self._width = model.parameter_box[:, 1] - model.parameter_box[:, 0]
         scale = ca.DM(sw / (model.state_box[:, 1] - model.state_box[:, 0]))
@@ -235,13 +300,16 @@ class MovingHorizonEstimator:
         p = ca.vertcat(ca.vec(X), ca.vec(U), w, z_prev, start)
         if s.output_error:
             p = ca.vertcat(p, arrival_mean, ca.vec(arrival_info))
-        options = {"print_time": False, "error_on_fail": False,
-                   "ipopt.print_level": s.print_level, "ipopt.sb": "yes",
-                   "ipopt.max_iter": s.max_iter, "ipopt.tol": s.tol,
-                   "ipopt.acceptable_tol": s.acceptable_tol}
-        options.update({f"ipopt.{k}": v for k, v in s.ipopt_options.items()})
+        options = ipopt_options(tol=s.tol, max_iter=s.max_iter, print_level=s.print_level,
+                                extra={"acceptable_tol": s.acceptable_tol, **s.ipopt_options},
+                                error_on_fail=False)
         self._solver = ca.nlpsol("mhe", "ipopt", {"x": decision, "p": p, "f": objective},
                                  options)
+        hess, grad = ca.hessian(objective, decision)
+        self._newton = None
+        if s.solver == "newton":
+            self._newton = ca.Function("mhe_newton", [decision, p],
+                                       [objective, grad, ca.densify(hess)])
         wide = model.state_box + np.array([-1.0, 1.0]) * (model.state_box[:, 1:] -
                                                           model.state_box[:, :1])
         self._lbx = np.concatenate([np.zeros(l), wide[:, 0]]) if s.output_error else 0.0
@@ -318,7 +386,7 @@ class MovingHorizonEstimator:
         self._arrival_time = first
         self._processed = (X[:first].copy(), U[:first].copy())
 
-    def update(self, states, inputs, previous_estimate) -> EstimateResult:
+    def step(self, states, inputs, previous_estimate) -> EstimateResult:
         """Estimate ``r̂`` from the measured history, warm-started at the previous one.
 
         Only the last ``horizon`` steps are used; with fewer steps the empty
@@ -346,32 +414,70 @@ class MovingHorizonEstimator:
             nothing meaningful to fall back to).
         """
         start = time.perf_counter()
-        n, m, l, N = self.model.n, self.model.m, self.model.l, self.horizon
+        l = self.model.l
         prev = np.array(previous_estimate, dtype=float).reshape(-1)
         if prev.shape != (l,):
             raise ModelError(f"previous estimate has {prev.size} entries, expected {l}")
+        x0, p, first, k = self._problem(states, inputs, prev)
+        if x0 is None:
+            return self._fail(prev, p, start, steps=k)
+        z, cost, record = self._solve(x0, p, start)
+        if record is None:
+            return self._fail(prev, cost, start, steps=k)
+        if not record.success:
+            return self._fail(prev, f"IPOPT: {record.status}", start, record, k)
+        if not (np.all(np.isfinite(z)) and np.isfinite(cost)):
+            return self._fail(prev, f"IPOPT: {record.status} but the solution is not finite",
+                              start, record, k)
+        zl = np.clip(z[:l], 0.0, 1.0)
+        if self.settings.arrival_cost:
+            self._smoothed = (first, np.concatenate([self._scale * z[l:], zl]))
+        return EstimateResult(self._lo + self._width * zl, True, record.iterations,
+                              time.perf_counter() - start, record.status, cost, k, record)
 
-        def fail(message, iterations=0, steps=0):
-            return EstimateResult(prev.copy(), False, iterations, time.perf_counter() - start,
-                                  message, float("nan"), steps)
+    def update(self, states, inputs, previous_estimate) -> EstimateResult:
+        """The same as :meth:`step` (the name the closed loop used before the protocols).
 
+        Parameters
+        ----------
+        states : array_like, shape (k + 1, n)
+            Measured states ``x_0 … x_k`` (oldest first).
+        inputs : array_like, shape (k, m)
+            Applied inputs ``u_0 … u_{k−1}``.
+        previous_estimate : array_like, shape (l,)
+            The current estimate.
+
+        Returns
+        -------
+        EstimateResult
+            The new estimate and the solve's status.
+        """
+        return self.step(states, inputs, previous_estimate)
+
+    def _fail(self, prev, message, start, stats=None, steps=0):
+        iterations = 0 if stats is None else stats.iterations
+        return EstimateResult(prev.copy(), False, iterations, time.perf_counter() - start,
+                              message, float("nan"), steps, stats)
+
+    def _problem(self, states, inputs, prev):
+        """``(x0, p, first, k)`` of the window's NLP, or ``(None, reason, None, k)``."""
+        n, m, l, N = self.model.n, self.model.m, self.model.l, self.horizon
         X = np.asarray(states, dtype=float)
         U = np.asarray(inputs, dtype=float)
         if U.ndim == 1 and m == 1:
             U = U.reshape(-1, 1)
         if X.ndim != 2 or X.shape[1] != n or U.ndim != 2 or U.shape[1] != m \
                 or X.shape[0] != U.shape[0] + 1:
-            return fail(f"states {X.shape} and inputs {U.shape} are not (k+1, {n}) and "
-                        f"(k, {m})")
+            return (None, f"states {X.shape} and inputs {U.shape} are not (k+1, {n}) and "
+                    f"(k, {m})", None, 0)
         k = min(U.shape[0], N)
         if k < self.settings.min_steps:
-            return fail(f"{k} measured steps, at least {self.settings.min_steps} needed", 0, k)
+            return None, f"{k} measured steps, at least {self.settings.min_steps} needed", None, k
         Xw, Uw = X[X.shape[0] - k - 1:], U[U.shape[0] - k:]
         if not (np.all(np.isfinite(Xw)) and np.all(np.isfinite(Uw))):
-            return fail("non-finite measurement in the estimation window", 0, k)
+            return None, "non-finite measurement in the estimation window", None, k
         if not np.all(np.isfinite(prev)):
-            return fail("previous estimate is not finite", 0, k)
-
+            return None, "previous estimate is not finite", None, k
         X_full = np.tile(self._x_fill, (N + 1, 1))
         U_full = np.tile(self._u_fill, (N, 1))
         X_full[N - k:] = Xw
@@ -390,8 +496,8 @@ class MovingHorizonEstimator:
             mean, info = np.zeros(nl), np.zeros((nl, nl))
             if self.settings.arrival_cost:
                 if not np.all(np.isfinite(U[:first])):
-                    return fail("non-finite input before the window: the arrival cost "
-                                "cannot summarise it", 0, k)
+                    return (None, "non-finite input before the window: the arrival cost "
+                            "cannot summarise it", None, k)
                 self._advance_arrival(X, U, first, z_prev)
                 if first > 0:
                     mean = self._arrival_mean
@@ -399,25 +505,85 @@ class MovingHorizonEstimator:
                     info = 0.5 * (info + info.T)
             p = np.concatenate([p, mean, info.reshape(-1, order="F")])
         x0 = np.concatenate([z_prev, Xw[0]]) if self.settings.output_error else z_prev
+        return x0, p, first, k
+
+    def _solve(self, x0, p, start):
+        """``(decision, cost, SolverStats)``: Newton first if asked, else (or then) IPOPT.
+
+        On a CasADi evaluation error the stats are None and the cost is the message.
+        """
+        lbx = np.broadcast_to(self._lbx, x0.shape)
+        ubx = np.broadcast_to(self._ubx, x0.shape)
+        tried = ""
+        newton_iterations = 0
+        if self._newton is not None:
+            def fgh(v):
+                f, g, H = self._newton(v, p)
+                return float(f), np.asarray(g, float).ravel(), np.asarray(H, float)
+
+            res = projected_newton(fgh, x0, lbx, ubx, max_iter=self.settings.newton_max_iter)
+            if res.success:
+                return res.x, res.f, SolverStats("newton", True, res.status, res.iterations,
+                                                 time.perf_counter() - start)
+            tried, newton_iterations = f"newton: {res.status}; ", res.iterations
         try:
             sol = self._solver(x0=x0, p=p, lbx=self._lbx, ubx=self._ubx)
             stats = self._solver.stats()
         except Exception as exc:  # CasADi evaluation error: report, never raise
-            return fail(f"solver error: {exc}", 0, k)
-        iterations = int(stats.get("iter_count", 0))
-        status = str(stats.get("return_status", "unknown"))
-        z = np.array(sol["x"], dtype=float).reshape(-1)[:l]
-        cost = float(sol["f"])
-        if not stats.get("success", False):
-            return fail(f"IPOPT: {status}", iterations, k)
-        if not (np.all(np.isfinite(z)) and np.isfinite(cost)):
-            return fail(f"IPOPT: {status} but the solution is not finite", iterations, k)
-        estimate = self._lo + self._width * np.clip(z, 0.0, 1.0)
-        if self.settings.arrival_cost:
-            xi = np.array(sol["x"], dtype=float).reshape(-1)[l:]
-            self._smoothed = (first, np.concatenate([self._scale * xi, np.clip(z, 0.0, 1.0)]))
-        return EstimateResult(estimate, True, iterations, time.perf_counter() - start, status,
-                              cost, k)
+            return None, f"{tried}solver error: {exc}", None
+        record = SolverStats.from_casadi(stats, time.perf_counter() - start)
+        record = SolverStats("ipopt", record.success, tried + record.status,
+                             record.iterations + newton_iterations, record.seconds)
+        return np.array(sol["x"], dtype=float).reshape(-1), float(sol["f"]), record
+
+
+class HeldEstimate:
+    """The estimator that keeps ``r̂`` at its initial value (the estimator-off run).
+
+    It has the interface of :class:`MovingHorizonEstimator` (an
+    :class:`~ccm_casadi.protocols.Estimator`): :meth:`step` returns the
+    previous estimate, successfully, without looking at the data.
+
+    Parameters
+    ----------
+    model : Model, optional
+        The plant; when given, the size of the estimate is checked.
+    """
+
+    def __init__(self, model: Model | None = None):
+        self.model = model
+
+    def reset(self) -> None:
+        """Nothing to forget."""
+
+    def step(self, states, inputs, previous_estimate) -> EstimateResult:
+        """Return the previous estimate unchanged.
+
+        Parameters
+        ----------
+        states : array_like, shape (k + 1, n)
+            Measured states (not used).
+        inputs : array_like, shape (k, m)
+            Applied inputs (not used).
+        previous_estimate : array_like, shape (l,)
+            The estimate to hold.
+
+        Returns
+        -------
+        EstimateResult
+            ``previous_estimate``, ``success=True``, status ``"held"``.
+
+        Raises
+        ------
+        ModelError
+            If a model was given and the estimate does not have ``l`` entries.
+        """
+        prev = np.array(previous_estimate, dtype=float).reshape(-1)
+        if self.model is not None and prev.shape != (self.model.l,):
+            raise ModelError(f"previous estimate has {prev.size} entries, expected "
+                             f"{self.model.l}")
+        return EstimateResult(prev, True, 0, 0.0, "held", float("nan"), 0,
+                              SolverStats("none", True, "held", 0, 0.0))
 
 
 def cramer_rao_bound(model: Model, x_first, inputs, parameter, measurement_std) -> np.ndarray:

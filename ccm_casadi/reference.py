@@ -20,6 +20,14 @@ One IPOPT ``nlpsol`` is built per generator; every call only changes the
 parameter values (setpoint and estimate) and the initial guess, which is the
 last feasible solution. IPOPT's answer is polished by Newton steps on the
 equilibrium equation so that ``max |x* − f − g u*|`` is at round-off level.
+
+With ``ReferenceSettings(solver="newton")`` a warm-started call first runs
+Newton's method on the KKT conditions of the same problem from the last
+solution and its multipliers (:func:`ccm_casadi.newton.kkt_newton`, one CasADi
+Function for the gradient, the equation, its Jacobian and the Lagrangian's
+Hessian), and accepts the answer only when it lies strictly inside the boxes
+and is a strict local minimiser; otherwise (a bound may be active, the first
+call, a failure) IPOPT solves as above.
 """
 
 from __future__ import annotations
@@ -30,8 +38,10 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from .errors import ScenarioError
+from .errors import ConfigError
 from .model import Model
+from .newton import kkt_newton
+from .solvers import SolverStats, ipopt_options
 
 __all__ = ["ReferenceSettings", "ReferenceResult", "FeasibilityReport",
            "ReferenceGenerator", "check_feasible"]
@@ -66,6 +76,15 @@ class ReferenceSettings:
     ipopt_options : dict
         Further IPOPT options (names without the ``ipopt.`` prefix); they
         override the ones above.
+    solver : str
+        ``"ipopt"`` (default) or ``"newton"``: Newton's method on the KKT
+        conditions from the warm start first, IPOPT when it fails or a bound
+        may be active (see the module docstring).
+
+    Raises
+    ------
+    ConfigError
+        If a value is out of range.
     """
 
     residual_tolerance: float = 1e-10
@@ -77,6 +96,40 @@ class ReferenceSettings:
     print_level: int = 0
     retry_cold: bool = True
     ipopt_options: dict = field(default_factory=dict)
+    solver: str = "ipopt"
+
+    def __post_init__(self):
+        def bad(name, expected):
+            raise ConfigError(f"ReferenceSettings.{name} must be {expected}, got "
+                              f"{getattr(self, name)!r}")
+
+        for name in ("residual_tolerance", "tol", "constr_viol_tol"):
+            if not (_real(getattr(self, name)) and getattr(self, name) > 0):
+                bad(name, "a positive number")
+        if not (_real(self.bound_margin) and self.bound_margin >= 0):
+            bad("bound_margin", "a number >= 0")
+        for name in ("newton_steps", "max_iter"):
+            if not (_integer(getattr(self, name)) and getattr(self, name) >= 0):
+                bad(name, "a non-negative integer")
+        if not (_integer(self.print_level) and 0 <= self.print_level <= 12):
+            bad("print_level", "an integer in [0, 12]")
+        if not isinstance(self.retry_cold, (bool, np.bool_)):
+            bad("retry_cold", "True or False")
+        if not isinstance(self.ipopt_options, dict):
+            bad("ipopt_options", "a dict")
+        if self.solver not in ("ipopt", "newton"):
+            bad("solver", "'ipopt' or 'newton'")
+
+
+def _real(v) -> bool:
+    """Whether ``v`` is a finite real number (a bool is not)."""
+    return (isinstance(v, (int, float, np.integer, np.floating))
+            and not isinstance(v, (bool, np.bool_)) and bool(np.isfinite(v)))
+
+
+def _integer(v) -> bool:
+    """Whether ``v`` is an integer value (a bool is not)."""
+    return _real(v) and float(v).is_integer()
 
 
 @dataclass
@@ -94,24 +147,36 @@ class ReferenceResult:
     residual : float
         ``max |x* − f(r̂, x*) − g(r̂, x*) u*|`` of the returned point (of the
         best point tried when ``success`` is false; inf if none was evaluated).
-    message : str
-        Human-readable status (IPOPT return status, reason of a failure).
+    status : str
+        Human-readable status (the solver's return status, reason of a failure).
     distance : float
         Weighted distance ``sqrt(Σ w_i (x*_i − x_sp,i)²)`` (NaN on failure).
     iterations : int
-        IPOPT iterations summed over the attempts.
+        Solver iterations summed over the attempts.
     seconds : float
         Wall time of the call.
+    stats : SolverStats or None
+        What the solvers did, over all attempts (None when none was called).
+    multipliers : ndarray or None
+        Multipliers of the equilibrium equation at ``(x*, u*)`` (the warm
+        start of the next Newton solve).
     """
 
     x_ref: np.ndarray
     u_ref: np.ndarray
     success: bool
     residual: float
-    message: str
+    status: str
     distance: float = float("nan")
     iterations: int = 0
     seconds: float = 0.0
+    stats: SolverStats | None = None
+    multipliers: np.ndarray | None = None
+
+    @property
+    def message(self) -> str:
+        """The same as :attr:`status` (the field's name before the protocols)."""
+        return self.status
 
 
 @dataclass
@@ -154,7 +219,7 @@ class ReferenceGenerator:
 
     Raises
     ------
-    ScenarioError
+    ConfigError
         If the weights have the wrong length, are negative or non-finite, or
         are all zero.
     """
@@ -165,9 +230,9 @@ class ReferenceGenerator:
         n, m, l = model.n, model.m, model.l
         w = np.ones(n) if weights is None else np.asarray(weights, dtype=float).reshape(-1)
         if w.shape != (n,):
-            raise ScenarioError(f"reference weights have {w.size} entries, expected {n}")
+            raise ConfigError(f"reference weights have {w.size} entries, expected {n}")
         if not np.all(np.isfinite(w)) or np.any(w < 0) or not np.any(w > 0):
-            raise ScenarioError("reference weights must be finite, non-negative and not all "
+            raise ConfigError("reference weights must be finite, non-negative and not all "
                                 f"zero, got {w.tolist()}")
         self.weights = w
         self._held = w > 0
@@ -179,16 +244,23 @@ class ReferenceGenerator:
         equation = x_next - x
         dev = x - x_sp
         objective = ca.sum1(ca.DM(w) * dev * dev)
-        options = {"print_time": False, "error_on_fail": False,
-                   "ipopt.print_level": self.settings.print_level, "ipopt.sb": "yes",
-                   "ipopt.max_iter": self.settings.max_iter, "ipopt.tol": self.settings.tol,
-                   "ipopt.constr_viol_tol": self.settings.constr_viol_tol}
-        options.update({f"ipopt.{k}": v for k, v in self.settings.ipopt_options.items()})
+        st = self.settings
+        options = ipopt_options(tol=st.tol, max_iter=st.max_iter, print_level=st.print_level,
+                                extra={"constr_viol_tol": st.constr_viol_tol,
+                                       **st.ipopt_options}, error_on_fail=False)
         self._solver = ca.nlpsol("reference", "ipopt",
                                  {"x": z, "p": ca.vertcat(x_sp, r), "f": objective,
                                   "g": equation}, options)
         self._equation = ca.Function("equilibrium", [z, r],
                                      [equation, ca.jacobian(equation, z)])
+        self._kkt = None
+        if st.solver == "newton":
+            lam = ca.SX.sym("lam", n)
+            hess = ca.hessian(objective + ca.dot(lam, equation), z)[0]
+            self._kkt = ca.Function(
+                "reference_kkt", [z, lam, x_sp, r],
+                [objective, ca.densify(ca.gradient(objective, z)), equation,
+                 ca.densify(ca.jacobian(equation, z)), ca.densify(hess)])
         self._lbz = np.concatenate([model.state_box[:, 0], model.input_box[:, 0]])
         self._ubz = np.concatenate([model.state_box[:, 1], model.input_box[:, 1]])
         self._zeros = np.zeros(n)
@@ -196,14 +268,14 @@ class ReferenceGenerator:
 
     @property
     def last_feasible(self) -> ReferenceResult | None:
-        """The last successful result of :meth:`solve` (None before the first)."""
+        """The last successful result of :meth:`step` (None before the first)."""
         return self._last
 
     def reset(self) -> None:
         """Forget the warm start (the next call starts from the setpoint)."""
         self._last = None
 
-    def solve(self, x_sp, estimate) -> ReferenceResult:
+    def step(self, x_sp, estimate) -> ReferenceResult:
         """Reference for a setpoint and an estimate, warm-started from the last one.
 
         Never raises for numerical reasons: an infeasible setpoint, a solver
@@ -222,13 +294,27 @@ class ReferenceGenerator:
         ReferenceResult
             The equilibrium and its status.
         """
-        warm = None
-        if self._last is not None:
-            warm = np.concatenate([self._last.x_ref, self._last.u_ref])
-        result = self._compute(x_sp, estimate, warm)
+        result = self._compute(x_sp, estimate, self._last)
         if result.success:
             self._last = result
         return result
+
+    def solve(self, x_sp, estimate) -> ReferenceResult:
+        """The same as :meth:`step` (the name the closed loop used before the protocols).
+
+        Parameters
+        ----------
+        x_sp : array_like, shape (n,)
+            Setpoint of the state.
+        estimate : array_like, shape (l,)
+            Parameter estimate ``r̂``.
+
+        Returns
+        -------
+        ReferenceResult
+            The equilibrium and its status.
+        """
+        return self.step(x_sp, estimate)
 
     def check_feasible(self, x_sp, estimate, held_tolerance: float | None = None
                        ) -> FeasibilityReport:
@@ -270,11 +356,40 @@ class ReferenceGenerator:
 
     # ------------------------------------------------------------------ internals
 
-    def _failure(self, message, residual=float("inf"), iterations=0, start=None):
+    def _failure(self, message, residual=float("inf"), iterations=0, start=None, stats=None):
         seconds = 0.0 if start is None else time.perf_counter() - start
         return ReferenceResult(np.full(self.model.n, np.nan), np.full(self.model.m, np.nan),
                                False, float(residual), message, float("nan"), iterations,
-                               seconds)
+                               seconds, stats)
+
+    def _accept(self, z, sp, residual, status, stats, multipliers, start):
+        n = self.model.n
+        x_ref, u_ref = z[:n], z[n:]
+        distance = float(np.sqrt(np.sum(self.weights * (x_ref - sp) ** 2)))
+        return ReferenceResult(x_ref, u_ref, True, residual, status, distance, stats.iterations,
+                               time.perf_counter() - start, stats, multipliers)
+
+    def _newton(self, sp, r, warm, start):
+        """The KKT Newton solve from ``warm`` (``(result or None, iterations, status)``)."""
+        z0 = np.concatenate([warm.x_ref, warm.u_ref])
+
+        def kkt(z, lam):
+            return tuple(np.asarray(v, float).squeeze(axis=1) if i in (1, 2) else
+                         (float(v) if i == 0 else np.asarray(v, float))
+                         for i, v in enumerate(self._kkt(z, lam, sp, r)))
+
+        res = kkt_newton(kkt, z0, warm.multipliers, self._lbz, self._ubz,
+                         bound_margin=max(self.settings.bound_margin, 1e-12))
+        if not res.success:
+            return None, res.iterations, f"newton: {res.status}; "
+        eq = np.array(self._equation(res.x, r)[0], dtype=float).reshape(-1)
+        residual = float(np.max(np.abs(eq)))
+        if not residual < self.settings.residual_tolerance:
+            return None, res.iterations, f"newton: equilibrium residual {residual:.3g}; "
+        stats = SolverStats("newton", True, "converged", res.iterations,
+                            time.perf_counter() - start)
+        return (self._accept(res.x, sp, residual, "newton: converged", stats, res.multipliers,
+                             start), res.iterations, "")
 
     def _compute(self, x_sp, estimate, warm) -> ReferenceResult:
         start = time.perf_counter()
@@ -286,14 +401,19 @@ class ReferenceGenerator:
                                  f"{r.size} (expected {l})", start=start)
         if not (np.all(np.isfinite(sp)) and np.all(np.isfinite(r))):
             return self._failure("setpoint or estimate is not finite", start=start)
-        guesses = [] if warm is None else [warm]
+        iterations, tried = 0, ""
+        if self._kkt is not None and warm is not None and warm.multipliers is not None:
+            result, iterations, tried = self._newton(sp, r, warm, start)
+            if result is not None:
+                return result
+        guesses = [] if warm is None else [np.concatenate([warm.x_ref, warm.u_ref])]
         if warm is None or self.settings.retry_cold:
             centre = 0.5 * (self._lbz + self._ubz)
             from_sp = centre.copy()
             from_sp[:n] = np.clip(sp, self._lbz[:n], self._ubz[:n])
             guesses += [from_sp, centre]
         p = np.concatenate([sp, r])
-        iterations, best_residual, messages = 0, float("inf"), []
+        best_residual, messages = float("inf"), [tried] if tried else []
         for guess in guesses:
             try:
                 sol = self._solver(x0=guess, p=p, lbx=self._lbz, ubx=self._ubz,
@@ -316,12 +436,14 @@ class ReferenceGenerator:
             if residual >= self.settings.residual_tolerance:
                 messages.append(f"{status} but equilibrium residual {residual:.3g}")
                 continue
-            x_ref, u_ref = z[:n], z[n:]
-            distance = float(np.sqrt(np.sum(self.weights * (x_ref - sp) ** 2)))
-            return ReferenceResult(x_ref, u_ref, True, residual, status, distance, iterations,
-                                   time.perf_counter() - start)
+            record = SolverStats("ipopt", True, tried + status, iterations,
+                                 time.perf_counter() - start)
+            lam = np.array(sol["lam_g"], dtype=float).reshape(-1)
+            return self._accept(z, sp, residual, tried + status, record, lam, start)
+        record = SolverStats("ipopt", False, "; ".join(messages), iterations,
+                             time.perf_counter() - start)
         return self._failure("no feasible equilibrium within the state and input boxes: "
-                             + "; ".join(messages), best_residual, iterations, start)
+                             + "; ".join(messages), best_residual, iterations, start, record)
 
     def _residual(self, z, r):
         eq, jac = self._equation(z, r)

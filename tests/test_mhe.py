@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ccm_casadi.errors import ModelError, ScenarioError
+from ccm_casadi.errors import ConfigError, ModelError
 from ccm_casadi.mhe import MheSettings, MovingHorizonEstimator
 from ccm_casadi.model import Model, load_model
 
@@ -122,12 +122,27 @@ def test_bad_data_shapes_and_no_data(estimator, data):
 
 
 def test_invalid_settings_rejected(cstr):
-    with pytest.raises(ScenarioError):
+    with pytest.raises(ConfigError, match="horizon"):
         MovingHorizonEstimator(cstr, horizon=0)
-    with pytest.raises(ScenarioError):
-        MovingHorizonEstimator(cstr, horizon=5, settings=MheSettings(forgetting=0.0))
-    with pytest.raises(ScenarioError):
+    with pytest.raises(ConfigError, match="forgetting"):
+        MheSettings(forgetting=0.0)
+    with pytest.raises(ConfigError, match="state_weights"):
         MovingHorizonEstimator(cstr, horizon=5, settings=MheSettings(state_weights=(1.0,)))
+    with pytest.raises(ConfigError, match="min_steps"):
+        MovingHorizonEstimator(cstr, horizon=5, settings=MheSettings(min_steps=6))
+
+
+@pytest.mark.parametrize("kwargs, name", [
+    ({"prior_weight": -1.0}, "prior_weight"), ({"prior_weight": np.nan}, "prior_weight"),
+    ({"forgetting": 1.5}, "forgetting"), ({"min_steps": 0}, "min_steps"),
+    ({"max_iter": -1}, "max_iter"), ({"max_iter": 2.5}, "max_iter"), ({"tol": 0.0}, "tol"),
+    ({"acceptable_tol": "small"}, "acceptable_tol"), ({"print_level": 99}, "print_level"),
+    ({"output_error": "yes"}, "output_error"), ({"ipopt_options": None}, "ipopt_options"),
+    ({"solver": "sqp"}, "solver"), ({"newton_max_iter": 0}, "newton_max_iter"),
+])
+def test_bad_settings_raise_config_error(kwargs, name):
+    with pytest.raises(ConfigError, match=f"MheSettings.{name}"):
+        MheSettings(**kwargs)
 
 
 def test_output_error_form_recovers_the_parameter(cstr, data):
@@ -220,14 +235,14 @@ def test_arrival_cost_skips_a_non_finite_measurement_that_left_the_window(cstr, 
     assert np.max(np.abs(prev / TRUE_DA - 1.0)) < 1e-6
 
 
-@pytest.mark.parametrize("settings", [
-    MheSettings(arrival_cost=True),  # needs the output-error form
-    MheSettings(output_error=True, arrival_cost=True, forgetting=0.9),
-    MheSettings(output_error=True, arrival_cost=True, arrival_state_noise=0.0),
+@pytest.mark.parametrize("kwargs", [
+    {"arrival_cost": True},  # needs the output-error form
+    {"output_error": True, "arrival_cost": True, "forgetting": 0.9},
+    {"output_error": True, "arrival_cost": True, "arrival_state_noise": 0.0},
 ])
-def test_arrival_cost_settings_are_checked(cstr, settings):
-    with pytest.raises(ScenarioError):
-        MovingHorizonEstimator(cstr, horizon=5, settings=settings)
+def test_arrival_cost_settings_are_checked(kwargs):
+    with pytest.raises(ConfigError):
+        MheSettings(**kwargs)
 
 
 def test_cramer_rao_bound_matches_the_spread_of_the_full_information_estimate(cstr, data):

@@ -6,7 +6,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from ccm_casadi.errors import ScenarioError
+from ccm_casadi.errors import ConfigError
 from ccm_casadi.model import Model, load_model
 from ccm_casadi.reference import (
     ReferenceGenerator,
@@ -129,5 +129,5 @@ def test_check_feasible_with_held_tolerance(cstr, generator):
 
 def test_bad_weights_rejected(cstr):
     for weights in ([0.0, 0.0], [1.0], [-1.0, 1.0], [np.nan, 1.0]):
-        with pytest.raises(ScenarioError):
+        with pytest.raises(ConfigError):
             ReferenceGenerator(cstr, weights=weights)
