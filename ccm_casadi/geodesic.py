@@ -520,12 +520,9 @@ class GeodesicController:
         start = time.perf_counter()
         n, m, l = self.model.n, self.model.m, self.model.l
         x, x_ref, u_ref, r_hat = _vec(x), _vec(x_ref), _vec(u_ref), _vec(r_hat)
-        for name, v, size in (("x", x, n), ("x_ref", x_ref, n), ("u_ref", u_ref, m),
-                              ("r_hat", r_hat, l)):
-            if v.size != size:
-                raise ValueError(f"{name} has {v.size} entries, expected {size}")
-            if not np.all(np.isfinite(v)):
-                raise ValueError(f"{name} has a non-finite entry: {v.tolist()}")
+        if (x.size, x_ref.size, u_ref.size, r_hat.size) != (n, n, m, l) \
+                or not np.isfinite(np.concatenate([x, x_ref, u_ref, r_hat])).all():
+            _check_inputs(x, x_ref, u_ref, r_hat, (n, n, m, l))
         zero = np.zeros(self.n_interior)
         if np.array_equal(x, x_ref):
             stats = SolverStats("none", True, "x_equals_reference", 0, 0.0)
@@ -586,18 +583,16 @@ class GeodesicController:
 
     def _fast_result(self, fast, x, x_ref, u_ref, r_hat, start):
         """A :class:`GeodesicResult` of a converged compiled Newton solve."""
-        z, u_raw = fast.interior.copy(), fast.u_unsaturated.copy()
+        z, u_raw = fast.interior, fast.u_unsaturated  # fresh copies from the wrapper
         box = self.model.input_box
-        outside = not (self.model.contains_state(x) and self.model.contains_state(x_ref)
-                       and self.model.contains_parameter(r_hat))
         seconds = time.perf_counter() - start
         return GeodesicResult(
-            u=fast.u.copy(), u_unsaturated=u_raw,
-            saturated=bool(np.any(u_raw < box[:, 0]) or np.any(u_raw > box[:, 1])),
+            u=fast.u, u_unsaturated=u_raw,
+            saturated=bool((u_raw < box[:, 0]).any() or (u_raw > box[:, 1]).any()),
             energy=fast.energy, distance=float(np.sqrt(max(fast.energy, 0.0))),
             coefficients=_full_coefficients(z, x, x_ref, self.settings.degree), interior=z,
             success=True, iterations=int(fast.newton_steps), fallback=False,
-            status="newton: converged", outside_box=outside, seconds=seconds,
+            status="newton: converged", outside_box=fast.outside_box, seconds=seconds,
             stats=SolverStats("newton", True, "converged", int(fast.newton_steps), seconds))
 
     def _result(self, z, x, x_ref, u_ref, r_hat, success, fallback, stats, start):
@@ -622,6 +617,16 @@ class GeodesicController:
 
 def _vec(v) -> np.ndarray:
     return np.asarray(v, dtype=float).reshape(-1)
+
+
+def _check_inputs(x, x_ref, u_ref, r_hat, sizes):
+    """Raise the ValueError that names the first input of a wrong size or not finite."""
+    for name, v, size in zip(("x", "x_ref", "u_ref", "r_hat"), (x, x_ref, u_ref, r_hat),
+                             sizes, strict=True):
+        if v.size != size:
+            raise ValueError(f"{name} has {v.size} entries, expected {size}")
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"{name} has a non-finite entry: {v.tolist()}")
 
 
 def constant_metric(M, K, l: int = 1) -> ca.Function:

@@ -308,8 +308,9 @@ class MovingHorizonEstimator:
         hess, grad = ca.hessian(objective, decision)
         self._newton = None
         if s.solver == "newton":
+            # one packed output (f, ∇f, H): a CasADi call costs a conversion per argument
             self._newton = ca.Function("mhe_newton", [decision, p],
-                                       [objective, grad, ca.densify(hess)])
+                                       [ca.densify(ca.vertcat(objective, grad, ca.vec(hess)))])
         wide = model.state_box + np.array([-1.0, 1.0]) * (model.state_box[:, 1:] -
                                                           model.state_box[:, :1])
         self._lbx = np.concatenate([np.zeros(l), wide[:, 0]]) if s.output_error else 0.0
@@ -517,9 +518,11 @@ class MovingHorizonEstimator:
         tried = ""
         newton_iterations = 0
         if self._newton is not None:
+            k = x0.size
+
             def fgh(v):
-                f, g, H = self._newton(v, p)
-                return float(f), np.asarray(g, float).ravel(), np.asarray(H, float)
+                out = np.asarray(self._newton(v, p), float).ravel()
+                return out[0], out[1:k + 1], out[k + 1:].reshape(k, k)
 
             res = projected_newton(fgh, x0, lbx, ubx, max_iter=self.settings.newton_max_iter)
             if res.success:

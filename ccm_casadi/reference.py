@@ -255,12 +255,14 @@ class ReferenceGenerator:
                                      [equation, ca.jacobian(equation, z)])
         self._kkt = None
         if st.solver == "newton":
+            # one packed input (z, lam, x_sp, r) and one packed output (f, ∇f, c, J, H):
+            # a CasADi call from Python costs a conversion per argument
             lam = ca.SX.sym("lam", n)
             hess = ca.hessian(objective + ca.dot(lam, equation), z)[0]
-            self._kkt = ca.Function(
-                "reference_kkt", [z, lam, x_sp, r],
-                [objective, ca.densify(ca.gradient(objective, z)), equation,
-                 ca.densify(ca.jacobian(equation, z)), ca.densify(hess)])
+            packed = ca.vertcat(objective, ca.gradient(objective, z), equation,
+                                ca.vec(ca.jacobian(equation, z)), ca.vec(hess))
+            self._kkt = ca.Function("reference_kkt", [ca.vertcat(z, lam, x_sp, r)],
+                                    [ca.densify(packed)])
         self._lbz = np.concatenate([model.state_box[:, 0], model.input_box[:, 0]])
         self._ubz = np.concatenate([model.state_box[:, 1], model.input_box[:, 1]])
         self._zeros = np.zeros(n)
@@ -371,19 +373,23 @@ class ReferenceGenerator:
 
     def _newton(self, sp, r, warm, start):
         """The KKT Newton solve from ``warm`` (``(result or None, iterations, status)``)."""
+        k, q = self.model.n + self.model.m, self.model.n
         z0 = np.concatenate([warm.x_ref, warm.u_ref])
+        fixed = np.concatenate([sp, r])
+        cuts = np.cumsum([1, k, q, q * k])
+        last = {}
 
         def kkt(z, lam):
-            return tuple(np.asarray(v, float).squeeze(axis=1) if i in (1, 2) else
-                         (float(v) if i == 0 else np.asarray(v, float))
-                         for i, v in enumerate(self._kkt(z, lam, sp, r)))
+            out = np.asarray(self._kkt(np.concatenate([z, lam, fixed])), float).ravel()
+            f, grad, c, J, H = np.split(out, cuts)
+            last["c"] = c
+            return f[0], grad, c, J.reshape(q, k, order="F"), H.reshape(k, k, order="F")
 
         res = kkt_newton(kkt, z0, warm.multipliers, self._lbz, self._ubz,
                          bound_margin=max(self.settings.bound_margin, 1e-12))
         if not res.success:
             return None, res.iterations, f"newton: {res.status}; "
-        eq = np.array(self._equation(res.x, r)[0], dtype=float).reshape(-1)
-        residual = float(np.max(np.abs(eq)))
+        residual = float(np.max(np.abs(last["c"])))  # c at the returned point
         if not residual < self.settings.residual_tolerance:
             return None, res.iterations, f"newton: equilibrium residual {residual:.3g}; "
         stats = SolverStats("newton", True, "converged", res.iterations,
@@ -413,7 +419,7 @@ class ReferenceGenerator:
             from_sp[:n] = np.clip(sp, self._lbz[:n], self._ubz[:n])
             guesses += [from_sp, centre]
         p = np.concatenate([sp, r])
-        best_residual, messages = float("inf"), [tried] if tried else []
+        best_residual, messages = float("inf"), [tried.rstrip("; ")] if tried else []
         for guess in guesses:
             try:
                 sol = self._solver(x0=guess, p=p, lbx=self._lbz, ubx=self._ubz,
