@@ -178,10 +178,11 @@ def simulate_scenario(scenario: Scenario, controller, estimator_on: bool = True,
 
 def _setpoint_schedule(setpoints, n: int):
     """``k -> x_sp`` of a constant setpoint or a list of ``Setpoint`` / ``(step, x)``."""
-    a = np.asarray(setpoints, dtype=object) if not isinstance(setpoints, np.ndarray) \
-        else setpoints
-    if a.dtype != object and a.shape == (n,):
+    try:
         constant = np.asarray(setpoints, dtype=float)
+    except (TypeError, ValueError):  # a ragged list of (step, x) pairs or Setpoints
+        constant = None
+    if constant is not None and constant.shape == (n,):
         return lambda k: constant
     table = []
     for sp in setpoints:

@@ -18,10 +18,13 @@ returns a result with the same four fields, :class:`StepResult`:
 The package's parts are :class:`~ccm_casadi.geodesic.GeodesicController`
 (:class:`Controller`), :class:`~ccm_casadi.mhe.MovingHorizonEstimator` and
 :class:`~ccm_casadi.mhe.HeldEstimate` (:class:`Estimator`) and
-:class:`~ccm_casadi.reference.ReferenceGenerator` (:class:`Reference`); the
-compiled :class:`~ccm_casadi.codegen.CClosedLoopController` is a controller
-too. ``isinstance(obj, Controller)`` works (the protocols are runtime
-checkable; only the methods' presence is checked).
+:class:`~ccm_casadi.reference.ReferenceGenerator` (:class:`Reference`).
+``isinstance(obj, Controller)`` works (the protocols are runtime checkable;
+only the methods' presence is checked). For objects written before the
+protocols, :func:`~ccm_casadi.closed_loop.simulate` also accepts the old verbs
+``control``, ``update`` and ``solve`` (e.g. the compiled
+:class:`~ccm_casadi.codegen.CClosedLoopController`, whose results lack
+``status``, ``seconds`` and ``stats``).
 """
 
 from __future__ import annotations
