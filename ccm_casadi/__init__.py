@@ -20,8 +20,16 @@ stays fast.
 
 from importlib import import_module
 
-from .errors import (BuildError, CacheError, CcmError, ConfigError, ModelError, ScenarioError,
-                     SolverError, VerificationError)
+from .errors import (
+    BuildError,
+    CacheError,
+    CcmError,
+    ConfigError,
+    ModelError,
+    ScenarioError,
+    SolverError,
+    VerificationError,
+)
 from .model import Model, load_model
 
 __version__ = "0.1.0"
