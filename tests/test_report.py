@@ -1,0 +1,97 @@
+"""Tests of the report's text (ccm_casadi.report_sections): computed from the run, plant-neutral."""
+
+import re
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+import ccm_casadi.report as report
+import ccm_casadi.report_figures as report_figures
+import ccm_casadi.report_sections as sections
+from ccm_casadi.common_metric import RateSweep
+
+SOURCES = [Path(m.__file__) for m in (report, sections, report_figures)]
+
+
+def _sweep(beta, low=0.0, width=1e-3):
+    R = np.array([[0.4, 0.4], [0.4, 0.5], [0.5, 0.5]])[:len(beta)]
+    beta = np.asarray(beta, float)
+    results = [SimpleNamespace(settings=SimpleNamespace(beta_low=low),
+                               feasible=bool(np.isfinite(b)),
+                               bracket=(b, b + width) if np.isfinite(b) else (np.nan, low),
+                               solve_seconds=0.0) for b in beta]
+    return RateSweep(R=R, beta=beta, is_corner=np.ones(len(beta), bool), results=results)
+
+
+def test_sources_hold_no_text_of_one_plant():
+    # the remnants the issue names: the CSTR's parameters, the paper's window and rates
+    banned = re.compile(r"\bCSTR\b|\bDa\d?\b|paper's (window|β|scenario)|\(paper:|Gauss–Newton "
+                        r"Hessian, proximal|x₁ pole")
+    for path in SOURCES:
+        text = path.read_text()
+        assert not banned.search(text), (path.name, banned.search(text).group(0))
+
+
+def test_sweep_says_where_no_constant_metric_exists():
+    # the chemostat: a pair at one parameter value only, none at the others (β_SDP < 0 there)
+    scenario = SimpleNamespace(true_parameter=[0.5, 0.5])
+    rows = sections._sweep_rows(scenario, _sweep([0.001953125, np.nan, np.nan]))
+    assert "[0.0020, 0.0020] at the 1 value(s) where a pair exists" in rows[0]
+    assert "below 0 at the other 2" in rows[0]
+    assert "brackets at most 0.0010 wide" in rows[0]
+    assert "below 0 (no constant metric reaches β = 0)" in rows[1]
+    every = sections._sweep_rows(scenario, _sweep([0.21, 0.3, 0.49]))
+    assert "| [0.2100, 0.4900]; bisection" in every[0] and "| 0.4900 |" in every[1]
+    none = sections._sweep_rows(scenario, _sweep([np.nan, np.nan, np.nan], low=-1.0))
+    assert "below -1 at every value" in none[0]
+
+
+def test_sweep_counts_feasible_values():
+    sweep = _sweep([0.1, np.nan, 0.3], width=2e-3)
+    assert sweep.feasible_count == 2
+    assert sweep.beta_range == (0.1, 0.3)
+    assert sweep.resolution == pytest.approx(2e-3)
+    assert sweep.beta_low == 0.0
+    block = report._sweep_block(sweep)
+    assert block["beta_sdp_feasible"] == [2, 3]
+    assert [v["beta"] for v in block["beta_sdp_values"]] == [0.1, None, 0.3]
+
+
+@pytest.mark.parametrize("hessian, words", [
+    ("gauss-newton", "one IPOPT solve per round with a damped Gauss–Newton Hessian"),
+    ("limited-memory", "limited-memory (L-BFGS) Hessian"),
+    ("proximal", "a proximal outer loop")])
+def test_training_paragraph_follows_the_settings(hessian, words):
+    settings = {"hessian": hessian, "epsilon": 1e-3, "beta_margin": 0.005, "beta_relaxed": None,
+                "x_count": 4, "u_count": 2, "r_count": 3}
+    log = {"settings": settings, "dropped": 7, "rounds": [], "seconds": 1.0, "converged": True}
+    ctx = SimpleNamespace(scenario=SimpleNamespace(model=SimpleNamespace(n=3, m=2, l=1)),
+                          training_log=log,
+                          network=SimpleNamespace(hidden_layers=[4], n_weights=10, m_floor=0.1))
+    text = "\n".join(sections.training(ctx))
+    assert words in text
+    assert "4^3 states × 2^2 inputs × 3^1 parameters" in text
+    assert "cross-parameter" not in text  # no robust rate was trained
+    assert "7 of the initial grid points" in text
+    assert ("proximal" in text) == (hessian == "proximal")
+
+
+def test_robust_shortfall_names_the_designed_rate():
+    model = SimpleNamespace(n=2, m=1, l=2, state_names=["a", "b"], input_names=["u"],
+                            parameter_names=["p", "q"])
+    scenario = SimpleNamespace(model=model, beta=0.3, beta_relaxed=0.2)
+    cert = SimpleNamespace(points=10, held=10, fraction=1.0, excluded=0, worst_rate=0.31,
+                           worst_point={"x": [0, 0], "u": [0], "r": [1, 1]})
+    robust = SimpleNamespace(points=5, beta_robust=0.15,
+                             worst_point={"x": [0, 0], "u": [0], "r": [1, 1], "r_hat": [2, 2]})
+    ctx = SimpleNamespace(scenario=scenario, summary={"beta_run": 0.3}, cert=cert,
+                          cert_true=cert, robust=robust, counts={"x": 5, "u": 3, "r": 4},
+                          robust_counts={"r": 3}, has_heat=False,
+                          training_log={"settings": {"x_count": 2, "u_count": 2,
+                                                     "r_count": 2}})
+    text = "\n".join(sections.sampled_check(ctx))
+    assert "falls short of the designed β_ℓ = 0.2" in text
+    assert "(designed β_ℓ = 0.2)" in text
+    assert "paper" not in text
