@@ -542,13 +542,12 @@ class GeodesicController:
         iterations, status = newton_iterations, ""
         for z0 in starts:
             sol = self._solver(x0=z0, p=np.concatenate([x, x_ref, r_hat]))
-            stats = self._solver.stats()
-            iterations += int(stats.get("iter_count", 0))
-            status = str(stats.get("return_status", ""))
+            attempt = SolverStats.from_casadi(self._solver.stats())
+            iterations += attempt.iterations
+            status = attempt.status
             z = np.asarray(sol["x"], dtype=float).reshape(-1)
             energy = float(sol["f"])
-            good = (bool(stats.get("success", False)) and np.all(np.isfinite(z))
-                    and np.isfinite(energy))
+            good = attempt.success and np.all(np.isfinite(z)) and np.isfinite(energy)
             # a warm start may land in a worse local minimum than the straight line
             if good and energy <= line.energy + 1e-12 * (1.0 + abs(line.energy)):
                 self._z_prev = z
