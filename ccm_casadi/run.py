@@ -27,6 +27,7 @@ import contextlib
 import hashlib
 import inspect
 import json
+import math
 import os
 import shutil
 import signal
@@ -34,7 +35,7 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -46,13 +47,16 @@ from .errors import CacheError, CcmError, ModelError, SolverError
 from .geodesic import GeodesicController, GeodesicSettings
 from .network import MetricNetwork
 from .reference import ReferenceGenerator
-from .scenario import Scenario, load_scenario, resolve_scenario  # noqa: F401 (old import path)
+from .scenario import (  # noqa: F401 (resolve_scenario: old import path)
+    Scenario,
+    load_scenario,
+    resolve_scenario,
+    shipped_reports,
+)
 from .training import TrainingSettings, train
 from .verify import VERIFIER_VERSION
 
 __all__ = ["main", "resolve_scenario", "design_key", "training_settings", "run_scenario"]
-
-_ROOT = Path(__file__).resolve().parent.parent
 
 #: Part of the cache key: bump when the training code changes what a design produces.
 TRAINING_FORMAT = 2
@@ -160,30 +164,42 @@ def _load_pair(folder: Path, key: str, network: MetricNetwork):
     return weights, _read_training_log(folder / "training_log.json")
 
 
-def _cache_sources(out: Path):
-    """``out``, then the finished report folders beside it (never hidden or temporary ones)."""
+def _cache_sources(out: Path, shipped=()):
+    """``out``, the finished report folders beside it, then the ``shipped`` folders.
+
+    Hidden or temporary folders beside ``out`` are never sources. ``shipped``
+    are read-only folders installed with the package for a bundled scenario
+    (:func:`~ccm_casadi.scenario.shipped_reports`); nothing is written to them.
+    """
     yield out
+    seen = {os.path.abspath(out)}
     try:
         siblings = sorted(out.parent.iterdir())
     except OSError:
-        return
+        siblings = []
     for d in siblings:
         if (d == out or d.name.startswith(".") or d.is_symlink() or not d.is_dir()
                 or not (d / "weights.npz").is_file()):
             continue
         if storage.is_report_folder(d):
+            seen.add(os.path.abspath(d))
             yield d
+    for d in shipped:
+        if os.path.abspath(d) not in seen and (Path(d) / "weights.npz").is_file():
+            seen.add(os.path.abspath(d))
+            yield Path(d)
 
 
-def _find_pair(out: Path, key: str, network: MetricNetwork, warn):
+def _find_pair(out: Path, key: str, network: MetricNetwork, warn, shipped=()):
     """``(folder, weights, training log)`` of the saved pair to reuse, or ``(None,) * 3``.
 
-    ``out`` itself or a finished report folder beside it whose pair has this
-    key; an unreadable pair is skipped with a warning; a pair of another key
-    in ``out`` is refused (:class:`CacheError`) if nothing else matches.
+    ``out`` itself, a finished report folder beside it or a ``shipped`` folder
+    whose pair has this key; an unreadable pair is skipped with a warning; a
+    pair of another key in ``out`` is refused (:class:`CacheError`) if nothing
+    else matches.
     """
     foreign = None
-    for folder in _cache_sources(out):
+    for folder in _cache_sources(out, shipped):
         if not os.path.lexists(folder / "weights.npz"):
             continue
         try:
@@ -252,17 +268,130 @@ def _check_state_format(path: Path, state) -> None:
                          f"expected {expected}")
 
 
+#: Point budgets of the sampled grids a run evaluates. They are a little above the
+#: paper example's grids (256 000 held-out points: 16² states × 10 inputs × 10²
+#: parameters; 1 600 000 robust points: 16² × 10 × 5² × 5²), which they leave as
+#: they were; a plant with more dimensions gets coarser axes instead of a grid
+#: that grows as a power of them (a 3-state, 2-input plant had 6.6 M held-out points).
+HELDOUT_POINTS = 300_000
+ROBUST_POINTS = 2_000_000
+#: LMI points (states × inputs × parameters, counted as if the parameter box were
+#: gridded) of the common-metric SDPs for n = 2, where the defaults give exactly
+#: 15² × 2 × 5²; for n states the budget is scaled by (2 / n)³, as an SDP's cost
+#: grows with the number of LMIs and about the cube of their size 2 n.
+SDP_POINTS = 11_250
+
+
+def _next_lower(count: int, lowest: int, train) -> int | None:
+    """The next count below ``count`` allowed on an axis (None when there is none)."""
+    for c in range(count - 1, lowest - 1, -1):
+        if train is None or train <= 1 or math.gcd(c - 1, int(train) - 1) == 1:
+            return c
+    return None
+
+
+def fit_counts(axes, budget: float) -> list:
+    """Points per direction of a product grid that holds at most ``budget`` points.
+
+    Starting from the given counts, the largest count (the first axis on a tie)
+    is lowered to its next allowed value until the grid fits or no axis can be
+    lowered; counts within the budget are kept as they are. On an axis with a
+    training count ``t`` only counts ``c`` with ``gcd(c − 1, t − 1) = 1`` are
+    allowed, so a held-out axis still shares no interior node with training.
+
+    Parameters
+    ----------
+    axes : sequence of tuple
+        ``(count, dims, lowest, train)`` per axis: the count wanted, the number
+        of directions that share it (the grid has ``count ** dims`` values on
+        the axis), the smallest count allowed and the training count (or None).
+    budget : float
+        Largest number of grid points.
+
+    Returns
+    -------
+    list of int
+        The counts, one per axis.
+    """
+    counts = [int(a[0]) for a in axes]
+    dims = [int(a[1]) for a in axes]
+    while math.prod(c ** d for c, d in zip(counts, dims, strict=True)) > budget:
+        for i in sorted(range(len(axes)), key=lambda i: (-counts[i], i)):
+            lower = _next_lower(counts[i], axes[i][2], axes[i][3]) if dims[i] else None
+            if lower is not None:
+                counts[i] = lower
+                break
+        else:
+            break
+    return counts
+
+
+def heldout_counts(model, sizes: TrainingSettings, factor: int = 3) -> tuple:
+    """Axes of the held-out certificate grid and of the robust-rate grid.
+
+    Each axis is ``heldout_axis(training count, factor)`` (the robust grid's
+    parameters: ``max(3, robust_r_count + 2)`` per direction, for both ``r̂``
+    and ``r``), lowered by :func:`fit_counts` to fit :data:`HELDOUT_POINTS`
+    and :data:`ROBUST_POINTS`.
+
+    Parameters
+    ----------
+    model : Model
+        The plant (its dimensions ``n``, ``m``, ``l``).
+    sizes : TrainingSettings
+        Resolved training settings (no size left at None).
+    factor : int
+        Density factor of the held-out axes.
+
+    Returns
+    -------
+    counts, robust_counts : dict
+        ``{"x": …, "u": …, "r": …}`` points per direction of each grid.
+    """
+    n, m, l = model.n, model.m, model.l
+    x, u, r = (heldout_axis(c, factor) for c in (sizes.x_count, sizes.u_count, sizes.r_count))
+    cx, cu, cr = fit_counts([(x, n, 2, sizes.x_count), (u, m, 2, sizes.u_count),
+                             (r, l, 2, sizes.r_count)], HELDOUT_POINTS)
+    rx, ru, rr = fit_counts([(x, n, 2, sizes.x_count), (u, m, 2, sizes.u_count),
+                             (max(3, sizes.robust_r_count + 2), 2 * l, 3, None)], ROBUST_POINTS)
+    return {"x": cx, "u": cu, "r": cr}, {"x": rx, "u": ru, "r": rr}
+
+
+def common_metric_settings(model):
+    """Settings of the common-metric SDPs: the defaults with a lattice sized for the plant.
+
+    The state lattice and the parameter grid are lowered by :func:`fit_counts`
+    to fit :data:`SDP_POINTS` ``· (2 / n)³`` LMI points; for two states the
+    defaults are kept.
+
+    Parameters
+    ----------
+    model : Model
+        The plant.
+
+    Returns
+    -------
+    CommonMetricSettings
+    """
+    from .common_metric import CommonMetricSettings
+
+    d = CommonMetricSettings()
+    x, _, r = fit_counts([(d.x_count, model.n, 2, None), (d.u_count, model.m, d.u_count, None),
+                          (d.r_count, model.l, 2, None)], SDP_POINTS * (2 / model.n) ** 3)
+    return replace(d, x_count=x, r_count=r)
+
+
 def _grids(model, tset: TrainingSettings, factor: int) -> list:
     """``(name, X, U, R)`` of the grids the run evaluates the dynamics on."""
     if hasattr(tset, "resolved"):  # sizes left at None are derived from the plant
         tset = tset.resolved(model)
     xb, ub, rb = model.state_box, model.input_box, model.parameter_box
-    ux, uu, ur = (heldout_axis(c, factor) for c in (tset.x_count, tset.u_count, tset.r_count))
+    counts, robust = heldout_counts(model, tset, factor)
     specs = [("the training grid", tset.x_count, tset.u_count, tset.r_count),
              ("the robust training grid", tset.robust_x_count, tset.u_count,
               tset.robust_r_count),
-             ("the held-out certificate grid", ux, uu, ur),
-             ("the robust-rate grid", ux, uu, max(3, tset.robust_r_count + 2))]
+             ("the held-out certificate grid", counts["x"], counts["u"], counts["r"]),
+             ("the robust-rate grid", robust["x"], robust["u"], robust["r"])]
     return [(name, *grid_product(box_grid(xb, cx), box_grid(ub, cu), box_grid(rb, cr)))
             for name, cx, cu, cr in specs]
 
@@ -333,6 +462,202 @@ def _say(progress, line):
         progress(line)
 
 
+@dataclass
+class _Run:
+    """What every stage of :func:`run_scenario` reads: the scenario, folders, design, output."""
+
+    scenario: Scenario
+    out: Path
+    tmp: Path
+    tset: TrainingSettings
+    network: MetricNetwork
+    key: str
+    progress: object
+    warn: object
+    timings: dict = field(default_factory=dict)
+
+    def say(self, line):
+        """Hand a progress line on (nothing when progress is off)."""
+        _say(self.progress, line)
+
+
+def _start(scenario, out, progress, warn):
+    """Checks before any work, then the lock and the temporary folder: ``(run, lock)``."""
+    storage.check_output(out)  # before any work: never replace what this package did not write
+    out = Path(os.path.abspath(out))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tset = training_settings(scenario)
+    network = MetricNetwork.for_model(scenario.model, scenario.hidden_layers, scenario.m_floor)
+    key = design_key(scenario, network, tset)
+    lock = storage.OutputLock(out).acquire()
+    try:
+        storage.remove_stale_temporaries(out, lock.acquired, warn)
+        storage.check_output(out)  # again, now that no other run of ours can change it
+        _check_dynamics(scenario, tset)
+        tmp = storage.make_temporary(out)
+    except BaseException:
+        lock.release()
+        raise
+    return _Run(scenario, out, tmp, tset, network, key, progress, warn), lock
+
+
+def _resume_state(run: _Run, ck: Path):
+    """The training state of a checkpoint of this design, or None (unreadable: a warning)."""
+    if not os.path.lexists(ck):
+        return None
+    try:
+        state = _read_checkpoint(ck, run.key)
+        _check_state_format(ck, state)
+    except CacheError as exc:
+        run.warn(f"{exc}; ignoring the checkpoint")
+        return None
+    if state is not None:
+        run.say(f"resuming training from the checkpoint {ck}")
+    return state
+
+
+def _train_pair(run: _Run):
+    """Train the pair (from a checkpoint if one is saved): ``(weights, training log)``."""
+    from .falsify import FalsifierCounterexamples
+
+    ck = _checkpoint_path(run.out)
+    state = _resume_state(run, ck)
+
+    def save_checkpoint(first, rounds=None):
+        # the whole training state as a dict, or (weights, rounds) of older train()
+        saved = dict(first) if isinstance(first, dict) else {
+            "weights": np.asarray(first, dtype=float),
+            "round": len(rounds) if rounds is not None else 0}
+        with _signals_deferred():
+            _write_checkpoint(ck, run.key, saved)
+        _raise_if_signalled()
+
+    tset, network, model = run.tset, run.network, run.scenario.model
+    run.say(f"training the metric network ({network.n_weights} weights, "
+            f"β = {tset.beta}, β_ℓ = {tset.beta_relaxed})")
+    # besides the grid check: the falsifier's worst points of the current pair,
+    # nominal and robust, where the grid never looks (next to the face x+ ∈ ∂X)
+    falsifier = FalsifierCounterexamples(model, network, tset.beta, tset.beta_relaxed,
+                                         seed=run.scenario.seed)
+    result = train(model, network, tset, progress=run.progress, checkpoint=save_checkpoint,
+                   counterexamples=falsifier, **_train_kwargs(state))
+    _raise_if_signalled()
+    weights = np.asarray(result.weights, dtype=float)
+    if not np.all(np.isfinite(weights)):
+        raise SolverError("training produced non-finite weights; nothing written")
+    return weights, {"rounds": [asdict(r) for r in result.rounds],
+                     "seconds": result.seconds, "points": result.points,
+                     "dropped": result.dropped, "converged": result.converged,
+                     "solver_status": result.solver_status, "settings": result.settings,
+                     "falsifier": falsifier.log,
+                     "resumed_from_checkpoint": state is not None, "reused": False}
+
+
+def _pair_stage(run: _Run, retrain: bool, shipped) -> tuple:
+    """The saved pair of this design or a new one, written to the temporary folder.
+
+    Returns ``(source folder or None, weights, training log, metric function)``.
+    """
+    t0 = time.perf_counter()
+    source, weights, training_log = ((None, None, None) if retrain else _find_pair(
+        run.out, run.key, run.network, run.warn, shipped=shipped))
+    if weights is not None:
+        run.say(f"reusing the trained metric saved in {source} (key {run.key[:12]}…)")
+        training_log["reused"] = True
+    else:
+        weights, training_log = _train_pair(run)
+    run.timings["training_s"] = time.perf_counter() - t0
+    network, key, tmp = run.network, run.key, run.tmp
+    metric = network.casadi_function(weights)
+    metric.save(str(tmp / "metric.casadi"))
+    storage.write_npz(tmp / "weights.npz", weights=weights, key=np.array(key),
+                      weights_sha256=np.array(storage.weights_digest(weights, key)),
+                      sizes=np.array(network.sizes), m_floor=np.array(network.m_floor))
+    storage.write_json(tmp / "training_log.json", training_log)
+    return source, weights, training_log, metric
+
+
+def _certificate_stage(run: _Run, batch) -> dict:
+    """Sampled certificate on the held-out grid, at the true parameter, and the robust rate."""
+    scenario, model = run.scenario, run.scenario.model
+    t0 = time.perf_counter()
+    factor = int(scenario.training.get("certify_factor", 3))
+    sizes = run.tset.resolved(model)     # sizes left at None derive from the plant
+    counts, robust_counts = heldout_counts(model, sizes, factor)
+    run.say(f"certifying on a held-out grid ({counts['x']}^{model.n} states × "
+            f"{counts['u']}^{model.m} inputs × {counts['r']}^{model.l} parameters)")
+    cert = certify(batch, model, scenario.beta, counts["x"], counts["u"], counts["r"])
+    cert_true = certify(batch, model, scenario.beta, counts["x"], counts["u"], None,
+                        parameters=[scenario.true_parameter])
+    run.timings["certificate_s"] = time.perf_counter() - t0
+    run.say(f"  β = {scenario.beta}: {cert.held}/{cert.points} held-out points hold "
+            f"({100 * cert.fraction:.3f}%), worst sampled rate {cert.worst_rate:.4f}")
+    t0 = time.perf_counter()
+    robust = robust_rate(batch, model, robust_counts["x"], robust_counts["u"],
+                         robust_counts["r"])
+    run.timings["robust_s"] = time.perf_counter() - t0
+    run.say(f"  robust rate β_ℓ over {robust_counts['r']}^{model.l}×"
+            f"{robust_counts['r']}^{model.l} (r̂, r) pairs: {robust.beta_robust:.4f}")
+    return {"cert": cert, "cert_true": cert_true, "robust": robust, "counts": counts,
+            "robust_counts": robust_counts}
+
+
+def _verify_and_save(run: _Run, pair: dict, grid: dict, common, options: dict):
+    """The verification stage (or None without ``options["verify"]``), saved with the report."""
+    t0 = time.perf_counter()
+    verification = None
+    if options["verify"]:
+        folders = [pair["source"], run.out, *pair["shipped"]]
+        verification = _verification_stage(
+            run.scenario, pair["metric"], run.network, pair["weights"], grid["cert"],
+            grid["robust"], common, options["scheduler"], options["workers"], run.progress,
+            saved=_saved_verifications(folders, run.warn))
+        storage.write_json(run.tmp / "verification.json",
+                           {"format": VERIFICATION_FORMAT, "entries": verification["entries"]})
+    run.timings["verification_s"] = time.perf_counter() - t0
+    return verification
+
+
+def _closed_loop_stage(run: _Run, metric, common) -> dict:
+    """The closed loops (learned metric with and without the estimator, common metric)."""
+    scenario, model = run.scenario, run.scenario.model
+    t0 = time.perf_counter()
+    geo = GeodesicSettings()
+    reference = ReferenceGenerator(model, weights=scenario.reference_weights)
+    controller = GeodesicController(model, metric, geo)
+    run.say("closed loop: learned metric, estimator on")
+    loop = simulate_scenario(scenario, controller, estimator_on=True, reference=reference)
+    run.say("closed loop: learned metric, estimator off")
+    loop_off = simulate_scenario(scenario, controller, estimator_on=False, reference=reference)
+    loop_common = None
+    if common is not None and common["result"].feasible:
+        run.say("closed loop: common metric, estimator on")
+        common_ctrl = GeodesicController(model, common["result"].casadi_function(), geo)
+        loop_common = simulate_scenario(scenario, common_ctrl, estimator_on=True,
+                                        reference=reference)
+    true_ref = ReferenceGenerator(model, weights=scenario.reference_weights).solve(
+        scenario.setpoints[-1].x, scenario.true_parameter)
+    run.timings["closed_loop_s"] = time.perf_counter() - t0
+    noise_study = None
+    if scenario.noise_realisations and loop.estimator_on:
+        t0 = time.perf_counter()
+        noise_study = _noise_stage(scenario, controller, reference, loop, run.progress)
+        run.timings["noise_realisations_s"] = time.perf_counter() - t0
+    return {"loop": loop, "loop_off": loop_off, "loop_common": loop_common,
+            "true_ref": true_ref, "noise_study": noise_study, "geo": geo}
+
+
+def _install(run: _Run) -> None:
+    """Mark the temporary folder as a report, move it into place, drop the checkpoint."""
+    _raise_if_signalled()
+    with _signals_deferred():
+        storage.write_report_marker(run.tmp, __version__)
+        storage.install_report(run.tmp, run.out, run.warn)
+        ck = _checkpoint_path(run.out)
+        if os.path.lexists(ck):
+            ck.unlink()
+
+
 def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c: bool = True,
                  benchmark: bool = True, common_metric: bool = True, progress=print,
                  command: str = "", warn=None, verify: bool = True, scheduler: str | None = None,
@@ -386,173 +711,40 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
     """
     from . import report as rep
 
-    warn = _warn if warn is None else warn
-    storage.check_output(out)  # before any work: never replace what this package did not write
-    out = Path(os.path.abspath(out))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    timings = {}
-    model = scenario.model
-    tset = training_settings(scenario)
-    network = MetricNetwork.for_model(model, scenario.hidden_layers, scenario.m_floor)
-    key = design_key(scenario, network, tset)
-    lock = storage.OutputLock(out).acquire()
+    run, lock = _start(scenario, out, progress, _warn if warn is None else warn)
     try:
-        storage.remove_stale_temporaries(out, lock.acquired, warn)
-        storage.check_output(out)  # again, now that no other run of ours can change it
-        _check_dynamics(scenario, tset)
-        tmp = storage.make_temporary(out)
-    except BaseException:
-        lock.release()
-        raise
-    try:
-        # ---- offline: training (or the saved pair) ----
+        shipped = shipped_reports(scenario.path)
+        source, weights, training_log, metric = _pair_stage(run, retrain, shipped)
+        pair = {"source": source, "weights": weights, "metric": metric, "shipped": shipped}
+        batch = run.network.batch(weights)
+        grid = _certificate_stage(run, batch)
         t0 = time.perf_counter()
-        source, weights, training_log = ((None, None, None) if retrain
-                                         else _find_pair(out, key, network, warn))
-        if weights is not None:
-            _say(progress, f"reusing the trained metric saved in {source} (key {key[:12]}…)")
-            training_log["reused"] = True
-        else:
-            ck = _checkpoint_path(out)
-            state = None
-            if os.path.lexists(ck):
-                try:
-                    state = _read_checkpoint(ck, key)
-                    _check_state_format(ck, state)
-                except CacheError as exc:
-                    state = None
-                    warn(f"{exc}; ignoring the checkpoint")
-                if state is not None:
-                    _say(progress, f"resuming training from the checkpoint {ck}")
-
-            def save_checkpoint(first, rounds=None, ck=ck):
-                # the whole training state as a dict, or (weights, rounds) of older train()
-                saved = dict(first) if isinstance(first, dict) else {
-                    "weights": np.asarray(first, dtype=float),
-                    "round": len(rounds) if rounds is not None else 0}
-                with _signals_deferred():
-                    _write_checkpoint(ck, key, saved)
-                _raise_if_signalled()
-
-            _say(progress, f"training the metric network ({network.n_weights} weights, "
-                           f"β = {tset.beta}, β_ℓ = {tset.beta_relaxed})")
-            from .falsify import FalsifierCounterexamples
-
-            # besides the grid check: the falsifier's worst points of the current pair,
-            # nominal and robust, where the grid never looks (next to the face x+ ∈ ∂X)
-            falsifier = FalsifierCounterexamples(model, network, tset.beta, tset.beta_relaxed,
-                                                 seed=scenario.seed)
-            result = train(model, network, tset, progress=progress, checkpoint=save_checkpoint,
-                           counterexamples=falsifier, **_train_kwargs(state))
-            _raise_if_signalled()
-            weights = np.asarray(result.weights, dtype=float)
-            if not np.all(np.isfinite(weights)):
-                raise SolverError("training produced non-finite weights; nothing written")
-            training_log = {"rounds": [asdict(r) for r in result.rounds],
-                            "seconds": result.seconds, "points": result.points,
-                            "dropped": result.dropped, "converged": result.converged,
-                            "solver_status": result.solver_status, "settings": result.settings,
-                            "falsifier": falsifier.log,
-                            "resumed_from_checkpoint": state is not None, "reused": False}
-        timings["training_s"] = time.perf_counter() - t0
-        metric = network.casadi_function(weights)
-        metric.save(str(tmp / "metric.casadi"))
-        storage.write_npz(tmp / "weights.npz", weights=weights, key=np.array(key),
-                          weights_sha256=np.array(storage.weights_digest(weights, key)),
-                          sizes=np.array(network.sizes), m_floor=np.array(network.m_floor))
-        storage.write_json(tmp / "training_log.json", training_log)
-        batch = network.batch(weights)
-
-        # ---- certificate on a held-out grid ----
-        t0 = time.perf_counter()
-        factor = int(scenario.training.get("certify_factor", 3))
-        sizes = tset.resolved(model)     # sizes left at None derive from the plant
-        counts = {"x": heldout_axis(sizes.x_count, factor),
-                  "u": heldout_axis(sizes.u_count, factor),
-                  "r": heldout_axis(sizes.r_count, factor)}
-        _say(progress, f"certifying on a held-out grid ({counts['x']}^{model.n} states × "
-                       f"{counts['u']}^{model.m} inputs × {counts['r']}^{model.l} parameters)")
-        cert = certify(batch, model, scenario.beta, counts["x"], counts["u"], counts["r"])
-        cert_true = certify(batch, model, scenario.beta, counts["x"], counts["u"], None,
-                            parameters=[scenario.true_parameter])
-        timings["certificate_s"] = time.perf_counter() - t0
-        _say(progress, f"  β = {scenario.beta}: {cert.held}/{cert.points} held-out points hold "
-                       f"({100 * cert.fraction:.3f}%), worst sampled rate {cert.worst_rate:.4f}")
-        t0 = time.perf_counter()
-        robust_counts = {"x": heldout_axis(sizes.x_count, factor), "u": counts["u"],
-                         "r": max(3, sizes.robust_r_count + 2)}
-        robust = robust_rate(batch, model, robust_counts["x"], robust_counts["u"],
-                             robust_counts["r"])
-        timings["robust_s"] = time.perf_counter() - t0
-        _say(progress, f"  robust rate β_ℓ over {robust_counts['r']}^{model.l}×"
-                       f"{robust_counts['r']}^{model.l} (r̂, r) pairs: {robust.beta_robust:.4f}")
-
-        # ---- common-metric baseline ----
-        t0 = time.perf_counter()
-        common = _common_metric_stage(scenario, counts, progress) if common_metric else None
-        timings["common_metric_s"] = time.perf_counter() - t0
-
-        # ---- verified certificate over the continuous domain ----
-        t0 = time.perf_counter()
-        verification = None
-        if verify:
-            verification = _verification_stage(
-                scenario, metric, network, weights, cert, robust, common, scheduler, workers,
-                progress, saved=_saved_verifications([source, out], warn))
-            storage.write_json(tmp / "verification.json",
-                               {"format": VERIFICATION_FORMAT, "entries": verification["entries"]})
-        timings["verification_s"] = time.perf_counter() - t0
+        common = _common_metric_stage(scenario, grid["counts"], progress) if common_metric else None
+        run.timings["common_metric_s"] = time.perf_counter() - t0
+        verification = _verify_and_save(run, pair, grid, common, {
+            "verify": verify, "scheduler": scheduler, "workers": workers})
         beta_certified, beta_run = _certified_rates(scenario, verification)
-
-        # ---- closed loops ----
-        t0 = time.perf_counter()
-        geo = GeodesicSettings()
-        reference = ReferenceGenerator(model, weights=scenario.reference_weights)
-        controller = GeodesicController(model, metric, geo)
-        _say(progress, "closed loop: learned metric, estimator on")
-        loop = simulate_scenario(scenario, controller, estimator_on=True, reference=reference)
-        _say(progress, "closed loop: learned metric, estimator off")
-        loop_off = simulate_scenario(scenario, controller, estimator_on=False, reference=reference)
-        loop_common = None
-        if common is not None and common["result"].feasible:
-            _say(progress, "closed loop: common metric, estimator on")
-            common_ctrl = GeodesicController(model, common["result"].casadi_function(), geo)
-            loop_common = simulate_scenario(scenario, common_ctrl, estimator_on=True,
-                                   reference=reference)
-        true_ref = ReferenceGenerator(model, weights=scenario.reference_weights).solve(
-            scenario.setpoints[-1].x, scenario.true_parameter)
-        timings["closed_loop_s"] = time.perf_counter() - t0
-        noise_study = None
-        if scenario.noise_realisations and loop.estimator_on:
-            t0 = time.perf_counter()
-            noise_study = _noise_stage(scenario, controller, reference, loop, progress)
-            timings["noise_realisations_s"] = time.perf_counter() - t0
-
-        # ---- C export ----
+        loops = _closed_loop_stage(run, metric, common)
         c_export = None
         if export_c:
             t0 = time.perf_counter()
-            c_export = _export_stage(scenario, metric, geo, loop, tmp, benchmark, progress)
-            timings["c_export_s"] = time.perf_counter() - t0
-
+            c_export = _export_stage(scenario, metric, loops["geo"], loops["loop"], run.tmp,
+                                     benchmark, progress)
+            run.timings["c_export_s"] = time.perf_counter() - t0
         summary = rep.write_report(
-            tmp, scenario=scenario, cert=cert, cert_true=cert_true, robust=robust,
-            beta_certified=beta_certified, beta_run=beta_run, training_log=training_log,
-            network=network, loop=loop, loop_off=loop_off, loop_common=loop_common,
-            common=common, true_ref=true_ref, c_export=c_export, timings=timings,
-            command=command, batch=batch, counts=counts, robust_counts=robust_counts,
-            noise_study=noise_study, verification=verification)
-        _raise_if_signalled()
-        with _signals_deferred():
-            storage.write_report_marker(tmp, __version__)
-            storage.install_report(tmp, out, warn)
-            ck = _checkpoint_path(out)
-            if os.path.lexists(ck):
-                ck.unlink()
+            run.tmp, scenario=scenario, cert=grid["cert"], cert_true=grid["cert_true"],
+            robust=grid["robust"], beta_certified=beta_certified, beta_run=beta_run,
+            training_log=training_log, network=run.network, loop=loops["loop"],
+            loop_off=loops["loop_off"], loop_common=loops["loop_common"], common=common,
+            true_ref=loops["true_ref"], c_export=c_export, timings=run.timings,
+            command=command, batch=batch, counts=grid["counts"],
+            robust_counts=grid["robust_counts"], noise_study=loops["noise_study"],
+            verification=verification)
+        _install(run)
         return summary
     except BaseException:
         with _signals_deferred():
-            shutil.rmtree(tmp, ignore_errors=True)
+            shutil.rmtree(run.tmp, ignore_errors=True)
         raise
     finally:
         lock.release()
@@ -695,14 +887,10 @@ def _verification_stage(scenario, metric, network, weights, cert, robust, common
 
 def _common_metric_stage(scenario, counts, progress):
     """Common metric over the whole box, β_SDP(r) sweep and their certificates."""
-    from .common_metric import (
-        CommonMetricSettings,
-        common_metric,
-        heldout_certificate,
-        sdp_rate_sweep,
-    )
+    from .common_metric import common_metric, heldout_certificate, sdp_rate_sweep
+
     model = scenario.model
-    settings = CommonMetricSettings()
+    settings = common_metric_settings(model)
     _say(progress, "common-metric SDP over the whole parameter box (CVXPY + Clarabel)")
     result = common_metric(model, settings, check=False)
     cert = None
@@ -744,23 +932,28 @@ def _export_stage(scenario, metric, geo, loop, tmp, benchmark, progress):
             diffs.append(float(np.max(np.abs(np.asarray(res.u) - loop.u[k]))))
         info["max_abs_u_difference_on_run"] = max(diffs)
     if benchmark:
-        import subprocess
-        bench = _ROOT / "benchmarks" / "bench_controller.py"
-        if bench.is_file():
-            _say(progress, "benchmarking the C and Python controllers")
-            js = tmp / "benchmark.json"
-            t0 = time.perf_counter()
-            proc = subprocess.run([sys.executable, str(bench), str(js), "--metric",
-                                   str(tmp / "metric.casadi"), "--model",
-                                   str(scenario.model_path), "--points", "2000",
-                                   "--python-points", "300"], capture_output=True, text=True)
-            if proc.returncode == 0 and js.is_file():
-                info["benchmark"] = json.loads(js.read_text())
-                info["benchmark_seconds"] = time.perf_counter() - t0
-                js.unlink()
-            else:
-                info["benchmark_error"] = proc.stderr.strip().splitlines()[-1:] or ["failed"]
+        info.update(_benchmark(model, metric, progress))
     return info
+
+
+def _benchmark(model, metric, progress) -> dict:
+    """``benchmark`` and ``benchmark_seconds``, or ``benchmark_error`` if it failed.
+
+    The benchmark is a measurement for the report, after every result of the
+    run is in: a failure (no C compiler, a harness that does not build) is
+    recorded in the report, not raised.
+    """
+    from .benchmark import benchmark_controller
+
+    _say(progress, "benchmarking the C and Python controllers")
+    t0 = time.perf_counter()
+    try:
+        bench = benchmark_controller(model, metric, points=2000, python_points=300,
+                                     metric_name="metric.casadi")
+    except Exception as exc:  # any failure of the measurement goes in the report
+        detail = str(getattr(exc, "stderr", None) or exc).strip().splitlines()
+        return {"benchmark_error": detail[-1:] or [type(exc).__name__]}
+    return {"benchmark": bench, "benchmark_seconds": time.perf_counter() - t0}
 
 
 def main(argv=None) -> int:

@@ -10,6 +10,7 @@ parameter outside its box or a state outside the state box raises
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import os
 import sys
@@ -26,7 +27,8 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["Setpoint", "Scenario", "load_scenario", "parse_scenario", "resolve_scenario"]
+__all__ = ["Setpoint", "Scenario", "load_scenario", "parse_scenario", "resolve_scenario",
+           "bundled_problems", "bundled_scenarios", "shipped_reports"]
 
 _ROOT = Path(__file__).resolve().parent.parent
 
@@ -326,7 +328,28 @@ def parse_scenario(data: dict, path) -> Scenario:
     """
     path = Path(path)
     v = _validate(path, data)
-    name = v["model"]
+    model_path, model = _scenario_model(path, v["model"])
+    order, setpoints = _scenario_points(path, v, model)
+    c = _scenario_numbers(path, v, model)
+    _check_setpoints_feasible(path, v, model, order, setpoints, c["weights"])
+    c.update(_estimator_options(path, v, c["noise"]))
+    return Scenario(
+        name=path.stem, path=path, model_path=model_path, model=model,
+        true_parameter=v["plant.parameter"], initial_estimate=v["estimator.initial_estimate"],
+        estimator_start=v["estimator.start_step"], horizon=c["horizon"],
+        prior_weight=c["prior"], steps=c["steps"], x0=v["simulation.x0"],
+        setpoints=setpoints, reference_weights=c["weights"], beta=c["beta"],
+        beta_relaxed=c["beta_l"], hidden_layers=v["design.hidden_layers"],
+        seed=v.get("design.seed", 0), training=c["training"],
+        verification=c["verification"], m_floor=float(c["m_floor"]),
+        report_notes=v.get("report.notes", []),
+        paper_steps=v.get("simulation.paper_steps", min(10, c["steps"])),
+        noise_std=c["noise"], noise_seed=v.get("noise.seed", 0), estimator_method=c["method"],
+        arrival_cost=c["arrival"], noise_realisations=c["realisations"])
+
+
+def _scenario_model(path, name):
+    """``(model file, model)`` named by the key ``model``: a plain file name beside the scenario."""
     if (not name or name in (".", "..") or ".." in name or name.startswith(".")
             or "/" in name or "\\" in name or (os.altsep and os.altsep in name)
             or "\0" in name or Path(name).is_absolute() or Path(name).name != name):
@@ -336,11 +359,19 @@ def parse_scenario(data: dict, path) -> Scenario:
     model_path = (path.parent / f"{name}.py").resolve()
     if not model_path.is_file():
         _fail(path, "model", f"the name of a model file beside the scenario "
-                             f"({model_path} does not exist)", v["model"])
+                             f"({model_path} does not exist)", name)
     try:
         model = load_model(model_path)
     except ModelError as exc:
         raise ScenarioError(f"{path}: key 'model': {exc}") from exc
+    return model_path, model
+
+
+def _scenario_points(path, v, model):
+    """Parameters, initial state and setpoints checked against the boxes: ``(order, setpoints)``.
+
+    ``order`` gives each sorted setpoint's position in the file.
+    """
     _check_box(path, "plant.parameter", v["plant.parameter"], model.parameter_box, "parameter")
     _check_box(path, "estimator.initial_estimate", v["estimator.initial_estimate"],
                model.parameter_box, "parameter")
@@ -354,6 +385,11 @@ def parse_scenario(data: dict, path) -> Scenario:
         _check_box(path, f"simulation.setpoints[{i}].x", np.array(sp.x), model.state_box, "state")
     if len({sp.step for sp in setpoints}) != len(setpoints):
         _fail(path, "simulation.setpoints", "distinct steps")
+    return order, setpoints
+
+
+def _scenario_numbers(path, v, model) -> dict:
+    """Steps, horizon, rates, weights, noise, ``[training]``, ``[verification]``, ``m_floor``."""
     steps = v["simulation.steps"]
     if steps < 1:
         _fail(path, "simulation.steps", "a positive integer", steps)
@@ -384,6 +420,13 @@ def parse_scenario(data: dict, path) -> Scenario:
     m_floor = v.get("design.m_floor", 0.05)
     if not m_floor > 0:
         _fail(path, "design.m_floor", "a positive number", m_floor)
+    return {"steps": steps, "horizon": horizon, "beta": beta, "beta_l": beta_l,
+            "weights": weights, "noise": noise, "training": training,
+            "verification": verification, "m_floor": m_floor}
+
+
+def _check_setpoints_feasible(path, v, model, order, setpoints, weights) -> None:
+    """ScenarioError unless each setpoint has a feasible equilibrium for both parameters."""
     from .reference import check_feasible
     for i, sp in zip(order, setpoints, strict=True):
         for label, r in (("estimator.initial_estimate", v["estimator.initial_estimate"]),
@@ -393,7 +436,10 @@ def parse_scenario(data: dict, path) -> Scenario:
                 _fail(path, f"simulation.setpoints[{i}].x",
                       f"a setpoint with a feasible equilibrium in the boxes for {label} = "
                       f"{r.tolist()} ({report.message})", list(sp.x))
-    paper_steps = v.get("simulation.paper_steps", min(10, steps))
+
+
+def _estimator_options(path, v, noise) -> dict:
+    """The estimator's method, arrival cost and prior weight, and the noise realisations."""
     method = v.get("estimator.method", "prediction_error")
     if method not in ("prediction_error", "output_error"):
         _fail(path, "estimator.method", "'prediction_error' or 'output_error'", method)
@@ -409,17 +455,8 @@ def parse_scenario(data: dict, path) -> Scenario:
     prior = v.get("estimator.prior_weight", 1e-8)
     if prior < 0:
         _fail(path, "estimator.prior_weight", "a non-negative number", prior)
-    return Scenario(
-        name=path.stem, path=path, model_path=model_path, model=model,
-        true_parameter=v["plant.parameter"], initial_estimate=v["estimator.initial_estimate"],
-        estimator_start=v["estimator.start_step"], horizon=horizon, prior_weight=prior,
-        steps=steps, x0=v["simulation.x0"], setpoints=setpoints, reference_weights=weights,
-        beta=beta, beta_relaxed=beta_l, hidden_layers=v["design.hidden_layers"],
-        seed=v.get("design.seed", 0), training=training, verification=verification,
-        m_floor=float(m_floor), report_notes=v.get("report.notes", []),
-        paper_steps=paper_steps,
-        noise_std=noise, noise_seed=v.get("noise.seed", 0), estimator_method=method,
-        arrival_cost=arrival, noise_realisations=realisations)
+    return {"method": method, "realisations": realisations, "arrival": arrival,
+            "prior": prior}
 
 
 def load_scenario(path) -> Scenario:
@@ -449,6 +486,77 @@ def load_scenario(path) -> Scenario:
     return parse_scenario(data, path)
 
 
+def bundled_problems() -> Path | None:
+    """The folder of the plants and scenarios shipped with the package.
+
+    It is the ``problems`` package installed beside ``ccm_casadi`` (in a
+    source checkout, the repository's ``problems/``); it is located without
+    importing anything.
+
+    Returns
+    -------
+    Path or None
+        The folder, or None if the package is not installed.
+    """
+    beside = _ROOT / "problems"
+    if (beside / "__init__.py").is_file():
+        return beside
+    try:
+        spec = importlib.util.find_spec("problems")
+    except (ImportError, ValueError):
+        return None
+    if spec is None or not spec.origin or not spec.origin.endswith("__init__.py"):
+        return None
+    return Path(spec.origin).parent
+
+
+def bundled_scenarios() -> list:
+    """Names of the scenarios shipped with the package.
+
+    Returns
+    -------
+    list of str
+        Stems of the ``.toml`` files in :func:`bundled_problems`, sorted.
+    """
+    folder = bundled_problems()
+    return [] if folder is None else sorted(p.stem for p in folder.glob("*.toml"))
+
+
+def shipped_reports(path) -> list:
+    """Read-only folders holding the pair and verification shipped for a scenario file.
+
+    Only a scenario shipped with the package has any: ``reports/NAME/``
+    inside the installed ``problems`` package (package data copied from the
+    repository's ``reports/NAME/`` when the wheel is built) or, in a source
+    checkout, the repository's ``reports/NAME/``. A run reads them as a
+    cache (a pair and verifications are keyed, so a stale one is never used)
+    and never writes into them.
+
+    Parameters
+    ----------
+    path : str or Path
+        The scenario file.
+
+    Returns
+    -------
+    list of Path
+        Existing folders, installed one first.
+    """
+    folder = bundled_problems()
+    path = Path(path)
+    if folder is None or not path.is_file():
+        return []
+    try:
+        if path.resolve().parent != folder.resolve():
+            return []
+    except OSError:
+        return []
+    candidates = [folder / "reports" / path.stem]
+    if (folder.parent / "pyproject.toml").is_file():   # a source checkout
+        candidates.append(folder.parent / "reports" / path.stem)
+    return [c for c in candidates if c.is_dir() and not c.is_symlink()]
+
+
 def resolve_scenario(name: str) -> Path:
     """The scenario file for a name or a path.
 
@@ -456,17 +564,28 @@ def resolve_scenario(name: str) -> Path:
     ----------
     name : str
         A path to a ``.toml`` file, or a name ``NAME`` for ``problems/NAME.toml``
-        (looked up in the working directory, then beside the package).
+        in the working directory, else for the scenario ``NAME`` shipped with
+        the package (:func:`bundled_problems`).
 
     Returns
     -------
     Path
+
+    Raises
+    ------
+    ScenarioError
+        If ``name`` is neither a file nor the name of a scenario.
     """
     p = Path(name)
     if p.suffix == ".toml" or p.is_file():
         return p
-    for base in (Path.cwd(), _ROOT):
-        candidate = base / "problems" / f"{name}.toml"
-        if candidate.is_file():
-            return candidate
-    raise ScenarioError(f"no scenario named {name!r}: problems/{name}.toml does not exist")
+    if name and p.name == name and not name.startswith("."):   # a plain name, no path
+        local = Path.cwd() / "problems" / f"{name}.toml"
+        if local.is_file():
+            return local
+        folder = bundled_problems()
+        if folder is not None and (folder / f"{name}.toml").is_file():
+            return folder / f"{name}.toml"
+    names = ", ".join(bundled_scenarios()) or "none"
+    raise ScenarioError(f"no scenario named {name!r}: neither problems/{name}.toml in the "
+                        f"working directory nor a bundled scenario (bundled: {names})")
