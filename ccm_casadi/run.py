@@ -1,7 +1,11 @@
 """Command line: run a scenario end to end and write its report.
 
-``python -m ccm_casadi.run NAME`` runs ``problems/NAME.toml``;
-``python -m ccm_casadi.run path/to/file.toml`` runs any scenario file. The
+``python -m ccm_casadi.run NAME`` runs ``problems/NAME.toml`` of the working
+directory or, if there is none, the scenario ``NAME`` shipped with the package
+(:func:`~ccm_casadi.scenario.resolve_scenario`), and writes ``reports/NAME/``
+under the working directory; ``python -m ccm_casadi.run path/to/file.toml``
+runs any scenario file. A shipped scenario reuses the pair and verification
+shipped with it (:func:`~ccm_casadi.scenario.shipped_reports`, read only). The
 stages are: load and validate the scenario; train the parameter-dependent
 metric (or reuse the saved one); certify it on a held-out grid; compute the
 robust rate of Proposition 1; compute the common-metric baseline; run the
@@ -49,6 +53,7 @@ from .network import MetricNetwork
 from .reference import ReferenceGenerator
 from .scenario import (  # noqa: F401 (resolve_scenario: old import path)
     Scenario,
+    bundled_scenarios,
     load_scenario,
     resolve_scenario,
     shipped_reports,
@@ -974,9 +979,11 @@ def main(argv=None) -> int:
         prog="python -m ccm_casadi.run",
         description="Run a scenario end to end: train and certify the metric, run the "
                     "closed loops, compare with the common metric, export C, write the report.")
-    parser.add_argument("scenario", help="a scenario name (problems/NAME.toml) or a .toml path")
+    parser.add_argument("scenario", help="a .toml path, or a name NAME: problems/NAME.toml in "
+                                         "the working directory, else the bundled scenario "
+                                         f"({', '.join(bundled_scenarios())})")
     parser.add_argument("--out", default=None,
-                        help="output folder (default: reports/NAME/)")
+                        help="output folder (default: reports/NAME/ in the working directory)")
     parser.add_argument("--retrain", action="store_true",
                         help="train even if the output folder holds a pair for this design")
     parser.add_argument("--no-c", action="store_true", help="skip the C export and benchmark")
