@@ -85,7 +85,7 @@ class NetworkProgram:
         """Noise symbols one evaluation needs for its errors (see ``fresh_depth``)."""
         return sum(W.shape[0] for W, _ in self.layers[len(self.layers) - self.fresh_depth:])
 
-    def __call__(self, x: list, r: list, fresh=None) -> tuple:
+    def __call__(self, x: list, r: list, fresh=None, loewner: tuple = ()) -> tuple:
         """Enclosures of ``M`` and ``K`` (column-major entry lists, like a graph's outputs).
 
         Parameters
@@ -100,11 +100,16 @@ class NetworkProgram:
             symbol is shared by every later use of that output, so the errors
             of ``L`` cancel in ``M = m I + L Lᵀ`` along its small eigenvalue
             (where the metric's conditioning would otherwise amplify them).
+        loewner : tuple of float
+            When given, return Loewner-order bounds of ``M`` instead of an
+            enclosure (:meth:`_loewner`): a lower bound for each tangent
+            point ``θ L_c`` listed (``θ`` in ``[0, 1]``), an upper bound and ``K``.
 
         Returns
         -------
         tuple of list of Affine
-            ``M`` (n·n entries) and ``K`` (m·n entries), column-major.
+            ``M`` (n·n entries) and ``K`` (m·n entries), column-major; with
+            ``loewner``, the list of lower bounds, ``M_up`` and ``K``.
         """
         inputs = list(x) + list(r)
         scaled = [v.shift(-lo).scale(2.0 / (hi - lo)).shift(-1.0)
@@ -128,9 +133,12 @@ class NetworkProgram:
                 h, fresh = _errors_to_symbols(h, fresh)
         full = np.zeros(h.G.shape[:-1] + (k,))
         full[..., live] = h.G
+        if loewner:
+            return self._loewner(Affine(h.c, full, h.e), loewner)
         return self._matrices(Affine(h.c, full, h.e))
 
-    def _matrices(self, h: Affine) -> tuple:
+    def _factor(self, h: Affine) -> tuple:
+        """``L`` (nested lists of forms, zeros above the diagonal) and ``K``'s entries."""
         n, m = self.n, self.m
         entry = [Affine(h.c[:, j], h.G[:, j], h.e[:, j]) for j in range(h.c.shape[1])]
         L, k = [[0.0] * n for _ in range(n)], 0
@@ -138,6 +146,56 @@ class NetworkProgram:
             for j in range(i + 1):
                 L[i][j] = entry[k]
                 k += 1
+        K = [entry[k + a + b * n] for a in range(n) for b in range(m)]  # K[b][a], column-major
+        return L, K
+
+    def _loewner(self, h: Affine, thetas) -> tuple:
+        """Affine families ``M_low ⪯ M ⪯ M_up`` at every point (Loewner order), and ``K``.
+
+        Write ``L = L_c + ΔL`` with ``L_c`` the centres (a split that is exact
+        in floating point: ``ΔL`` keeps the generators and the error with a
+        zero centre). ``L ↦ L Lᵀ`` is matrix convex, so its tangent at any
+        ``L₀`` is below it: ``(L − L₀)(L − L₀)ᵀ ⪰ 0`` gives
+        ``L Lᵀ ⪰ L₀ Lᵀ + L L₀ᵀ − L₀ L₀ᵀ``. With ``L₀ = θ L_c`` that is
+        ``(2θ − θ²) L_c L_cᵀ + θ (L_c ΔLᵀ + ΔL L_cᵀ)``, linear in ``ΔL``;
+        ``θ = 1`` is the tangent at the centre, ``θ = 0`` is ``M ⪰ m I``.
+        Above: ``L Lᵀ = L_c L_cᵀ + L_c ΔLᵀ + ΔL L_cᵀ + ΔL ΔLᵀ`` with
+        ``ΔL ΔLᵀ ⪯ ‖ΔL‖²_F I ⪯ σ² I``, ``σ² ≥ Σ R(ΔL_iq)²``, rounded up.
+        Unlike the entrywise product, the quadratic remainder never lowers
+        ``M``: where ``L ≈ 0`` (``M`` at its floor ``m I``) this keeps the
+        bound tight.
+        """
+        n = self.n
+        if any(not 0.0 <= t <= 1.0 or t * 256.0 != int(t * 256.0) for t in thetas):
+            raise ValueError("each θ must be a multiple of 1/256 in [0, 1] (so 2θ − θ² is exact)")
+        L, K = self._factor(h)
+        P = [[0.0 if isinstance(v, float) else Affine(v.c, np.zeros_like(v.G), np.zeros_like(v.e))
+              for v in row] for row in L]
+        D = [[0.0 if isinstance(v, float) else Affine(np.zeros_like(v.c), v.G, v.e)
+              for v in row] for row in L]
+        radii = [D[i][q].radius() for i in range(n) for q in range(i + 1)]
+        sigma2 = round_up(sum(round_up(R * R) for R in radii) * (1 + gamma(len(radii) + 1)))
+        square, linear = [], []
+        for j in range(n):          # column-major
+            for i in range(n):
+                terms = [(P[i][q] * P[j][q], P[i][q] * D[j][q] + D[i][q] * P[j][q])
+                         for q in range(min(i, j) + 1)]
+                square.append(_total([t[0] for t in terms]))
+                linear.append(_total([t[1] for t in terms]))
+        diag = [j * n + j for j in range(n)]
+        lows = []
+        for theta in thetas:
+            a = 2.0 * theta - theta * theta
+            low = [(sq.scale(a) + li.scale(theta)) if theta > 0 else sq.scale(0.0)
+                   for sq, li in zip(square, linear, strict=True)]
+            lows.append([v.shift(self.m_floor) if e in diag else v for e, v in enumerate(low)])
+        up = [(sq + li).shift(self.m_floor).shift(sigma2) if e in diag else sq + li
+              for e, (sq, li) in enumerate(zip(square, linear, strict=True))]
+        return lows, up, K
+
+    def _matrices(self, h: Affine) -> tuple:
+        n = self.n
+        L, K = self._factor(h)
         M = []
         for j in range(n):          # column-major
             for i in range(n):
@@ -146,8 +204,15 @@ class NetworkProgram:
                     term = L[i][q] * L[j][q]
                     acc = term if acc is None else acc + term
                 M.append(acc.shift(self.m_floor) if i == j else acc)
-        K = [entry[k + a + b * n] for a in range(n) for b in range(m)]  # K[b][a], column-major
         return M, K
+
+
+def _total(forms: list) -> Affine:
+    """Sum of a non-empty list of forms."""
+    acc = forms[0]
+    for f in forms[1:]:
+        acc = acc + f
+    return acc
 
 
 def _errors_to_symbols(h: Affine, fresh: list) -> tuple:

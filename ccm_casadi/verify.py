@@ -16,7 +16,8 @@ Why the bound is sound, step by step
 1. **Boxes.** Branch and bound keeps a list of boxes whose union is the whole
    box ``X × U × R (× R)``; splitting a box into two halves keeps the union.
    The verified rate is the smallest lower bound over the boxes that are
-   left, so it is a lower bound of ``ρ`` at every point of the domain.
+   left, so it is a lower bound of ``ρ`` at every point of the domain. A half
+   lies inside its box, so it keeps the larger of its own bound and its box's.
 2. **Affine forms.** In a box each coordinate becomes an affine form on its
    own noise symbol (:mod:`ccm_casadi.affine`). The plant's successor and
    exact Jacobians ``(x+, A, B)`` and the metric's ``(M, K)`` are evaluated by
@@ -26,17 +27,23 @@ Why the bound is sound, step by step
 3. **The face x+ ∈ ∂X.** If the interval hull of ``x+`` misses ``X`` the box
    holds no point of the domain and is discharged. If it lies inside ``X``
    the form of ``x+`` is used as it is (keeping its correlation with ``x``,
-   ``u``, ``r``). Otherwise the box is cut by the face: ``x+`` is replaced by
-   an independent form covering ``hull(x+) ∩ X`` on noise symbols of its own.
-   Every domain point of the box has its successor in that set, so the bound
-   covers the part of the box inside the domain (and no more is claimed).
+   ``u``, ``r``). Otherwise the box is cut by the face, and it gets the larger
+   of two bounds, each sound for its domain points: (a) every coordinate of
+   ``x+`` whose hull crosses a face is replaced by an independent form
+   covering ``hull(x+_i) ∩ X_i`` on a noise symbol of its own (the others keep
+   their forms); every domain point of the box has its successor in that set;
+   (b) the forms are kept as they are, which bounds the rate at *all* points
+   of the box, with the metric evaluated at successors outside ``X`` too (a
+   superset of the domain points).
 4. **Positive definite metrics.** A symmetric matrix is positive definite
    when all pivots of its LDLᵀ factorisation are positive. The factorisation
    is carried out in affine arithmetic on the whole family of ``M(x)`` over
    the box, and on that of ``M(x+)``, after a congruence ``P M_c Pᵀ ≈ I``
    (any invertible ``P`` keeps definiteness, so ``P`` is an ordinary float
    computation). Only when every pivot's lower bound is positive is a rate
-   claimed for the box.
+   claimed for the box. The learned metric ``M = m I + L Lᵀ`` with ``m > 0``
+   is positive definite at every point by construction, so for it these two
+   proofs are not needed.
 5. **From matrices to a rate.** With affine forms of ``S = Φᵀ M(x+) Φ`` and
    ``M = M(x)`` and any invertible ``P`` (from the centres: ``P M_c Pᵀ ≈ I``
    and ``P S_c Pᵀ`` nearly diagonal), ``λ_max(S, M) = λ_max(PSPᵀ, PMPᵀ)``.
@@ -50,7 +57,15 @@ Why the bound is sound, step by step
    not finite, from a bracket above the centre's eigenvalue. The largest
    eigenvalue's direction comes last in the factorisation, so the spread of
    the off-diagonal entries enters its pivot only at second order. The box's
-   bound is ``1 − t`` (rounded down).
+   bound is ``1 − t`` (rounded down). For the learned metric the families
+   are Loewner-order bounds instead of enclosures
+   (:meth:`ccm_casadi.network_bounds.NetworkProgram._loewner`):
+   ``M_low ⪯ M(x)`` and ``M(x+) ⪯ M_up`` at every point, so
+   ``S ⪯ Φᵀ M_up Φ`` (congruence keeps the order) and, as ``t ≥ 0``,
+   ``t M(x) − S ⪰ t M_low − Φᵀ M_up Φ``: proving the right-hand side
+   positive definite proves the left. ``M_low`` is the tangent of the matrix
+   convex ``L ↦ L Lᵀ`` at ``θ L_c``, with ``θ = 1`` first and smaller ``θ``
+   (down to ``M ⪰ m I``) where that proves nothing.
 6. **Not proved is never proved.** A NaN or infinite value anywhere, a
    metric that is not proved positive definite on the box, or a bracket that
    LDLᵀ does not confirm gives the box the bound ``−inf``; it can only be
@@ -91,12 +106,13 @@ from .affine import Affine
 from .graph import GraphProgram
 from .interval import Interval, gamma, round_down, round_up
 from .model import Model
+from .rates import point_rates
 
 _U_ = np.finfo(float).eps / 2
 
 # Part of every cached verification's key: bump it whenever a change here (or in
 # the arithmetic it uses) can change a bound, so no report reuses an older verdict.
-VERIFIER_VERSION = 2
+VERIFIER_VERSION = 3
 
 __all__ = ["VERIFIER_VERSION", "RateProblem", "box_bounds", "VerificationResult", "verify",
            "rate_problem"]
@@ -289,25 +305,32 @@ def _slots(problem: RateProblem):
     return d, list(range(d)), list(range(d, d + n)), fresh_x, fresh_y, f0 + 2 * outputs
 
 
-def _successor(problem, xn, N, k, y_slots):
-    """Forms of ``x+`` restricted to X, and the masks of discharged and cut boxes."""
+def _successor(problem, xn, N, k, y_slots, lift: bool = True):
+    """Forms of ``x+`` for the bound, and the masks of discharged and cut boxes.
+
+    With ``lift``, each coordinate whose hull crosses a face of ``X`` is
+    replaced by an independent form on ``hull ∩ X`` (its own noise symbol);
+    the coordinates inside ``X`` keep their correlated forms. Without it every
+    form is kept as it is, covering the successors of all points of the box.
+    """
     X = problem.state_box
     hull_lo = np.stack([v.interval().lo for v in xn], axis=1)
     hull_hi = np.stack([v.interval().hi for v in xn], axis=1)
     bad = ~(np.all(np.isfinite(hull_lo), axis=1) & np.all(np.isfinite(hull_hi), axis=1))
     empty = np.any((hull_hi < X[:, 0]) | (hull_lo > X[:, 1]), axis=1) & ~bad
-    inside = np.all((hull_lo >= X[:, 0]) & (hull_hi <= X[:, 1]), axis=1)
-    cut = ~inside & ~empty
-    if not np.any(cut):
+    crossing = ~((hull_lo >= X[:, 0]) & (hull_hi <= X[:, 1])) & ~empty[:, None]
+    cut = np.any(crossing, axis=1)
+    if not lift or not np.any(cut):
         return xn, empty, cut, bad
     lo = np.clip(hull_lo, X[:, 0], X[:, 1])
     hi = np.clip(hull_hi, X[:, 0], X[:, 1])
     hi = np.maximum(hi, lo)
     lifted = Affine.from_box(lo, hi, y_slots, k)
     out = []
-    for v, w in zip(xn, lifted, strict=True):
-        out.append(Affine(np.where(cut, w.c, v.c), np.where(cut[:, None], w.G, v.G),
-                          np.where(cut, w.e, v.e)))
+    for j, (v, w) in enumerate(zip(xn, lifted, strict=True)):
+        c = crossing[:, j]
+        out.append(Affine(np.where(c, w.c, v.c), np.where(c[:, None], w.G, v.G),
+                          np.where(c, w.e, v.e)))
     return out, empty, cut, bad
 
 
@@ -434,7 +457,13 @@ def _positive_definite(Mf, N, k) -> np.ndarray:
         return _ldl_positive(N2, NG, NE) & np.all(np.isfinite(N2), axis=(1, 2))
 
 
-def _rate_bound(M0, S, M1, N, k, steps: int = 12):
+def _take(F, idx):
+    """The boxes ``idx`` of a nested list of forms (zeros stay zeros)."""
+    return [[v if isinstance(v, float) else Affine(v.c[idx], v.G[idx], v.e[idx]) for v in row]
+            for row in F]
+
+
+def _rate_bound(M0, S, M1, N, k, structural: bool = False, steps: int = 12):
     """Lower bound of ``1 − λ_max(S, M0)`` over each box, and each noise symbol's weight.
 
     With ``M0 ≻ 0`` proved on the box (LDLᵀ of its affine family), ``t`` is a
@@ -443,7 +472,10 @@ def _rate_bound(M0, S, M1, N, k, steps: int = 12):
     found by bisection between the centre's largest eigenvalue (below which
     nothing can be proved) and a Gershgorin/Weyl bound, or a bracket from
     above when that is not finite. ``M(x+) ≻ 0`` is proved too, so a rate is
-    only claimed where both metrics are positive definite.
+    only claimed where both metrics are positive definite; with ``structural``
+    (``M = m I + L Lᵀ``, ``m > 0``) both are positive definite everywhere and
+    ``M0`` may be any lower bound of ``M(x)`` in Loewner order: for ``t ≥ 0``,
+    ``t M(x) − S ⪰ t M0 − S``.
     """
     Mc, MG, ME = _stack(M0, N, k)
     Sc, SG, SE = _stack(S, N, k)
@@ -465,7 +497,8 @@ def _rate_bound(M0, S, M1, N, k, steps: int = 12):
     # no finite Gershgorin bound (the box is wide): bracket from above and let LDLᵀ decide
     t_hi = np.where(np.isfinite(t_hi), np.maximum(t_hi, t_lo), 4.0 * t_lo + 4.0)
     t_hi = round_up(t_hi * (1 + 1e-9) + 1e-12)   # a margin: the bracket is not borderline
-    metrics_pd = _ldl_positive(N2, NG, NE) & _positive_definite(M1, N, k)
+    metrics_pd = (np.ones(N, dtype=bool) if structural
+                  else _ldl_positive(N2, NG, NE) & _positive_definite(M1, N, k))
     finite &= metrics_pd
     t_hi = np.where(_family_positive(t_hi, N2, NG, NE, C2, CG, CE) & finite, t_hi, np.inf)
     finite &= np.isfinite(t_hi)
@@ -477,7 +510,8 @@ def _rate_bound(M0, S, M1, N, k, steps: int = 12):
     with np.errstate(all="ignore"):
         lb = round_down(1.0 - t_hi)
     lb = np.where(np.isfinite(lb), lb, -np.inf)
-    weight = _symbol_weights(CG, NG, t_hi)
+    # where nothing is proved, weigh the symbols at the centre's ratio instead
+    weight = _symbol_weights(CG, NG, np.where(np.isfinite(t_hi), t_hi, t_lo))
     return lb, weight
 
 
@@ -510,6 +544,31 @@ def box_bounds(problem: RateProblem, lo: np.ndarray, hi: np.ndarray) -> dict:
         the centre (NaN when its successor leaves ``X``).
     """
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    lower, weight, xn, empty, cut, bad = _bound(problem, lo, hi, lift=True)
+    d, _, y_slots, _, _, _ = _slots(problem)
+    with np.errstate(invalid="ignore"):
+        split = _split_choice(np.nan_to_num(weight), xn, cut, d, y_slots)
+    # weights are NaN where nothing is proved or only a fallback bound (see _bound)
+    informed = np.isfinite(lower) & np.all(np.isfinite(weight[:, :d]), axis=1)
+    # a box cut by the face: also bound it over all its points, successors kept correlated
+    # with (x, u, r); both bounds are sound for its domain points, so the larger one holds
+    idx = np.flatnonzero(cut & ~empty & ~bad)
+    if idx.size:
+        whole, w2, *_ = _bound(problem, lo[idx], hi[idx], lift=False)
+        better = whole > lower[idx]
+        lower[idx] = np.where(better, whole, lower[idx])
+        split[idx] = np.where(better, np.argmax(np.nan_to_num(w2[:, :d]), axis=1), split[idx])
+        informed[idx] = np.where(better, np.all(np.isfinite(w2[:, :d]), axis=1), informed[idx])
+    # where the weights mean nothing, halve the longest side (relative to the domain)
+    D = problem.domain_box
+    longest = np.argmax((hi - lo) / (D[:, 1] - D[:, 0]), axis=1)
+    split = np.where(informed & np.isfinite(lower), split, longest)
+    return {"lower": lower, "empty": empty, "split": split,
+            "centre_rate": centre_rates(problem, 0.5 * (lo + hi))}
+
+
+def _bound(problem, lo, hi, lift: bool):
+    """Lower bounds on boxes, symbol weights, the successor's correlated forms and masks."""
     N = lo.shape[0]
     n, m, l = problem.n, problem.m, problem.l
     d, z_slots, y_slots, fresh_x, fresh_y, k = _slots(problem)
@@ -520,33 +579,59 @@ def box_bounds(problem: RateProblem, lo: np.ndarray, hi: np.ndarray) -> dict:
     A, B = _as_matrix(A, (n, n), N, k), _as_matrix(B, (n, m), N, k)
     xn = [_as_form(v, N, k) if not (isinstance(v, float) and v == 0.0) else _as_form(
         Interval.point(0.0), N, k) for v in xn]
-    xn, empty, cut, bad = _successor(problem, xn, N, k, y_slots)
-    M0, K = _metric(problem, x, q, fresh_x)
-    M1, _ = _metric(problem, xn, q, fresh_y)
-    M0, K, M1 = (_as_matrix(M0, (n, n), N, k), _as_matrix(K, (m, n), N, k),
-                 _as_matrix(M1, (n, n), N, k))
+    xl, empty, cut, bad = _successor(problem, xn, N, k, y_slots, lift)
+    M0s, _, K = _metric(problem, x, q, fresh_x)
+    M1s, M1_up, _ = _metric(problem, xl, q, fresh_y)
+    K, M1, M1_up = (_as_matrix(K, (m, n), N, k), _as_matrix(M1s[0], (n, n), N, k),
+                    _as_matrix(M1_up, (n, n), N, k))
     Phi = _add(A, _matmul(B, K))
-    S = _matmul(_transpose(Phi), _matmul(M1, Phi))
-    lower, weight = _rate_bound(M0, S, M1, N, k)
+    S = _matmul(_transpose(Phi), _matmul(M1_up, Phi))
+    structural = _structurally_positive(problem)
+    lower, weight = _rate_bound(_as_matrix(M0s[0], (n, n), N, k), S, M1, N, k, structural)
+    # further lower bounds of M(x), only where the tangent at the centre proves nothing
+    # (the weights stay those of the tangent at the centre: they say what makes it fail)
+    for M0 in M0s[1:]:
+        idx = np.flatnonzero(~np.isfinite(lower) & ~bad & ~empty)
+        if idx.size == 0:
+            break
+        lb, _ = _rate_bound(_take(_as_matrix(M0, (n, n), N, k), idx), _take(S, idx),
+                            _take(M1, idx), idx.size, k, structural)
+        lower[idx] = lb
     lower = np.where(bad, -np.inf, np.where(empty, np.inf, lower))
-    split = _split_choice(weight, xn, cut, d, y_slots)
-    # nothing proved: the weights mean nothing, so halve the longest side (relative to the domain)
-    D = problem.domain_box
-    longest = np.argmax((hi - lo) / (D[:, 1] - D[:, 0]), axis=1)
-    split = np.where(np.isfinite(lower), split, longest)
-    return {"lower": lower, "empty": empty, "split": split,
-            "centre_rate": centre_rates(problem, 0.5 * (lo + hi))}
+    return lower, weight, xn, empty, cut, bad
+
+
+# Tangent points θ L_c of the network's lower bounds of M(x) (NetworkProgram._loewner):
+# the centre's tangent first; the others where it proves nothing (M steep in the box).
+_THETAS = (1.0, 0.5, 0.0)
 
 
 def _metric(problem, x, q, fresh):
-    """The metric's forms; a layered network also moves its output errors to ``fresh``."""
+    """``(M_lows, M_up, K)``: forms with ``M_low ⪯ M ⪯ M_up`` at every point of the box.
+
+    A layered network gives Loewner-order bounds of its ``m I + L Lᵀ``
+    (:meth:`ccm_casadi.network_bounds.NetworkProgram._loewner`), one lower
+    bound per tangent point of :data:`_THETAS`, and moves its output errors to
+    ``fresh``; any other metric gives one enclosure ``M`` (a form that
+    contains ``M``'s value is both bounds).
+    """
     if fresh is None:
-        return problem.metric(x, q)
-    return problem.metric(x, q, fresh=fresh)
+        M, K = problem.metric(x, q)
+        return [M], M, K
+    return problem.metric(x, q, fresh=fresh, loewner=_THETAS)
+
+
+def _structurally_positive(problem) -> bool:
+    """Whether ``M = m I + L Lᵀ`` with ``m > 0``: positive definite at every point."""
+    return float(getattr(problem.metric, "m_floor", 0.0)) > 0.0
 
 
 def _split_choice(weight, xn, cut, d, y_slots):
-    """Coordinate to split: its own weight plus its share of the lifted successor's weight."""
+    """Coordinate to split: its own weight plus its share of the lifted successor's weight.
+
+    ``xn`` are the successor's correlated forms: a lifted coordinate's weight
+    is shared among ``(x, u, r)`` in proportion to their part in it.
+    """
     w = weight[:, :d].copy()
     if np.any(cut):
         for j, s in enumerate(y_slots):
@@ -585,30 +670,9 @@ def centre_rates(problem: RateProblem, Z: np.ndarray) -> np.ndarray:
     M1, _ = metric(xn, Q)
     box = problem.state_box
     inside = np.all((xn >= box[:, 0]) & (xn <= box[:, 1]), axis=1)
-    return np.where(inside, _point_rates(M0, M1, A, B, K), np.nan)
+    return np.where(inside, point_rates(M0, M1, A, B, K), np.nan)
 
 
-def _point_rates(M0, M1, A, B, K) -> np.ndarray:
-    """``1 − λ_max(Φᵀ M1 Φ, M0)`` per point; ``−inf`` only where a metric is not positive
-    definite (at that point, not for the whole batch)."""
-    out = np.full(M0.shape[0], -np.inf)
-    with np.errstate(all="ignore"):
-        sym = lambda a: 0.5 * (a + np.swapaxes(a, 1, 2))  # noqa: E731
-        ok = np.all(np.isfinite(M0), axis=(1, 2)) & np.all(np.isfinite(M1), axis=(1, 2))
-        ok &= np.all(np.isfinite(A), axis=(1, 2)) & np.all(np.isfinite(K), axis=(1, 2))
-        M0s, M1s = sym(np.where(ok[:, None, None], M0, np.eye(M0.shape[1]))), sym(
-            np.where(ok[:, None, None], M1, np.eye(M1.shape[1])))
-        ok &= (np.linalg.eigvalsh(M0s)[:, 0] > 0) & (np.linalg.eigvalsh(M1s)[:, 0] > 0)
-        if not np.any(ok):
-            return out
-        Phi = A[ok] + B[ok] @ K[ok]
-        Li = np.linalg.inv(np.linalg.cholesky(M0s[ok]))
-        T = Li @ np.swapaxes(Phi, 1, 2) @ M1s[ok] @ Phi @ np.swapaxes(Li, 1, 2)
-        out[ok] = 1.0 - np.linalg.eigvalsh(sym(T))[:, -1]
-    return out
-
-
-# ---------------------------------------------------------------- branch and bound
 @dataclass
 class VerificationResult:
     """Outcome of :func:`verify`.
@@ -813,6 +877,11 @@ class _State:
         return below[:count]
 
     def replace(self, pick, lo, hi, res):
+        # a half of a box lies in the box, so the box's bound holds for it too (_bisect
+        # returns the two halves of each picked box next to each other)
+        inherited = np.repeat(self.frontier_lb[pick], 2)
+        res = dict(res, lower=np.where(res["empty"], res["lower"],
+                                       np.maximum(res["lower"], inherited)))
         keep = np.ones(self.frontier_lb.size, dtype=bool)
         keep[pick] = False
         self.lo, self.hi = self.lo[keep], self.hi[keep]
