@@ -68,17 +68,15 @@ def share(obj, client=None):
     return client.scatter(obj, broadcast=True, hash=False)
 
 
-def _evaluate(problem, lo, hi):
-    from .verify import box_bounds
-
-    return box_bounds(problem, lo, hi)
-
-
-def map_chunks(problem, lo: np.ndarray, hi: np.ndarray, chunk: int, client=None) -> dict:
-    """Evaluate :func:`ccm_casadi.verify.box_bounds` on boxes in fixed-size chunks.
+def map_chunks(evaluate, problem, lo: np.ndarray, hi: np.ndarray, chunk: int,
+               client=None) -> dict:
+    """Evaluate ``evaluate(problem, lo, hi)`` on boxes in fixed-size chunks.
 
     Parameters
     ----------
+    evaluate : callable
+        A module-level function ``(problem, lo, hi) -> dict of arrays``, one row
+        per box (the verifier passes :func:`ccm_casadi.verify.box_bounds`).
     problem : RateProblem or dask.distributed.Future
         The verification problem (with a client: as returned by :func:`share`).
     lo, hi : ndarray, shape (N, d)
@@ -92,7 +90,7 @@ def map_chunks(problem, lo: np.ndarray, hi: np.ndarray, chunk: int, client=None)
     Returns
     -------
     dict
-        The concatenated results of ``box_bounds`` for the ``N`` boxes.
+        The concatenated results of ``evaluate`` for the ``N`` boxes.
     """
     N = lo.shape[0]
     pad = (-N) % chunk
@@ -101,9 +99,9 @@ def map_chunks(problem, lo: np.ndarray, hi: np.ndarray, chunk: int, client=None)
         hi = np.concatenate([hi, np.repeat(hi[-1:], pad, axis=0)])
     parts = [(lo[s:s + chunk], hi[s:s + chunk]) for s in range(0, lo.shape[0], chunk)]
     if client is None:
-        results = [_evaluate(problem, a, b) for a, b in parts]
+        results = [evaluate(problem, a, b) for a, b in parts]
     else:
-        futures = client.map(_evaluate, [problem] * len(parts), [a for a, _ in parts],
+        futures = client.map(evaluate, [problem] * len(parts), [a for a, _ in parts],
                              [b for _, b in parts], pure=False)
         results = client.gather(futures)
     return {k: np.concatenate([r[k] for r in results])[:N] for k in results[0]}

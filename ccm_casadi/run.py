@@ -50,7 +50,7 @@ from .closed_loop import estimator_settings, simulate_scenario
 from .errors import CacheError, CcmError, ModelError, SolverError
 from .geodesic import GeodesicController, GeodesicSettings
 from .network import MetricNetwork
-from .reference import ReferenceGenerator
+from .reference import ReferenceGenerator, ReferenceSettings
 from .scenario import (  # noqa: F401 (resolve_scenario: old import path)
     Scenario,
     bundled_scenarios,
@@ -65,6 +65,8 @@ __all__ = ["main", "resolve_scenario", "design_key", "training_settings", "run_s
 
 #: Part of the cache key: bump when the training code changes what a design produces.
 TRAINING_FORMAT = 2
+# Online solvers of the closed loops: compiled Newton kernels with IPOPT as their fallback.
+ONLINE_SOLVER = "newton"
 
 
 def training_settings(scenario: Scenario) -> TrainingSettings:
@@ -627,19 +629,25 @@ def _closed_loop_stage(run: _Run, metric, common) -> dict:
     """The closed loops (learned metric with and without the estimator, common metric)."""
     scenario, model = run.scenario, run.scenario.model
     t0 = time.perf_counter()
-    geo = GeodesicSettings()
-    reference = ReferenceGenerator(model, weights=scenario.reference_weights)
+    # the compiled online solvers (each falls back to IPOPT where it fails; see geodesic.py,
+    # mhe.py and reference.py), so the report times the step a user would run
+    geo = GeodesicSettings(solver=ONLINE_SOLVER)
+    reference = ReferenceGenerator(model, weights=scenario.reference_weights,
+                                   settings=ReferenceSettings(solver=ONLINE_SOLVER))
+    mhe = replace(estimator_settings(scenario), solver=ONLINE_SOLVER)
     controller = GeodesicController(model, metric, geo)
     run.say("closed loop: learned metric, estimator on")
-    loop = simulate_scenario(scenario, controller, estimator_on=True, reference=reference)
+    loop = simulate_scenario(scenario, controller, estimator_on=True, reference=reference,
+                             mhe_settings=mhe)
     run.say("closed loop: learned metric, estimator off")
-    loop_off = simulate_scenario(scenario, controller, estimator_on=False, reference=reference)
+    loop_off = simulate_scenario(scenario, controller, estimator_on=False, reference=reference,
+                                 mhe_settings=mhe)
     loop_common = None
     if common is not None and common["result"].feasible:
         run.say("closed loop: common metric, estimator on")
         common_ctrl = GeodesicController(model, common["result"].casadi_function(), geo)
         loop_common = simulate_scenario(scenario, common_ctrl, estimator_on=True,
-                                        reference=reference)
+                                        reference=reference, mhe_settings=mhe)
     true_ref = ReferenceGenerator(model, weights=scenario.reference_weights).solve(
         scenario.setpoints[-1].x, scenario.true_parameter)
     run.timings["closed_loop_s"] = time.perf_counter() - t0
@@ -760,7 +768,7 @@ def _noise_stage(scenario, controller, reference, loop, progress):
     from .mhe import MovingHorizonEstimator, cramer_rao_bound
 
     s = scenario
-    settings = estimator_settings(s)
+    settings = replace(estimator_settings(s), solver=ONLINE_SOLVER)
     estimator = MovingHorizonEstimator(s.model, s.horizon, settings)
     seeds = [s.noise_seed + i for i in range(1, s.noise_realisations + 1)]
     _say(progress, f"closed loop over {len(seeds)} further noise realisations (seeds "

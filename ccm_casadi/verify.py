@@ -103,6 +103,7 @@ import casadi as ca
 import numpy as np
 
 from .affine import Affine
+from .engine import map_chunks, share
 from .graph import GraphProgram
 from .interval import Interval, gamma, round_down, round_up
 from .model import Model
@@ -785,7 +786,6 @@ def verify(problem: RateProblem, *, target: float | None = None, tol: float = 2e
     -------
     VerificationResult
     """
-    from .engine import map_chunks, share
 
     t0 = time.perf_counter()
     handle = share(problem, client)
@@ -799,7 +799,7 @@ def verify(problem: RateProblem, *, target: float | None = None, tol: float = 2e
     cells = np.stack([g.reshape(-1) for g in grids], axis=1)
     lo = np.stack([axes[j][cells[:, j]] for j in range(d)], axis=1)
     hi = np.stack([axes[j][cells[:, j] + 1] for j in range(d)], axis=1)
-    res = map_chunks(handle, lo, hi, chunk, client)
+    res = map_chunks(box_bounds, handle, lo, hi, chunk, client)
     state = _State(problem, lo, hi, res)
     if upper is not None and np.isfinite(upper[0]) and upper[0] < state.upper:
         state.upper, state.worst = float(upper[0]), np.asarray(upper[1], dtype=float)
@@ -817,7 +817,7 @@ def verify(problem: RateProblem, *, target: float | None = None, tol: float = 2e
             break
         pick = state.pick(goal, min(batch, max(1, (max_boxes - state.boxes) // 2)))
         clo, chi = _bisect(state.lo[pick], state.hi[pick], state.split[pick])
-        res = map_chunks(handle, clo, chi, chunk, client)
+        res = map_chunks(box_bounds, handle, clo, chi, chunk, client)
         state.replace(pick, clo, chi, res)
         rounds += 1
         state.history.append({"boxes": state.boxes, "verified_beta": state.lower(),

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import casadi as ca
 
+from ..curves import GeodesicSettings
 from ..errors import CacheError, CcmError, ScenarioError
-from ..geodesic import GeodesicSettings
 from ..model import Model, load_model
 from .settings import ExportSettings
 from .sources import _check_metric, export_controller
@@ -94,10 +94,8 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _resolve_scenario(name: str) -> Path:
-    try:
-        from ..scenario import resolve_scenario
-    except ImportError:  # older layout: the resolver lived in the run CLI
-        from ..run import resolve_scenario
+    from ..scenario import resolve_scenario
+
     return resolve_scenario(name)
 
 

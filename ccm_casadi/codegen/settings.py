@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..geodesic import GeodesicSettings
+from ..curves import GeodesicSettings
 
 __all__ = ["ExportSettings", "ExportedController", "RETURN_CODES", "OUTSIDE_BOX_FLAG"]
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from ..geodesic import GeodesicSettings, curve_basis, quadrature_rule
+from ..curves import GeodesicSettings, curve_basis, quadrature_rule
 from ..model import Model
 from .kernels import node_kernels, work_sizes
 from .settings import ExportedController, ExportSettings, as_export_settings

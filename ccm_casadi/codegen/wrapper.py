@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from ..geodesic import GeodesicSettings
+from ..curves import GeodesicSettings
 from ..model import Model
 from .build import build_shared_library
 from .settings import OUTSIDE_BOX_FLAG, RETURN_CODES, ExportSettings, as_export_settings
