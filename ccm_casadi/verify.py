@@ -512,8 +512,13 @@ def _rate_bound(M0, S, M1, N, k, structural: bool = False, steps: int = 12):
         lb = round_down(1.0 - t_hi)
     lb = np.where(np.isfinite(lb), lb, -np.inf)
     # where nothing is proved, weigh the symbols at the centre's ratio instead
-    weight = _symbol_weights(CG, NG, np.where(np.isfinite(t_hi), t_hi, t_lo))
-    return lb, weight
+    t_w = np.where(np.isfinite(t_hi), t_hi, t_lo)
+    weight = _symbol_weights(CG, NG, t_w)
+    # one more column: the error radii (the remainders of products and linearisations)
+    with np.errstate(all="ignore"):
+        rest = np.sqrt(np.sum(CE * CE, axis=(1, 2))) + np.abs(t_w) * np.sqrt(
+            np.sum(NE * NE, axis=(1, 2)))
+    return lb, np.concatenate([weight, np.where(np.isfinite(rest), rest, 1.0)[:, None]], axis=1)
 
 
 def _symbol_weights(CG, NG, t):
@@ -547,8 +552,10 @@ def box_bounds(problem: RateProblem, lo: np.ndarray, hi: np.ndarray) -> dict:
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     lower, weight, xn, empty, cut, bad = _bound(problem, lo, hi, lift=True)
     d, _, y_slots, _, _, _ = _slots(problem)
+    D = problem.domain_box
+    rel_width = (hi - lo) / (D[:, 1] - D[:, 0])
     with np.errstate(invalid="ignore"):
-        split = _split_choice(np.nan_to_num(weight), xn, cut, d, y_slots)
+        split = _split_choice(np.nan_to_num(weight), xn, cut, d, y_slots, rel_width)
     # weights are NaN where nothing is proved or only a fallback bound (see _bound)
     informed = np.isfinite(lower) & np.all(np.isfinite(weight[:, :d]), axis=1)
     # a box cut by the face: also bound it over all its points, successors kept correlated
@@ -558,11 +565,12 @@ def box_bounds(problem: RateProblem, lo: np.ndarray, hi: np.ndarray) -> dict:
         whole, w2, *_ = _bound(problem, lo[idx], hi[idx], lift=False)
         better = whole > lower[idx]
         lower[idx] = np.where(better, whole, lower[idx])
-        split[idx] = np.where(better, np.argmax(np.nan_to_num(w2[:, :d]), axis=1), split[idx])
+        whole_split = _split_choice(np.nan_to_num(w2), xn, np.zeros(idx.size, dtype=bool), d,
+                                    y_slots, rel_width[idx])
+        split[idx] = np.where(better, whole_split, split[idx])
         informed[idx] = np.where(better, np.all(np.isfinite(w2[:, :d]), axis=1), informed[idx])
     # where the weights mean nothing, halve the longest side (relative to the domain)
-    D = problem.domain_box
-    longest = np.argmax((hi - lo) / (D[:, 1] - D[:, 0]), axis=1)
+    longest = np.argmax(rel_width, axis=1)
     split = np.where(informed & np.isfinite(lower), split, longest)
     return {"lower": lower, "empty": empty, "split": split,
             "centre_rate": centre_rates(problem, 0.5 * (lo + hi))}
@@ -627,11 +635,15 @@ def _structurally_positive(problem) -> bool:
     return float(getattr(problem.metric, "m_floor", 0.0)) > 0.0
 
 
-def _split_choice(weight, xn, cut, d, y_slots):
-    """Coordinate to split: its own weight plus its share of the lifted successor's weight.
+def _split_choice(weight, xn, cut, d, y_slots, rel_width):
+    """Coordinate to split: the one whose halving should narrow the bound most.
 
-    ``xn`` are the successor's correlated forms: a lifted coordinate's weight
-    is shared among ``(x, u, r)`` in proportion to their part in it.
+    Each coordinate's score is its own symbol's weight (the linear part of the
+    bound's spread), plus its share of the lifted successor's weight (in
+    proportion to its part in the successor's correlated forms ``xn``), plus
+    a share of the nonlinear part (the network's fresh error symbols and the
+    error radii, last column of ``weight``) in proportion to its width
+    relative to the domain: halving any coordinate shrinks remainders.
     """
     w = weight[:, :d].copy()
     if np.any(cut):
@@ -639,6 +651,8 @@ def _split_choice(weight, xn, cut, d, y_slots):
             share = np.abs(xn[j].G[:, :d]) if isinstance(xn[j], Affine) else 0.0
             total = np.sum(share, axis=1, keepdims=True) + 1e-300
             w += np.where(cut[:, None], weight[:, s:s + 1] * share / total, 0.0)
+    nonlinear = np.sum(weight[:, d + len(y_slots):], axis=1, keepdims=True)
+    w += nonlinear * rel_width / (np.sum(rel_width, axis=1, keepdims=True) + 1e-300)
     return np.argmax(w, axis=1)
 
 
