@@ -182,16 +182,9 @@ class NetworkProgram:
                          for q in range(min(i, j) + 1)]
                 square.append(_total([t[0] for t in terms]))
                 linear.append(_total([t[1] for t in terms]))
-        diag = [j * n + j for j in range(n)]
-        lows = []
-        for theta in thetas:
-            a = 2.0 * theta - theta * theta
-            low = [(sq.scale(a) + li.scale(theta)) if theta > 0 else sq.scale(0.0)
-                   for sq, li in zip(square, linear, strict=True)]
-            lows.append([v.shift(self.m_floor) if e in diag else v for e, v in enumerate(low)])
-        up = [(sq + li).shift(self.m_floor).shift(sigma2) if e in diag else sq + li
+        up = [(sq + li).shift(self.m_floor).shift(sigma2) if e % (n + 1) == 0 else sq + li
               for e, (sq, li) in enumerate(zip(square, linear, strict=True))]
-        return lows, up, K
+        return _Tangents(square, linear, self.m_floor, n, tuple(thetas)), up, K
 
     def _matrices(self, h: Affine) -> tuple:
         n = self.n
@@ -205,6 +198,37 @@ class NetworkProgram:
                     acc = term if acc is None else acc + term
                 M.append(acc.shift(self.m_floor) if i == j else acc)
         return M, K
+
+
+class _Tangents:
+    """The lower bounds ``m I + (2θ − θ²) L_c L_cᵀ + θ (L_c ΔLᵀ + ΔL L_cᵀ)``, one per θ.
+
+    A sequence: item ``i`` is the bound for ``thetas[i]`` (column-major forms),
+    computed when asked for; :meth:`take` restricts it to some boxes first, so
+    a fallback bound costs only where it is used.
+    """
+
+    def __init__(self, square, linear, m_floor, n, thetas):
+        self.square, self.linear, self.m_floor, self.n = square, linear, m_floor, n
+        self.thetas = thetas
+
+    def __len__(self):
+        return len(self.thetas)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        theta = self.thetas[i]
+        a = 2.0 * theta - theta * theta
+        low = [(sq.scale(a) + li.scale(theta)) if theta > 0 else sq.scale(0.0)
+               for sq, li in zip(self.square, self.linear, strict=True)]
+        return [v.shift(self.m_floor) if e % (self.n + 1) == 0 else v for e, v in enumerate(low)]
+
+    def take(self, idx):
+        """The same bounds on the boxes ``idx`` only."""
+        cut = [Affine(v.c[idx], v.G[idx], v.e[idx]) for v in self.square]
+        lin = [Affine(v.c[idx], v.G[idx], v.e[idx]) for v in self.linear]
+        return _Tangents(cut, lin, self.m_floor, self.n, self.thetas)
 
 
 def _total(forms: list) -> Affine:

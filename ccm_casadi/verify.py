@@ -550,25 +550,30 @@ def box_bounds(problem: RateProblem, lo: np.ndarray, hi: np.ndarray) -> dict:
         the centre (NaN when its successor leaves ``X``).
     """
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    lower, weight, xn, empty, cut, bad = _bound(problem, lo, hi, lift=True)
     d, _, y_slots, _, _, _ = _slots(problem)
     D = problem.domain_box
     rel_width = (hi - lo) / (D[:, 1] - D[:, 0])
+    at_x, xn = _forms_at_state(problem, lo, hi)
+    xl, empty, cut, bad = _successor(problem, xn, lo.shape[0], at_x["k"], y_slots, True)
+    lower, weight = _bound(problem, at_x, xl, empty | bad)
     with np.errstate(invalid="ignore"):
         split = _split_choice(np.nan_to_num(weight), xn, cut, d, y_slots, rel_width)
-    # weights are NaN where nothing is proved or only a fallback bound (see _bound)
     informed = np.isfinite(lower) & np.all(np.isfinite(weight[:, :d]), axis=1)
     # a box cut by the face: also bound it over all its points, successors kept correlated
     # with (x, u, r); both bounds are sound for its domain points, so the larger one holds
     idx = np.flatnonzero(cut & ~empty & ~bad)
     if idx.size:
-        whole, w2, *_ = _bound(problem, lo[idx], hi[idx], lift=False)
+        sub = dict(at_x, N=idx.size, A=_take(at_x["A"], idx), B=_take(at_x["B"], idx),
+                   K=_take(at_x["K"], idx), q=_take(at_x["q"], idx), M0=_take(at_x["M0"], idx),
+                   lows=_take_lows(at_x["lows"], idx))
+        whole, w2 = _bound(problem, sub, _take([xn], idx)[0], np.zeros(idx.size, dtype=bool))
         better = whole > lower[idx]
         lower[idx] = np.where(better, whole, lower[idx])
         whole_split = _split_choice(np.nan_to_num(w2), xn, np.zeros(idx.size, dtype=bool), d,
                                     y_slots, rel_width[idx])
         split[idx] = np.where(better, whole_split, split[idx])
         informed[idx] = np.where(better, np.all(np.isfinite(w2[:, :d]), axis=1), informed[idx])
+    lower = np.where(bad, -np.inf, np.where(empty, np.inf, lower))
     # where the weights mean nothing, halve the longest side (relative to the domain)
     longest = np.argmax(rel_width, axis=1)
     split = np.where(informed & np.isfinite(lower), split, longest)
@@ -576,8 +581,12 @@ def box_bounds(problem: RateProblem, lo: np.ndarray, hi: np.ndarray) -> dict:
             "centre_rate": centre_rates(problem, 0.5 * (lo + hi))}
 
 
-def _bound(problem, lo, hi, lift: bool):
-    """Lower bounds on boxes, symbol weights, the successor's correlated forms and masks."""
+def _forms_at_state(problem, lo, hi):
+    """Forms of everything evaluated at ``x``: ``A``, ``B``, the metric's bounds, ``K``.
+
+    Returns ``(at_x, xn)``: a dict of nested lists of forms (and ``N``, ``k``,
+    ``q``) and the successor's correlated forms.
+    """
     N = lo.shape[0]
     n, m, l = problem.n, problem.m, problem.l
     d, z_slots, y_slots, fresh_x, fresh_y, k = _slots(problem)
@@ -585,29 +594,49 @@ def _bound(problem, lo, hi, lift: bool):
     x, u, r = z[:n], z[n:n + m], z[n + m:n + m + l]
     q = z[n + m + l:] if problem.robust else r
     xn, A, B = problem.plant(x, u, r)
-    A, B = _as_matrix(A, (n, n), N, k), _as_matrix(B, (n, m), N, k)
     xn = [_as_form(v, N, k) if not (isinstance(v, float) and v == 0.0) else _as_form(
         Interval.point(0.0), N, k) for v in xn]
-    xl, empty, cut, bad = _successor(problem, xn, N, k, y_slots, lift)
-    M0s, _, K = _metric(problem, x, q, fresh_x)
-    M1s, M1_up, _ = _metric(problem, xl, q, fresh_y)
-    K, M1, M1_up = (_as_matrix(K, (m, n), N, k), _as_matrix(M1s[0], (n, n), N, k),
-                    _as_matrix(M1_up, (n, n), N, k))
-    Phi = _add(A, _matmul(B, K))
-    S = _matmul(_transpose(Phi), _matmul(M1_up, Phi))
+    lows, _, K = _metric(problem, x, q, fresh_x)
+    at_x = {"A": _as_matrix(A, (n, n), N, k), "B": _as_matrix(B, (n, m), N, k),
+            "K": _as_matrix(K, (m, n), N, k), "N": N, "k": k, "q": [q],
+            "M0": _as_matrix(lows[0], (n, n), N, k), "lows": lows}
+    return at_x, xn
+
+
+def _take_lows(lows, idx):
+    """The lower bounds of ``M(x)`` (entry lists, or the network's tangents) at ``idx``."""
+    if hasattr(lows, "take"):
+        return lows.take(idx)
+    return [[Affine(v.c[idx], v.G[idx], v.e[idx]) if isinstance(v, Affine) else v for v in M]
+            for M in lows]
+
+
+def _bound(problem, at_x, xl, skip):
+    """Lower bounds and symbol weights on boxes, given the forms at ``x`` and of ``x+``.
+
+    ``skip`` marks boxes whose bound does not matter (no domain point, or NaN):
+    no fallback bound is tried on them.
+    """
+    n, N, k = problem.n, at_x["N"], at_x["k"]
+    fresh_y = _slots(problem)[4]
+    M1s, M1_up, _ = _metric(problem, xl, at_x["q"][0], fresh_y)
+    M1_up = _as_matrix(M1_up, (n, n), N, k)
     structural = _structurally_positive(problem)
-    lower, weight = _rate_bound(_as_matrix(M0s[0], (n, n), N, k), S, M1, N, k, structural)
+    # M(x+) ≻ 0 needs a proof only when the metric is not positive by construction
+    M1 = None if structural else _as_matrix(M1s[0], (n, n), N, k)
+    Phi = _add(at_x["A"], _matmul(at_x["B"], at_x["K"]))
+    S = _matmul(_transpose(Phi), _matmul(M1_up, Phi))
+    lower, weight = _rate_bound(at_x["M0"], S, M1, N, k, structural)
     # further lower bounds of M(x), only where the tangent at the centre proves nothing
     # (the weights stay those of the tangent at the centre: they say what makes it fail)
-    for M0 in M0s[1:]:
-        idx = np.flatnonzero(~np.isfinite(lower) & ~bad & ~empty)
-        if idx.size == 0:
-            break
-        lb, _ = _rate_bound(_take(_as_matrix(M0, (n, n), N, k), idx), _take(S, idx),
-                            _take(M1, idx), idx.size, k, structural)
-        lower[idx] = lb
-    lower = np.where(bad, -np.inf, np.where(empty, np.inf, lower))
-    return lower, weight, xn, empty, cut, bad
+    idx = np.flatnonzero(~np.isfinite(lower) & ~skip)
+    if idx.size and structural and len(at_x["lows"]) > 1:
+        lows, S_idx = _take_lows(at_x["lows"], idx), _take(S, idx)
+        for t in range(1, len(lows)):
+            lb, _ = _rate_bound(_as_matrix(lows[t], (n, n), idx.size, k), S_idx, None,
+                                idx.size, k, structural)
+            lower[idx] = np.maximum(lower[idx], lb)
+    return lower, weight
 
 
 # Tangent points θ L_c of the network's lower bounds of M(x) (NetworkProgram._loewner):

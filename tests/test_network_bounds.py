@@ -38,7 +38,7 @@ def test_loewner_bounds_hold_at_sampled_points(scale):
         Z = rng.uniform(lo, hi)
         eps = (Z - 0.5 * (lo + hi)) / (0.5 * (hi - lo))
         M = np.array(f(Z[:, :2].T, Z[:, 2:].T)[0]).reshape(2, N, 2).transpose(1, 0, 2)
-        for forms, sign in [(low, 1.0) for low in lows] + [(up, -1.0)]:
+        for forms, sign in [(low, 1.0) for low in lows[:]] + [(up, -1.0)]:
             c, G, e = _matrix(forms, np.arange(N))
             at = c + np.einsum("nijk,nk->nij", G[..., :4], eps)
             # the fresh symbols and the errors are unknown within their radii
