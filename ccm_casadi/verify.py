@@ -681,7 +681,7 @@ def _split_choice(weight, xn, cut, d, y_slots, rel_width):
             total = np.sum(share, axis=1, keepdims=True) + 1e-300
             w += np.where(cut[:, None], weight[:, s:s + 1] * share / total, 0.0)
     nonlinear = np.sum(weight[:, d + len(y_slots):], axis=1, keepdims=True)
-    w += nonlinear * rel_width / (np.sum(rel_width, axis=1, keepdims=True) + 1e-300)
+    w += nonlinear * rel_width ** 2 / (np.sum(rel_width ** 2, axis=1, keepdims=True) + 1e-300)
     return np.argmax(w, axis=1)
 
 
