@@ -864,7 +864,8 @@ def verify(problem: RateProblem, *, target: float | None = None, tol: float = 2e
         state.replace(pick, clo, chi, res)
         rounds += 1
         state.history.append({"boxes": state.boxes, "verified_beta": state.lower(),
-                              "falsified_worst": state.upper})
+                              "falsified_worst": state.upper,
+                              "seconds": time.perf_counter() - t0})
         if progress is not None and time.perf_counter() - last_said > 10.0:
             last_said = time.perf_counter()
             progress(f"    {state.boxes} boxes, {time.perf_counter() - t0:.0f} s: proved ≥ "
