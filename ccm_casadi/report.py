@@ -405,7 +405,10 @@ def _training_block(training_log, network) -> dict:
             "rounds": len(training_log["rounds"]), "seconds": training_log["seconds"],
             "solver_status": training_log["solver_status"],
             "converged": training_log["converged"],
-            "reused": training_log.get("reused", False)}
+            "reused": training_log.get("reused", False),
+            # [design] seeds: the seed kept and every candidate's falsified rates
+            **({"seed": training_log["seed"], "candidates": training_log["candidates"]}
+               if training_log.get("candidates") else {})}
 
 
 def _closed_loop_block(scenario, loop, loop_off, true_ref, m_on) -> dict:

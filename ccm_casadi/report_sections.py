@@ -176,7 +176,25 @@ def training(ctx: ReportContext) -> list:
                  f"{r['status']} |")
     end = "ended with a clean check" if tlog["converged"] else "ran out of its round budget"
     L.append(f"\nTotal training time {tlog['seconds']:.1f} s; the refinement {end}.\n")
-    return L
+    return L + _candidates(tlog)
+
+
+def _candidates(tlog: dict) -> list:
+    """The candidate seeds' table, when the run trained several (``[design] seeds``)."""
+    if not tlog.get("candidates"):
+        return []
+    L = [f"The run trained {len(tlog['candidates'])} candidate pairs, one per seed of "
+         "`[design] seeds`, and kept the one whose worst rate found by the falsifier on the "
+         "continuous nominal domain is highest (that rate bounds what any verifier can "
+         f"prove): seed **{tlog['seed']}**, whose rounds are the table above. Falsified rates "
+         "are sampled (upper bounds of the true minima).\n",
+         "| seed | rounds | converged | worst nominal rate found | worst robust rate found | "
+         "seconds (training and search) |", "|---|---|---|---|---|---|"]
+    for c in tlog["candidates"]:
+        L.append(f"| {c['seed']} | {c['rounds']} | {'yes' if c['converged'] else 'no'} | "
+                 f"{c['falsified_nominal']:.4f} | {c['falsified_robust']:.4f} | "
+                 f"{c['seconds']:.0f} |")
+    return L + [""]
 
 
 def _point_text(p: dict) -> str:

@@ -112,7 +112,9 @@ def design_key(scenario: Scenario, network: MetricNetwork, settings: TrainingSet
         "network": {"sizes": network.sizes, "m_floor": network.m_floor},
         # a setting left at None means "as before the setting existed": not in the key
         "training": {k: v for k, v in asdict(settings).items() if v is not None},
-        "format": TRAINING_FORMAT}, sort_keys=True)
+        "format": TRAINING_FORMAT,
+        # candidate seeds (the run keeps the best of them): not in the key when there are none
+        **({"seeds": list(scenario.seeds)} if scenario.seeds else {})}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
@@ -482,6 +484,8 @@ class _Run:
     progress: object
     warn: object
     timings: dict = field(default_factory=dict)
+    scheduler: str | None = None
+    workers: int | None = None
 
     def say(self, line):
         """Hand a progress line on (nothing when progress is off)."""
@@ -527,6 +531,9 @@ def _train_pair(run: _Run):
     """Train the pair (from a checkpoint if one is saved): ``(weights, training log)``."""
     from .falsify import FalsifierCounterexamples
 
+    if run.scenario.seeds:
+        return _train_seeds(run)
+
     ck = _checkpoint_path(run.out)
     state = _resume_state(run, ck)
 
@@ -558,6 +565,62 @@ def _train_pair(run: _Run):
                      "solver_status": result.solver_status, "settings": result.settings,
                      "falsifier": falsifier.log,
                      "resumed_from_checkpoint": state is not None, "reused": False}
+
+
+def _train_seeds(run: _Run):
+    """Train every candidate seed (Dask tasks) and keep the falsifier's best pair.
+
+    No checkpoint: an interrupted run trains all its seeds again.
+    """
+    from .engine import dask_client
+    from .seeds import choose, train_candidate
+
+    seeds, s = run.scenario.seeds, run.scenario
+    local = run.scheduler is None and run.workers == 0
+    run.say(f"training {len(seeds)} candidate pairs (seeds {seeds}) "
+            f"{'in this process' if local else 'on Dask'}; the falsifier's best is kept")
+    args = (str(s.model_path), run.network, run.tset)
+    with contextlib.nullcontext() if local else dask_client(run.scheduler, run.workers) as client:
+        if client is None:
+            found = []
+            for seed in seeds:
+                found.append(train_candidate(*args, seed))
+                _raise_if_signalled()
+        else:
+            futures = client.map(train_candidate, *[[a] * len(seeds) for a in args], seeds,
+                                 pure=False)
+            found = _gather(client, futures)
+    for c in found:
+        run.say(f"  seed {c['seed']}: {len(c['log']['rounds'])} rounds in "
+                f"{c['log']['seconds']:.0f} s, worst rate found {c['falsified_nominal']:.4f} "
+                f"(robust {c['falsified_robust']:.4f})")
+    best = choose(found)
+    weights = np.asarray(best["weights"], dtype=float)
+    if not np.all(np.isfinite(weights)):
+        raise SolverError("training produced non-finite weights for every seed; nothing written")
+    run.say(f"  kept seed {best['seed']}")
+    table = [{k: c[k] for k in ("seed", "falsified_nominal", "falsified_robust", "seconds")}
+             | {"converged": c["log"]["converged"], "rounds": len(c["log"]["rounds"])}
+             for c in found]
+    return weights, dict(best["log"], seed=best["seed"], candidates=table,
+                         resumed_from_checkpoint=False, reused=False)
+
+
+def _gather(client, futures) -> list:
+    """Results of ``futures`` in order, honouring Ctrl-C and SIGTERM while waiting."""
+    from distributed import wait
+
+    try:
+        while True:
+            _raise_if_signalled()
+            try:
+                wait(futures, timeout=1.0)
+            except TimeoutError:
+                continue
+            return client.gather(futures)
+    except BaseException:
+        client.cancel(futures)
+        raise
 
 
 def _pair_stage(run: _Run, retrain: bool, shipped) -> tuple:
@@ -725,6 +788,7 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
     from . import report as rep
 
     run, lock = _start(scenario, out, progress, _warn if warn is None else warn)
+    run.scheduler, run.workers = scheduler, workers
     try:
         shipped = shipped_reports(scenario.path)
         source, weights, training_log, metric = _pair_stage(run, retrain, shipped)

@@ -95,6 +95,10 @@ class Scenario:
         Hidden layer widths of the metric network.
     seed : int
         Seed of the weight initialisation and of any noise.
+    seeds : list of int
+        Candidate training seeds (``[design] seeds``): the run trains each and
+        keeps the pair the falsifier ranks best (:mod:`ccm_casadi.seeds`);
+        empty: train ``seed`` alone.
     training : dict
         Training settings overriding the defaults (see ``[training]``).
     verification : dict
@@ -134,6 +138,7 @@ class Scenario:
     beta_relaxed: float
     hidden_layers: list
     seed: int
+    seeds: list = field(default_factory=list)
     training: dict = field(default_factory=dict)
     verification: dict = field(default_factory=dict)
     m_floor: float = 0.05
@@ -180,7 +185,7 @@ _SCHEMA = {
                    "setpoints": ("setpoints", True), "paper_steps": (int, False)},
     "design": {"beta": (float, True), "beta_relaxed": (float, True),
                "hidden_layers": ("int_list", True), "seed": (int, False),
-               "m_floor": (float, False)},
+               "seeds": ("seed_list", False), "m_floor": (float, False)},
     "reference": {"weights": ("vector", False)},
     "noise": {"measurement_std": ("vector", True), "seed": (int, False),
               "realisations": (int, False)},
@@ -240,6 +245,12 @@ def _check_value(path, key, kind, v):
     if kind == "str_list":
         if not isinstance(v, list) or any(not isinstance(e, str) for e in v):
             _fail(path, key, "a list of strings", v)
+        return list(v)
+    if kind == "seed_list":
+        if not isinstance(v, list) or not v or any(
+                isinstance(e, bool) or not isinstance(e, int) or e < 0 for e in v) or len(
+                set(v)) != len(v):
+            _fail(path, key, "a non-empty list of distinct non-negative integers", v)
         return list(v)
     if kind == "int_list":
         if not isinstance(v, list) or not v or any(
@@ -340,7 +351,8 @@ def parse_scenario(data: dict, path) -> Scenario:
         prior_weight=c["prior"], steps=c["steps"], x0=v["simulation.x0"],
         setpoints=setpoints, reference_weights=c["weights"], beta=c["beta"],
         beta_relaxed=c["beta_l"], hidden_layers=v["design.hidden_layers"],
-        seed=v.get("design.seed", 0), training=c["training"],
+        seed=v.get("design.seed", 0), seeds=list(v.get("design.seeds", [])),
+        training=c["training"],
         verification=c["verification"], m_floor=float(c["m_floor"]),
         report_notes=v.get("report.notes", []),
         paper_steps=v.get("simulation.paper_steps", min(10, c["steps"])),
@@ -417,6 +429,9 @@ def _scenario_numbers(path, v, model) -> dict:
     for k, val in verification.items():
         if not isinstance(val, bool) and val <= 0 and k != "falsifier_starts":
             _fail(path, f"verification.{k}", "a positive number", val)
+    if "design.seeds" in v and "design.seed" in v:
+        _fail(path, "design.seeds", "given without design.seed (the chosen seed is one of "
+              "the seeds)", v["design.seeds"])
     m_floor = v.get("design.m_floor", 0.05)
     if not m_floor > 0:
         _fail(path, "design.m_floor", "a positive number", m_floor)

@@ -1,0 +1,97 @@
+"""Several training seeds at once, and the pair the falsifier ranks best.
+
+Training a network is chaotic: the same loss from another seed, or the same
+seed on another machine (rounding), ends in another local minimum, and some
+minima contract far worse than others next to the face ``x+ ∈ ∂X`` that no
+grid samples. Rather than trusting one seed, the run trains every seed of
+``[design] seeds`` (one Dask task each, :mod:`ccm_casadi.engine`), judges each
+pair by the worst rate the falsifier (:mod:`ccm_casadi.falsify`) finds on the
+continuous nominal domain (an upper bound of its true minimum, hence of
+anything a verifier can prove for it), and keeps the best; the verifier then
+runs on that pair only. Ties go to the better robust rate, then to the lower
+seed, so the choice is deterministic.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, replace
+
+import numpy as np
+
+__all__ = ["train_candidate", "choose"]
+
+
+def train_candidate(model_path: str, network, settings, seed: int, starts: int = 48) -> dict:
+    """Train one seed's pair and find its worst nominal and robust rates (a Dask task).
+
+    Parameters
+    ----------
+    model_path : str
+        The plant file (:func:`ccm_casadi.model.load_model`); loaded in the task.
+    network : MetricNetwork
+        The architecture.
+    settings : TrainingSettings
+        The scenario's training settings; ``seed`` is replaced by ``seed``.
+    seed : int
+        The candidate seed (initial weights, check points, falsifier starts).
+    starts : int
+        Random falsifier starts per domain (the box vertices are added).
+
+    Returns
+    -------
+    dict
+        ``seed``, ``weights`` (list), ``log`` (the training log as the run
+        writes it), ``falsified_nominal``, ``falsified_robust`` and ``seconds``.
+    """
+    from .falsify import Falsifier, FalsifierCounterexamples
+    from .model import load_model
+    from .training import train
+    from .verify import rate_problem
+
+    t0 = time.perf_counter()
+    model = load_model(model_path)
+    tset = replace(settings, seed=int(seed))
+    counter = FalsifierCounterexamples(model, network, tset.beta, tset.beta_relaxed, seed=seed)
+    result = train(model, network, tset, counterexamples=counter)
+    weights = np.asarray(result.weights, dtype=float)
+    out = {"seed": int(seed), "weights": weights.tolist(), "log": {
+        "rounds": [asdict(r) for r in result.rounds], "seconds": result.seconds,
+        "points": result.points, "dropped": result.dropped, "converged": result.converged,
+        "solver_status": result.solver_status, "settings": result.settings,
+        "falsifier": counter.log}}
+    worst = {}
+    if np.all(np.isfinite(weights)):
+        metric = network.casadi_function(weights)
+        for robust in (False, True):
+            problem = rate_problem(model, metric, robust=robust, network=network,
+                                   weights=weights)
+            D = problem.domain_box
+            rng = np.random.default_rng(seed + (1 if robust else 0))
+            found = Falsifier(model, metric, robust=robust).search(
+                rng.uniform(D[:, 0], D[:, 1], (starts, D.shape[0])), problem)
+            worst["robust" if robust else "nominal"] = float(found.worst_rate)
+    out["falsified_nominal"] = worst.get("nominal", -np.inf)
+    out["falsified_robust"] = worst.get("robust", -np.inf)
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
+def choose(candidates: list) -> dict:
+    """The candidate with the largest falsified nominal rate (then robust, then lowest seed).
+
+    Parameters
+    ----------
+    candidates : list of dict
+        Results of :func:`train_candidate`.
+
+    Returns
+    -------
+    dict
+        The chosen candidate.
+    """
+    def rank(c):
+        nominal = c["falsified_nominal"] if np.isfinite(c["falsified_nominal"]) else -np.inf
+        robust = c["falsified_robust"] if np.isfinite(c["falsified_robust"]) else -np.inf
+        return (-nominal, -robust, c["seed"])
+    return min(candidates, key=rank)
