@@ -1548,8 +1548,15 @@ def train(model: Model, network: MetricNetwork, settings: TrainingSettings,
     KeyboardInterrupt
         After a Ctrl-C, once the checkpoint of the current state is written.
     """
+    from threadpoolctl import threadpool_limits
+
     s = settings.resolved(model)
-    run = _Trainer(model, network, s, progress, checkpoint, counterexamples)
-    run.start(initial_weights, initial_state)
-    run.run()
-    return run.result()
+    # one BLAS thread: a product's summation order, hence its last bits, depends on the
+    # thread count, and the counterexample searches amplify 1e-10 into another pair
+    # (measured: 21 vs 22 counterexamples in round 1, weights 0.13 apart); one thread
+    # gives the same pair on every machine, in this process or on a Dask worker
+    with threadpool_limits(limits=1, user_api="blas"):
+        run = _Trainer(model, network, s, progress, checkpoint, counterexamples)
+        run.start(initial_weights, initial_state)
+        run.run()
+        return run.result()

@@ -381,3 +381,19 @@ def test_limited_memory_survives_a_gradient_with_no_active_residual(cstr):
     oracle = _BatchLoss(net, grid_data(cstr, s)[0], s.epsilon)
     theta = result.weights
     assert np.all(np.isfinite(oracle.gradient(theta)))
+
+
+def test_training_runs_on_one_blas_thread(cstr, network):
+    """The pair must not depend on the machine's cores: BLAS is limited to one thread."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    seen = []
+
+    def counterexamples(weights, round_):
+        seen.append([p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"])
+        return np.zeros((0, cstr.n + cstr.m + 2 * cstr.l))
+
+    s = TrainingSettings(beta=0.15, x_count=3, u_count=2, r_count=2, rounds=1, max_iter=5)
+    with threadpool_limits(limits=2, user_api="blas"):
+        train(cstr, network, s, counterexamples=counterexamples)
+    assert seen and all(t == 1 for threads in seen for t in threads)
