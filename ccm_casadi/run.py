@@ -912,7 +912,10 @@ def _verification_stage(scenario, metric, network, weights, cert, robust, common
     saved = saved or {}
     settings = VerificationSettings(seed=scenario.seed, **scenario.verification)
     model = scenario.model
-    starts = cert.failures[:16] if cert.failures.size else None
+    # the falsifier starts from the grid's 16 lowest points, failing or not (a pair whose grid
+    # all holds still has its grid worst next to the minimum, often at a corner of the box)
+    starts = (cert.points_xur[np.argsort(cert.rates, kind="stable")[:16]]
+              if cert.rates is not None and cert.rates.size else None)
     rw = robust.worst_point
     robust_starts = (np.concatenate([rw["x"], rw["u"], rw["r"], rw["r_hat"]])[None]
                      if rw else None)
