@@ -43,7 +43,20 @@ _FAULTS = ("geodesic_fallback", "estimator_failed", "reference_failed", "measure
 
 
 @dataclass
-class ClosedLoopResult:
+class _Trajectory:
+    """The per-step arrays of a run: states, measurements, references, inputs, estimates, d_k."""
+
+    x: np.ndarray
+    y: np.ndarray
+    x_ref: np.ndarray
+    u_ref: np.ndarray
+    u: np.ndarray
+    estimate: np.ndarray
+    distance: np.ndarray
+
+
+@dataclass
+class ClosedLoopResult(_Trajectory):
     """Per-step log of a closed-loop run (``K`` steps).
 
     Attributes
@@ -80,13 +93,6 @@ class ClosedLoopResult:
         Whether the estimator ran.
     """
 
-    x: np.ndarray
-    y: np.ndarray
-    x_ref: np.ndarray
-    u_ref: np.ndarray
-    u: np.ndarray
-    estimate: np.ndarray
-    distance: np.ndarray
     ratio: np.ndarray
     saturated: np.ndarray
     geodesic_fallback: np.ndarray
@@ -346,16 +352,9 @@ def _step(model, parts, log, k, r_hat, last_ref, x_sp, run_estimator):
 
 
 @dataclass
-class _Log:
+class _Log(_Trajectory):
     """The arrays a run fills step by step."""
 
-    x: np.ndarray
-    y: np.ndarray
-    x_ref: np.ndarray
-    u_ref: np.ndarray
-    u: np.ndarray
-    estimate: np.ndarray
-    distance: np.ndarray
     flags: dict
     timing: dict
 

@@ -63,6 +63,7 @@ import numpy as np
 from .curves import GeodesicSettings, curve_basis, quadrature_rule
 from .errors import BuildError
 from .model import Model
+from .protocols import old_verb
 from .solvers import SolverStats, ipopt_options
 
 __all__ = [
@@ -392,26 +393,7 @@ class GeodesicController:
                              time.perf_counter() - start)
         return self._result(zero, x, x_ref, u_ref, r_hat, False, True, record, start)
 
-    def control(self, x, x_ref, u_ref, r_hat) -> GeodesicResult:
-        """The same as :meth:`step` (the name the closed loop used before the protocols).
-
-        Parameters
-        ----------
-        x : array_like, shape (n,)
-            Current state.
-        x_ref : array_like, shape (n,)
-            Reference state ``x*``.
-        u_ref : array_like, shape (m,)
-            Reference input ``u*``.
-        r_hat : array_like, shape (l,)
-            Current parameter estimate ``r̂``.
-
-        Returns
-        -------
-        GeodesicResult
-            The control and the geodesic behind it.
-        """
-        return self.step(x, x_ref, u_ref, r_hat)
+    control = old_verb(step, "control")
 
     def _fast_result(self, fast, x, x_ref, u_ref, r_hat, start):
         """A :class:`GeodesicResult` of a converged compiled Newton solve."""

@@ -49,6 +49,7 @@ import numpy as np
 from .errors import ConfigError, ModelError
 from .model import Model
 from .newton import projected_newton
+from .protocols import old_verb
 from .solvers import SolverStats, ipopt_options
 
 __all__ = ["MheSettings", "EstimateResult", "MovingHorizonEstimator", "HeldEstimate",
@@ -436,24 +437,7 @@ class MovingHorizonEstimator:
         return EstimateResult(self._lo + self._width * zl, True, record.iterations,
                               time.perf_counter() - start, record.status, cost, k, record)
 
-    def update(self, states, inputs, previous_estimate) -> EstimateResult:
-        """The same as :meth:`step` (the name the closed loop used before the protocols).
-
-        Parameters
-        ----------
-        states : array_like, shape (k + 1, n)
-            Measured states ``x_0 … x_k`` (oldest first).
-        inputs : array_like, shape (k, m)
-            Applied inputs ``u_0 … u_{k−1}``.
-        previous_estimate : array_like, shape (l,)
-            The current estimate.
-
-        Returns
-        -------
-        EstimateResult
-            The new estimate and the solve's status.
-        """
-        return self.step(states, inputs, previous_estimate)
+    update = old_verb(step, "update")
 
     def _fail(self, prev, message, start, stats=None, steps=0):
         iterations = 0 if stats is None else stats.iterations

@@ -29,6 +29,8 @@ protocols, :func:`~ccm_casadi.closed_loop.simulate` also accepts the old verbs
 
 from __future__ import annotations
 
+import functools
+import inspect
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -36,7 +38,7 @@ import numpy as np
 from .solvers import SolverStats
 
 __all__ = ["StepResult", "ControlStep", "EstimateStep", "ReferenceStep", "Controller",
-           "Estimator", "Reference"]
+           "Estimator", "Reference", "old_verb"]
 
 
 @runtime_checkable
@@ -185,3 +187,34 @@ class Reference(Protocol):
         -------
         ReferenceStep
         """
+
+
+def old_verb(step, name: str):
+    """The old verb of a part (``control``, ``update``, ``solve``) as a method calling ``step``.
+
+    The closed loop called the parts by these names before the protocols; the
+    method keeps them working and is documented as ``step`` (its Parameters
+    and the sections after them).
+
+    Parameters
+    ----------
+    step : function
+        The class's ``step`` method (numpydoc docstring with a Parameters section).
+    name : str
+        The old verb.
+
+    Returns
+    -------
+    function
+        ``name(self, ...)``, the same as ``self.step(...)``.
+    """
+    @functools.wraps(step)
+    def same_as_step(self, *args, **kwargs):
+        return self.step(*args, **kwargs)
+
+    doc = inspect.cleandoc(step.__doc__)
+    same_as_step.__doc__ = ("The same as :meth:`step` (the name the closed loop used before the "
+                            "protocols).\n\n" + doc[doc.index("Parameters\n"):])
+    same_as_step.__name__ = name
+    same_as_step.__qualname__ = step.__qualname__.rsplit(".", 1)[0] + "." + name
+    return same_as_step

@@ -41,6 +41,7 @@ import numpy as np
 from .errors import ConfigError
 from .model import Model
 from .newton import kkt_newton
+from .protocols import old_verb
 from .solvers import SolverStats, ipopt_options
 
 __all__ = ["ReferenceSettings", "ReferenceResult", "FeasibilityReport",
@@ -301,22 +302,7 @@ class ReferenceGenerator:
             self._last = result
         return result
 
-    def solve(self, x_sp, estimate) -> ReferenceResult:
-        """The same as :meth:`step` (the name the closed loop used before the protocols).
-
-        Parameters
-        ----------
-        x_sp : array_like, shape (n,)
-            Setpoint of the state.
-        estimate : array_like, shape (l,)
-            Parameter estimate ``r̂``.
-
-        Returns
-        -------
-        ReferenceResult
-            The equilibrium and its status.
-        """
-        return self.step(x_sp, estimate)
+    solve = old_verb(step, "solve")
 
     def check_feasible(self, x_sp, estimate, held_tolerance: float | None = None
                        ) -> FeasibilityReport:

@@ -6,6 +6,8 @@ computes a figure of merit (that is :mod:`ccm_casadi.report`'s analysis).
 
 from __future__ import annotations
 
+import inspect
+
 import matplotlib
 
 matplotlib.use("Agg")
@@ -16,21 +18,41 @@ __all__ = ["fig_states", "fig_input", "fig_estimates", "fig_distance", "fig_heat
            "fig_comparison", "fig_noise", "write_log"]
 
 
+#: Parameter entries the figure functions share (filled in by :func:`_shared_doc`).
+_PARAMETERS = {
+    "path": "path : Path\n    PNG file to write.",
+    "scenario": "scenario : Scenario\n    The scenario that was run.",
+    "loop": "loop : ClosedLoopResult\n    The run with the estimator on.",
+    "loop_off": "loop_off : ClosedLoopResult\n    The run with the estimator off.",
+    "x_true_ref": "x_true_ref : ndarray, shape (K + 1, n)\n    Reference of the setpoint in "
+                  "force at each step, with the true parameter.",
+}
+
+
+def _shared_doc(func):
+    """Fill the ``{name}`` entries of ``func``'s docstring from :data:`_PARAMETERS`."""
+    func.__doc__ = inspect.cleandoc(func.__doc__).format(**_PARAMETERS)
+    return func
+
+
+def _save(fig, path):
+    """Lay out ``fig``, write it to ``path`` as PNG and close it."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+@_shared_doc
 def fig_states(path, scenario, loop, loop_off, x_true_ref):
     """States of both runs against the references: the first steps and the whole run.
 
     Parameters
     ----------
-    path : Path
-        PNG file to write.
-    scenario : Scenario
-        The scenario that was run.
-    loop : ClosedLoopResult
-        The run with the estimator on.
-    loop_off : ClosedLoopResult
-        The run with the estimator off.
-    x_true_ref : ndarray, shape (K + 1, n)
-        Reference of the setpoint in force at each step, with the true parameter.
+    {path}
+    {scenario}
+    {loop}
+    {loop_off}
+    {x_true_ref}
     """
     model = scenario.model
     t = np.arange(loop.x.shape[0]) * model.dt
@@ -54,24 +76,19 @@ def fig_states(path, scenario, loop, loop_off, x_true_ref):
             if i == model.n - 1:
                 ax.set_xlabel(f"time [{model.time_unit}]")
     axes[0, 1].legend(fontsize=7, loc="best")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
 
 
+@_shared_doc
 def fig_input(path, scenario, loop, loop_off):
     """Inputs of both runs, the reference input and the saturated steps.
 
     Parameters
     ----------
-    path : Path
-        PNG file to write.
-    scenario : Scenario
-        The scenario that was run.
-    loop : ClosedLoopResult
-        The run with the estimator on.
-    loop_off : ClosedLoopResult
-        The run with the estimator off.
+    {path}
+    {scenario}
+    {loop}
+    {loop_off}
     """
     model = scenario.model
     t = np.arange(loop.u.shape[0]) * model.dt
@@ -85,22 +102,18 @@ def fig_input(path, scenario, loop, loop_off):
         ax.plot(t[sat], loop.u[sat, 0], "rx", label="saturated")
     ax.set_xlabel(f"time [{model.time_unit}]")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
 
 
+@_shared_doc
 def fig_estimates(path, scenario, loop):
     """Parameter estimate of each parameter against its true value and box.
 
     Parameters
     ----------
-    path : Path
-        PNG file to write.
-    scenario : Scenario
-        The scenario that was run.
-    loop : ClosedLoopResult
-        The run with the estimator on.
+    {path}
+    {scenario}
+    {loop}
     """
     model = scenario.model
     t = np.arange(loop.estimate.shape[0]) * model.dt
@@ -116,20 +129,17 @@ def fig_estimates(path, scenario, loop):
         ax.set_title(model.parameter_names[i])
         ax.set_xlabel(f"time [{model.time_unit}]")
     axes[0, 0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
 
 
+@_shared_doc
 def fig_distance(path, scenario, loops, beta_run, beta_l, lemma=None):
     """Riemannian distance of the runs with the envelopes of the rates (log scale).
 
     Parameters
     ----------
-    path : Path
-        PNG file to write.
-    scenario : Scenario
-        The scenario that was run.
+    {path}
+    {scenario}
     loops : list of tuple
         ``(label, ClosedLoopResult, matplotlib style)``; the first one's setpoint
         changes start the envelopes.
@@ -166,20 +176,17 @@ def fig_distance(path, scenario, loops, beta_run, beta_l, lemma=None):
     ax.set_xlabel(f"time [{model.time_unit}]")
     ax.set_ylabel("Riemannian distance d_k")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
 
 
+@_shared_doc
 def fig_heatmap(path, scenario, Rg, rates, beta_common):
     """Worst sampled rate per parameter value (two parameters only).
 
     Parameters
     ----------
-    path : Path
-        PNG file to write.
-    scenario : Scenario
-        The scenario that was run.
+    {path}
+    {scenario}
     Rg : ndarray, shape (P, 2)
         Parameter values of a lattice.
     rates : ndarray, shape (P,)
@@ -214,27 +221,22 @@ def fig_heatmap(path, scenario, Rg, rates, beta_common):
     ax.set_title(f"parameter-dependent metric ({g}×{g} grid); β_common = {beta_common:.3f}",
                  fontsize=8)
     ax.legend(fontsize=7, loc="upper right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
     return True
 
 
+@_shared_doc
 def fig_comparison(path, scenario, loop, loop_common, x_true_ref):
     """States and distances of the learned and the common metric's runs.
 
     Parameters
     ----------
-    path : Path
-        PNG file to write.
-    scenario : Scenario
-        The scenario that was run.
-    loop : ClosedLoopResult
-        The run with the estimator on.
+    {path}
+    {scenario}
+    {loop}
     loop_common : ClosedLoopResult
         The run with the common metric.
-    x_true_ref : ndarray, shape (K + 1, n)
-        Reference of the setpoint in force at each step, with the true parameter.
+    {x_true_ref}
     """
     model = scenario.model
     t = np.arange(loop.x.shape[0]) * model.dt
@@ -253,24 +255,19 @@ def fig_comparison(path, scenario, loop, loop_common, x_true_ref):
     ax.set_title("metric distance d_k", fontsize=9)
     ax.set_xlabel(f"time [{model.time_unit}]")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
 
 
+@_shared_doc
 def fig_noise(path, scenario, loop, x_true_ref, block):
     """Tracking error and estimate error under measurement noise (and the seeds' spread).
 
     Parameters
     ----------
-    path : Path
-        PNG file to write.
-    scenario : Scenario
-        The scenario that was run.
-    loop : ClosedLoopResult
-        The run with the estimator on.
-    x_true_ref : ndarray, shape (K + 1, n)
-        Reference of the setpoint in force at each step, with the true parameter.
+    {path}
+    {scenario}
+    {loop}
+    {x_true_ref}
     block : dict
         The ``noise`` block of the summary.
     """
@@ -315,11 +312,10 @@ def fig_noise(path, scenario, loop, x_true_ref, block):
         ax.set_ylabel(f"final error of {model.parameter_names[1]} [%]")
         ax.set_aspect("equal", adjustable="datalim")
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
 
 
+@_shared_doc
 def write_log(path, scenario, loop):
     """Per-step log of a run as CSV: x, y, x*, u*, u, r̂, d_k, d_(k+1)/d_k and the flags.
 
@@ -327,10 +323,8 @@ def write_log(path, scenario, loop):
     ----------
     path : Path
         CSV file to write.
-    scenario : Scenario
-        The scenario that was run.
-    loop : ClosedLoopResult
-        The run with the estimator on.
+    {scenario}
+    {loop}
     """
     model = scenario.model
     K = loop.u.shape[0]

@@ -9,6 +9,7 @@ them in order.
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,6 +81,31 @@ class ReportContext:
     timings: dict
 
 
+#: The Parameters and Returns sections of the functions of a :class:`ReportContext`.
+_CTX_DOC = """
+
+Parameters
+----------
+ctx : ReportContext
+    The run.
+
+Returns
+-------
+{returns}
+"""
+
+
+def _takes_ctx(returns: str):
+    """Decorator appending the ``ctx`` Parameters and a ``returns`` Returns section."""
+    def document(func):
+        func.__doc__ = inspect.cleandoc(func.__doc__) + _CTX_DOC.format(returns=returns)
+        return func
+    return document
+
+
+#: A section function: ``ctx`` in, Markdown lines out.
+_section = _takes_ctx("list of str")
+
 def _fmt(v, spec=".4f"):
     if v is None:
         return "—"
@@ -92,18 +118,9 @@ def _list(v, digits):
     return np.round(np.asarray(v, float), digits).tolist()
 
 
+@_takes_ctx("str")
 def render(ctx: ReportContext) -> str:
-    """The whole ``report.md``.
-
-    Parameters
-    ----------
-    ctx : ReportContext
-        The run.
-
-    Returns
-    -------
-    str
-    """
+    """The whole ``report.md``."""
     lines = []
     for section in (header, training, verified_certificate, sampled_check, common_baseline,
                     common_comparison, online, noise, lemma, loop_table, c_export):
@@ -111,18 +128,9 @@ def render(ctx: ReportContext) -> str:
     return "\n".join(lines) + "\n"
 
 
+@_section
 def header(ctx: ReportContext) -> list:
-    """Title, provenance and the wall time of each stage.
-
-    Parameters
-    ----------
-    ctx : ReportContext
-        The run.
-
-    Returns
-    -------
-    list of str
-    """
+    """Title, provenance and the wall time of each stage."""
     scenario, s = ctx.scenario, ctx.summary
     v = s["versions"]
     L = [f"# Scenario `{scenario.name}` — adaptive contraction-based control of "
@@ -138,18 +146,9 @@ def header(ctx: ReportContext) -> list:
     return L
 
 
+@_section
 def training(ctx: ReportContext) -> list:
-    """The network, how it was trained and the table of refinement rounds.
-
-    Parameters
-    ----------
-    ctx : ReportContext
-        The run.
-
-    Returns
-    -------
-    list of str
-    """
+    """The network, how it was trained and the table of refinement rounds."""
     model, tlog, network = ctx.scenario.model, ctx.training_log, ctx.network
     st = tlog["settings"]
     solve = _HESSIAN_TEXT.get(st.get("hessian"), "IPOPT")
@@ -212,18 +211,9 @@ def _verdict(verified: float, worst: float, target: float, what: str) -> str:
             f"{verified:.4f}, worst point found {worst:.4f}.")
 
 
+@_section
 def verified_certificate(ctx: ReportContext) -> list:
-    """Markdown of the verified certificate (or a plain statement that there is none).
-
-    Parameters
-    ----------
-    ctx : ReportContext
-        The run.
-
-    Returns
-    -------
-    list of str
-    """
+    """Markdown of the verified certificate (or a plain statement that there is none)."""
     scenario, s = ctx.scenario, ctx.summary
     c = s.get("certificate")
     lines = ["### Verified certificate over the continuous domain\n"]
@@ -281,18 +271,9 @@ def verified_certificate(ctx: ReportContext) -> list:
 
 
 
+@_section
 def sampled_check(ctx: ReportContext) -> list:
-    """The held-out grid check, its failures, the sampled robust rate and the rate map.
-
-    Parameters
-    ----------
-    ctx : ReportContext
-        The run.
-
-    Returns
-    -------
-    list of str
-    """
+    """The held-out grid check, its failures, the sampled robust rate and the rate map."""
     scenario, s, cert, robust = ctx.scenario, ctx.summary, ctx.cert, ctx.robust
     model, counts, st = scenario.model, ctx.counts, ctx.training_log["settings"]
     rc, wp = ctx.robust_counts, cert.worst_point
@@ -366,18 +347,9 @@ def _sweep_rows(scenario, sweep) -> list:
     return [f"| {what} | {value} |", f"| β_SDP at the true parameter | {at_true} |"]
 
 
+@_section
 def common_baseline(ctx: ReportContext) -> list:
-    """The common-metric SDP: its rate, re-check, the β_SDP(r) sweep and the SDP's size.
-
-    Parameters
-    ----------
-    ctx : ReportContext
-        The run.
-
-    Returns
-    -------
-    list of str
-    """
+    """The common-metric SDP: its rate, re-check, the β_SDP(r) sweep and the SDP's size."""
     if ctx.common is None:
         return []
     common, cert = ctx.common, ctx.cert
@@ -408,18 +380,9 @@ def common_baseline(ctx: ReportContext) -> list:
     return L
 
 
+@_section
 def common_comparison(ctx: ReportContext) -> list:
-    """Both controllers on the scenario, and what the ratios say.
-
-    Parameters
-    ----------
-    ctx : ReportContext
-        The run.
-
-    Returns
-    -------
-    list of str
-    """
+    """Both controllers on the scenario, and what the ratios say."""
     if ctx.common is None or not ctx.has_common_loop:
         return []
     cm, unit = ctx.summary["common_metric"], ctx.scenario.model.time_unit
@@ -481,18 +444,9 @@ def _eigenvalues(ps) -> str:
         ")", "") for a, b in ps["eigenvalues"])
 
 
+@_section
 def online(ctx: ReportContext) -> list:
-    """The closed-loop scenario, the plant at the last setpoint, the notes and the figures.
-
-    Parameters
-    ----------
-    ctx : ReportContext
-        The run.
-
-    Returns
-    -------
-    list of str
-    """
+    """The closed-loop scenario, the plant at the last setpoint, the notes and the figures."""
     scenario, s = ctx.scenario, ctx.summary
     model, ps, P = scenario.model, s["plant_at_setpoint"], scenario.paper_steps
     near = (" — nearly uncontrollable there, so part of the state settles at the plant's own "
@@ -517,18 +471,9 @@ def online(ctx: ReportContext) -> list:
     return L
 
 
+@_section
 def noise(ctx: ReportContext) -> list:
-    """Measurement noise: the tracking bound, the estimate, and the spread over seeds.
-
-    Parameters
-    ----------
-    ctx : ReportContext
-        The run.
-
-    Returns
-    -------
-    list of str
-    """
+    """Measurement noise: the tracking bound, the estimate, and the spread over seeds."""
     s = ctx.summary
     if "noise" not in s:
         return []
@@ -579,18 +524,9 @@ def _realisations(scenario, nb) -> list:
     return L + [text, ""]
 
 
+@_section
 def lemma(ctx: ReportContext) -> list:
-    """The Lemma 1 bound along the run with the estimator off, if it was evaluated.
-
-    Parameters
-    ----------
-    ctx : ReportContext
-        The run.
-
-    Returns
-    -------
-    list of str
-    """
+    """The Lemma 1 bound along the run with the estimator off, if it was evaluated."""
     s = ctx.summary
     lb = s.get("lemma1_bound")
     if not lb:
@@ -611,18 +547,9 @@ def lemma(ctx: ReportContext) -> list:
             + (" (measurement noise is not part of the bound)" if "noise" in s else "") + ".\n"]
 
 
+@_section
 def loop_table(ctx: ReportContext) -> list:
-    """Figures of merit of both runs, the time per step and the fallbacks.
-
-    Parameters
-    ----------
-    ctx : ReportContext
-        The run.
-
-    Returns
-    -------
-    list of str
-    """
+    """Figures of merit of both runs, the time per step and the fallbacks."""
     scenario, s, loop = ctx.scenario, ctx.summary, ctx.loop
     cl, on, off = s["closed_loop"], ctx.analysis.metrics_on, ctx.analysis.metrics_off
     tm, f = s["timing_ms"], s["faults"]
@@ -650,18 +577,9 @@ def loop_table(ctx: ReportContext) -> list:
     return L
 
 
+@_section
 def c_export(ctx: ReportContext) -> list:
-    """The exported C controller, its agreement with Python and its benchmark.
-
-    Parameters
-    ----------
-    ctx : ReportContext
-        The run.
-
-    Returns
-    -------
-    list of str
-    """
+    """The exported C controller, its agreement with Python and its benchmark."""
     c = ctx.c_export
     if c is None:
         return []
