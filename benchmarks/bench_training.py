@@ -23,19 +23,21 @@ PyTorch is an optional dependency (``pip install -e .[bench]``).
 from __future__ import annotations
 
 import argparse
-import importlib
-import json
 import os
 import platform
+import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
+from ccm_casadi import storage
 from ccm_casadi.certificate import certify, heldout_axis, robust_rate
 from ccm_casadi.network import MetricNetwork
 from ccm_casadi.run import resolve_scenario, training_settings
 from ccm_casadi.scenario import load_scenario
+from ccm_casadi.seeds import falsified_rates
 from ccm_casadi.training import _BatchLoss, _check_sets, _refine, face_data, grid_data, train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -199,8 +201,8 @@ def torch_train(model, network, settings, method: str, progress=print, max_steps
                                         .satisfied(last_w).mean())}
 
 
-def judge(model, network, weights, scenario, settings) -> dict:
-    """Held-out grid, robust rate and (when available) the verifier for one pair.
+def judge(model, network, weights, scenario, settings, verify_boxes: int = 0) -> dict:
+    """Held-out grid, robust rate, the falsifier and (with a budget) the verifier for one pair.
 
     Parameters
     ----------
@@ -214,30 +216,32 @@ def judge(model, network, weights, scenario, settings) -> dict:
         Gives ``β`` and the certificate factor.
     settings : TrainingSettings
         Resolved settings (grid counts).
+    verify_boxes : int
+        Box budget of the verifier (:func:`ccm_casadi.verify.verify`); 0: not run.
 
     Returns
     -------
     dict
-        ``heldout_fraction``, ``heldout_worst``, ``robust_beta``, ``verified_beta``.
+        ``heldout_fraction``, ``heldout_worst``, ``robust_beta`` (sampled grids),
+        ``falsified_nominal``, ``falsified_robust`` (worst points found on the
+        continuous domain) and ``verified_beta`` (None without a budget).
     """
     batch = network.batch(weights)
     factor = int(scenario.training.get("certify_factor", 3))
     xc, uc = heldout_axis(settings.x_count, factor), heldout_axis(settings.u_count, factor)
     cert = certify(batch, model, scenario.beta, xc, uc, heldout_axis(settings.r_count, factor))
     rob = robust_rate(batch, model, xc, uc, max(3, settings.robust_r_count + 2))
+    found = falsified_rates(model, network, weights, seed=scenario.seed)
     out = {"heldout_fraction": cert.fraction, "heldout_worst": cert.worst_rate,
-           "robust_beta": rob.beta_robust, "verified_beta": None}
-    try:
-        verify = importlib.import_module("ccm_casadi.verify")
-    except ImportError:
-        return out
-    fn = getattr(verify, "verify_nominal", None)
-    if fn is not None:
-        try:
-            res = fn(model, network, weights, beta_floor=0.5 * scenario.beta)
-            out["verified_beta"] = float(getattr(res, "beta", getattr(res, "beta_verified", res)))
-        except Exception as exc:  # noqa: BLE001 - the verifier is optional here
-            out["verified_error"] = repr(exc)
+           "robust_beta": rob.beta_robust, "falsified_nominal": found["nominal"],
+           "falsified_robust": found["robust"], "verified_beta": None}
+    if verify_boxes:
+        from ccm_casadi.verify import rate_problem, verify
+
+        problem = rate_problem(model, network.casadi_function(weights), network=network,
+                               weights=weights)
+        res = verify(problem, tol=0.005, max_boxes=int(verify_boxes))
+        out["verified_beta"], out["verified_boxes"] = res.verified_beta, res.boxes
     return out
 
 
@@ -260,11 +264,18 @@ def main(argv=None) -> int:
     parser.add_argument("--methods", default="ipopt,torch-lbfgs,torch-adam")
     parser.add_argument("--time-budget", type=float, default=300.0,
                         help="seconds after which a PyTorch peer stops (default 300)")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="training seed (default: the scenario's seed, or its first seed)")
+    parser.add_argument("--verify-boxes", type=int, default=0,
+                        help="box budget of the verifier per pair (default 0: not run)")
     parser.add_argument("--keep-weights", action="store_true",
                         help="also save each method's weights next to the table")
     args = parser.parse_args(argv)
     path = resolve_scenario(args.scenario)
     scenario = load_scenario(path)
+    seed = args.seed if args.seed is not None else (
+        scenario.seeds[0] if scenario.seeds else scenario.seed)
+    scenario = replace(scenario, seed=seed)
     model = scenario.model
     # not the run's report folder: that one holds only what the run command writes
     out = Path(args.out) if args.out else ROOT / "reports" / "benchmarks" / path.stem
@@ -286,7 +297,7 @@ def main(argv=None) -> int:
             run = torch_train(model, network, settings, kind,
                               max_steps=2000 if kind == "lbfgs" else 3000,
                               time_budget=args.time_budget)
-        verdict = judge(model, network, run["weights"], scenario, resolved)
+        verdict = judge(model, network, run["weights"], scenario, resolved, args.verify_boxes)
         row = {"method": method, "seconds": run["seconds"], "rounds": run["rounds"],
                "converged": run["converged"], "points": run["points"],
                "fraction_satisfied": run["fraction_satisfied"], **verdict}
@@ -298,7 +309,9 @@ def main(argv=None) -> int:
             "beta": scenario.beta, "beta_relaxed": scenario.beta_relaxed,
             "weights": network.n_weights, "machine": platform.platform(),
             "python": platform.python_version(), "rows": rows}
-    (out / "bench_training.json").write_text(json.dumps(info, indent=1))
+    info["seed"], info["command"] = seed, "python benchmarks/bench_training.py " + " ".join(
+        argv if argv is not None else sys.argv[1:])
+    storage.write_json(out / "bench_training.json", info)
 
     def fmt(v, spec):
         return "—" if v is None else format(v, spec)
@@ -307,20 +320,25 @@ def main(argv=None) -> int:
              f"β = {scenario.beta}, β_ℓ = {scenario.beta_relaxed}, {network.n_weights} weights, "
              "same grid, face points, check sets, initial weights and refinement for every "
              "method, one process, 2 cores. Held-out grid and robust rate from "
-             "`ccm_casadi.certificate`; verified β from `ccm_casadi.verify` when present.", "",
+             "`ccm_casadi.certificate` (sampled); worst rates found on the continuous domain by "
+             "the falsifier (`ccm_casadi.seeds.falsified_rates`, sampled upper bounds); verified "
+             f"β from `ccm_casadi.verify` with {args.verify_boxes} boxes (— : not run). "
+             f"Seed {seed}. Command: `{info['command']}`.", "",
              "Fraction satisfied: training points of the last solve with λ_min(Ω) ≥ ε at the "
              f"training rate. PyTorch peers stop after {args.time_budget:.0f} s (2 000 L-BFGS "
              "iterations or 3 000 Adam steps per round). Wall times depend on the machine's "
              f"load (1-minute load average at the end: {os.getloadavg()[0]:.1f}).", "",
              "| method | wall time (s) | rounds | converged | fraction satisfied | "
-             "held-out fraction | held-out worst | verified β | robust β |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "held-out fraction | held-out worst | robust grid β | worst found (nominal) | "
+             "worst found (robust) | verified β |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['method']} | {r['seconds']:.1f} | {r['rounds']} | {r['converged']} | "
                      f"{r['fraction_satisfied']:.4f} | {r['heldout_fraction']:.5f} | "
-                     f"{r['heldout_worst']:.4f} | {fmt(r['verified_beta'], '.4f')} | "
-                     f"{r['robust_beta']:.4f} |")
-    (out / "bench_training.md").write_text("\n".join(lines) + "\n")
+                     f"{r['heldout_worst']:.4f} | {r['robust_beta']:.4f} | "
+                     f"{r['falsified_nominal']:.4f} | {r['falsified_robust']:.4f} | "
+                     f"{fmt(r['verified_beta'], '.4f')} |")
+    storage.write_text(out / "bench_training.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
 

@@ -19,7 +19,7 @@ from dataclasses import asdict, replace
 
 import numpy as np
 
-__all__ = ["train_candidate", "choose"]
+__all__ = ["train_candidate", "choose", "falsified_rates"]
 
 
 def train_candidate(model_path: str, network, settings, seed: int, starts: int = 48) -> dict:
@@ -44,10 +44,9 @@ def train_candidate(model_path: str, network, settings, seed: int, starts: int =
         ``seed``, ``weights`` (list), ``log`` (the training log as the run
         writes it), ``falsified_nominal``, ``falsified_robust`` and ``seconds``.
     """
-    from .falsify import Falsifier, FalsifierCounterexamples
+    from .falsify import FalsifierCounterexamples
     from .model import load_model
     from .training import train
-    from .verify import rate_problem
 
     t0 = time.perf_counter()
     model = load_model(model_path)
@@ -60,21 +59,49 @@ def train_candidate(model_path: str, network, settings, seed: int, starts: int =
         "points": result.points, "dropped": result.dropped, "converged": result.converged,
         "solver_status": result.solver_status, "settings": result.settings,
         "falsifier": counter.log}}
-    worst = {}
-    if np.all(np.isfinite(weights)):
-        metric = network.casadi_function(weights)
-        for robust in (False, True):
-            problem = rate_problem(model, metric, robust=robust, network=network,
-                                   weights=weights)
-            D = problem.domain_box
-            rng = np.random.default_rng(seed + (1 if robust else 0))
-            found = Falsifier(model, metric, robust=robust).search(
-                rng.uniform(D[:, 0], D[:, 1], (starts, D.shape[0])), problem)
-            worst["robust" if robust else "nominal"] = float(found.worst_rate)
+    worst = (falsified_rates(model, network, weights, seed, starts)
+             if np.all(np.isfinite(weights)) else {})
     out["falsified_nominal"] = worst.get("nominal", -np.inf)
     out["falsified_robust"] = worst.get("robust", -np.inf)
     out["seconds"] = time.perf_counter() - t0
     return out
+
+
+def falsified_rates(model, network, weights, seed: int = 0, starts: int = 48) -> dict:
+    """The worst nominal and robust rates the falsifier finds for a pair (sampled).
+
+    Parameters
+    ----------
+    model : Model
+        The plant.
+    network : MetricNetwork
+        The architecture.
+    weights : array_like
+        The pair's flat weights.
+    seed : int
+        Seed of the random starts (the box vertices are added).
+    starts : int
+        Random starts per domain.
+
+    Returns
+    -------
+    dict
+        ``{"nominal": float, "robust": float}``: upper bounds of the true minima.
+    """
+    from .falsify import Falsifier
+    from .verify import rate_problem
+
+    weights = np.asarray(weights, dtype=float)
+    metric = network.casadi_function(weights)
+    worst = {}
+    for robust in (False, True):
+        problem = rate_problem(model, metric, robust=robust, network=network, weights=weights)
+        D = problem.domain_box
+        rng = np.random.default_rng(seed + (1 if robust else 0))
+        found = Falsifier(model, metric, robust=robust).search(
+            rng.uniform(D[:, 0], D[:, 1], (starts, D.shape[0])), problem)
+        worst["robust" if robust else "nominal"] = float(found.worst_rate)
+    return worst
 
 
 def choose(candidates: list) -> dict:
