@@ -243,28 +243,29 @@ def verified_certificate(ctx: ReportContext) -> list:
                      f"{_point_text(point)} | {d['gap']:.4f} | {d['boxes']} | "
                      f"{_fmt(d.get('boxes_per_second'), '.0f')} | {d['seconds']:.0f} | "
                      f"{d['stopped']} |")
-    lines.append("")
-    lines.append(_verdict(c["verified_beta"], c["falsified_worst"], scenario.beta,
-                          "The designed rate β"))
+    verdict = _verdict(c["verified_beta"], c["falsified_worst"], scenario.beta,
+                       "The designed rate β")
     if "verified_beta_relaxed" in c:
-        lines.append(" " + _verdict(c["verified_beta_relaxed"], c["falsified_worst_relaxed"],
-                                    scenario.beta_relaxed, "The robust rate β_ℓ"))
+        verdict += " " + _verdict(c["verified_beta_relaxed"], c["falsified_worst_relaxed"],
+                                  scenario.beta_relaxed, "The robust rate β_ℓ")
     if not c.get("consistent", True):
-        lines.append(" **A falsified point lies below a verified bound: the verifier is wrong "
-                     "somewhere; do not trust these figures.**")
+        verdict += (" **A falsified point lies below a verified bound: the verifier is wrong "
+                    "somewhere; do not trust these figures.**")
+    lines += ["", verdict]
     for name, label in (("common_metric", "constant common metric"),
                         ("affine_metric", "common metric affine in the state")):
         cm = c.get(name)
         if cm is not None:
-            lines.append(f"\n\nThe {label}, verified by the same verifier: proved "
-                         f"{cm['verified_beta']:.4f}, worst point found "
-                         f"{cm['falsified_worst']:.4f} ({cm['boxes']} boxes).")
+            text = (f"The {label}, verified by the same verifier: proved "
+                    f"{cm['verified_beta']:.4f}, worst point found "
+                    f"{cm['falsified_worst']:.4f} ({cm['boxes']} boxes).")
             if cm["verified_beta"] > c["verified_beta"]:
-                lines.append(f" Its proved rate is **higher** than the learned pair's "
-                             f"({c['verified_beta']:.4f}).")
+                text += (f" Its proved rate is **higher** than the learned pair's "
+                         f"({c['verified_beta']:.4f}).")
             elif c["verified_beta"] > cm["falsified_worst"]:
-                lines.append(" The learned pair's proved rate is above this metric's worst "
-                             "point: the pair provably beats it.")
+                text += (" The learned pair's proved rate is above this metric's worst "
+                         "point: the pair provably beats it.")
+            lines += ["", text]
     lines.append("\n")
     return lines
 
