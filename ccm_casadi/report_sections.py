@@ -133,9 +133,11 @@ def header(ctx: ReportContext) -> list:
     """Title, provenance and the wall time of each stage."""
     scenario, s = ctx.scenario, ctx.summary
     v = s["versions"]
+    seed = (f"seeds {scenario.seeds}, seed {ctx.training_log['seed']} kept"
+            if scenario.seeds and "seed" in ctx.training_log else f"seed {scenario.seed}")
     L = [f"# Scenario `{scenario.name}` — adaptive contraction-based control of "
          f"`{scenario.model.name}`\n",
-         f"Produced by `{s['command']}` (seed {scenario.seed}) with ccm_casadi "
+         f"Produced by `{s['command']}` ({seed}) with ccm_casadi "
          f"{v['ccm_casadi']}, Python {v['python']}, CasADi {v['casadi']}, NumPy {v['numpy']}, "
          f"CVXPY {v['cvxpy']}, Clarabel {v['clarabel']} on {v['platform']}. Every number and "
          "figure below comes from that run; `summary.json` holds them in machine-readable "
