@@ -483,14 +483,15 @@ def test_inputs_outside_the_boxes_are_flagged_and_counted(trained):
     assert np.all(np.isfinite(loop.u))
 
 
-SLOW = {"x_count = 3": "x_count = 9", "rounds = 2": "rounds = 4", "max_iter = 40": "max_iter = 400",
+SLOW = {"x_count = 3": "x_count = 14", "u_count = 2": "u_count = 3", "rounds = 2": "rounds = 4",
+        "max_iter = 40": "max_iter = 400",
         "check_points = 2000": "check_points = 20000\ncertify_factor = 1",
-        "hidden_layers = [6, 6]": "hidden_layers = [16, 16]", "steps = 25": "steps = 12"}
+        "hidden_layers = [6, 6]": "hidden_layers = [24, 24]", "steps = 25": "steps = 12"}
 
 
 #: Heavier still: one IPOPT solve lasts long enough to print its "  round 1 iter" line.
-HEAVY = {**SLOW, "x_count = 3": "x_count = 12",
-         "hidden_layers = [6, 6]": "hidden_layers = [24, 24]"}
+HEAVY = {**SLOW, "x_count = 3": "x_count = 20",
+         "hidden_layers = [6, 6]": "hidden_layers = [32, 32]"}
 
 
 def _slow_scenario(tmp_path, edits=SLOW):
