@@ -124,6 +124,10 @@ class Affine:
         """Number of noise symbols."""
         return self.G.shape[-1]
 
+    def __getitem__(self, idx):
+        """The forms of the batch entries ``idx`` (like :class:`Interval`'s indexing)."""
+        return Affine(self.c[idx], self.G[idx], self.e[idx])
+
     def radius(self) -> np.ndarray:
         """Total radius ``Σ |G_i| + e`` (rounded up; computed once per form)."""
         if self._radius is None:

@@ -226,9 +226,8 @@ class _Tangents:
 
     def take(self, idx):
         """The same bounds on the boxes ``idx`` only."""
-        cut = [Affine(v.c[idx], v.G[idx], v.e[idx]) for v in self.square]
-        lin = [Affine(v.c[idx], v.G[idx], v.e[idx]) for v in self.linear]
-        return _Tangents(cut, lin, self.m_floor, self.n, self.thetas)
+        return _Tangents([v[idx] for v in self.square], [v[idx] for v in self.linear],
+                         self.m_floor, self.n, self.thetas)
 
 
 def _total(forms: list) -> Affine:

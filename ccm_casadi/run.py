@@ -559,12 +559,8 @@ def _train_pair(run: _Run):
     weights = np.asarray(result.weights, dtype=float)
     if not np.all(np.isfinite(weights)):
         raise SolverError("training produced non-finite weights; nothing written")
-    return weights, {"rounds": [asdict(r) for r in result.rounds],
-                     "seconds": result.seconds, "points": result.points,
-                     "dropped": result.dropped, "converged": result.converged,
-                     "solver_status": result.solver_status, "settings": result.settings,
-                     "falsifier": falsifier.log,
-                     "resumed_from_checkpoint": state is not None, "reused": False}
+    return weights, dict(result.log(), falsifier=falsifier.log,
+                         resumed_from_checkpoint=state is not None, reused=False)
 
 
 def _train_seeds(run: _Run):

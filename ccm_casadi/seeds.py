@@ -15,7 +15,7 @@ seed, so the choice is deterministic.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, replace
+from dataclasses import replace
 
 import numpy as np
 
@@ -54,11 +54,8 @@ def train_candidate(model_path: str, network, settings, seed: int, starts: int =
     counter = FalsifierCounterexamples(model, network, tset.beta, tset.beta_relaxed, seed=seed)
     result = train(model, network, tset, counterexamples=counter)
     weights = np.asarray(result.weights, dtype=float)
-    out = {"seed": int(seed), "weights": weights.tolist(), "log": {
-        "rounds": [asdict(r) for r in result.rounds], "seconds": result.seconds,
-        "points": result.points, "dropped": result.dropped, "converged": result.converged,
-        "solver_status": result.solver_status, "settings": result.settings,
-        "falsifier": counter.log}}
+    out = {"seed": int(seed), "weights": weights.tolist(),
+           "log": dict(result.log(), falsifier=counter.log)}
     worst = (falsified_rates(model, network, weights, seed, starts)
              if np.all(np.isfinite(weights)) else {})
     out["falsified_nominal"] = worst.get("nominal", -np.inf)

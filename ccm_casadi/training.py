@@ -1055,6 +1055,19 @@ class TrainingResult:
         """IPOPT status of the last round."""
         return self.rounds[-1].status if self.rounds else ""
 
+    def log(self) -> dict:
+        """The training log as the run saves it (``training_log.json``), plain data.
+
+        Returns
+        -------
+        dict
+            ``rounds`` (one dict per round), ``seconds``, ``points``,
+            ``dropped``, ``converged``, ``solver_status`` and ``settings``.
+        """
+        return {"rounds": [asdict(r) for r in self.rounds], "seconds": self.seconds,
+                "points": self.points, "dropped": self.dropped, "converged": self.converged,
+                "solver_status": self.solver_status, "settings": self.settings}
+
 
 def _check_sets(model: Model, s: TrainingSettings) -> list:
     """Linearised points for the counterexample search, none on the held-out grid.

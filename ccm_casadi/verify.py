@@ -459,9 +459,8 @@ def _positive_definite(Mf, N, k) -> np.ndarray:
 
 
 def _take(F, idx):
-    """The boxes ``idx`` of a nested list of forms (zeros stay zeros)."""
-    return [[v if isinstance(v, float) else Affine(v.c[idx], v.G[idx], v.e[idx]) for v in row]
-            for row in F]
+    """The boxes ``idx`` of a nested list of forms (anything else, e.g. a zero, stays)."""
+    return [[v[idx] if isinstance(v, Affine) else v for v in row] for row in F]
 
 
 def _rate_bound(M0, S, M1, N, k, structural: bool = False, steps: int = 12):
@@ -605,10 +604,7 @@ def _forms_at_state(problem, lo, hi):
 
 def _take_lows(lows, idx):
     """The lower bounds of ``M(x)`` (entry lists, or the network's tangents) at ``idx``."""
-    if hasattr(lows, "take"):
-        return lows.take(idx)
-    return [[Affine(v.c[idx], v.G[idx], v.e[idx]) if isinstance(v, Affine) else v for v in M]
-            for M in lows]
+    return lows.take(idx) if hasattr(lows, "take") else _take(lows, idx)
 
 
 def _bound(problem, at_x, xl, skip):
