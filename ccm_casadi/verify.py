@@ -52,9 +52,15 @@ Why the bound is sound, step by step
    arithmetic of ``t PMPᵀ − PSPᵀ`` whose entries carry every rounding error
    (the congruences by Higham's ``γ_k``, :func:`ccm_casadi.interval.gamma`;
    the centre and coefficients of ``t N − C`` by ``4u`` of their
-   magnitudes). The smallest such ``t`` is found by bisection, started from
-   a Gershgorin/Weyl bound (plus a relative margin of 10⁻⁹) or, where that is
-   not finite, from a bracket above the centre's eigenvalue. The largest
+   magnitudes). For ``n = 2`` the same proof takes a closed form instead
+   of the factorisation (:func:`_pair_positive`: ``a ≥ a̲ > 0`` and
+   ``c̲ > b̄²/a̲`` for the entries' bounds prove every member ``[[a, b],
+   [b, c]]`` positive definite, as its Schur complement ``c − b²/a ≥
+   c̲ − b̄²/a̲``), at a fraction of the cost and never looser on the
+   verifier's near-diagonal families. The smallest such ``t`` is found by
+   bisection (16 steps), started from a Gershgorin/Weyl bound (plus a
+   relative margin of 10⁻⁹) or, where that is not finite, from a bracket
+   above the centre's eigenvalue. The largest
    eigenvalue's direction comes last in the factorisation, so the spread of
    the off-diagonal entries enters its pivot only at second order. The box's
    bound is ``1 − t`` (rounded down). For the learned metric the families
@@ -105,7 +111,7 @@ import numpy as np
 from .affine import Affine
 from .engine import map_chunks, share
 from .graph import GraphProgram
-from .interval import Interval, gamma, round_down, round_up
+from .interval import Interval, gamma, round_down, round_up, up_sum
 from .model import Model
 from .rates import point_rates
 
@@ -113,7 +119,7 @@ _U_ = np.finfo(float).eps / 2
 
 # Part of every cached verification's key: bump it whenever a change here (or in
 # the arithmetic it uses) can change a bound, so no report reuses an older verdict.
-VERIFIER_VERSION = 4
+VERIFIER_VERSION = 5
 
 __all__ = ["VERIFIER_VERSION", "RateProblem", "box_bounds", "VerificationResult", "verify",
            "rate_problem"]
@@ -428,6 +434,29 @@ def _ldl_positive(C, G, E) -> np.ndarray:
     return ok
 
 
+def _positivity_test(N2, NG, NE, C2, CG, CE):
+    """The test ``t ↦ (t N − C ≻ 0 for every member of both families)`` for these families.
+
+    Two by two families take the closed form of :func:`_pair_positive` (its
+    entries extracted once, for all the ``t`` of a bisection), larger ones the
+    LDLᵀ in affine arithmetic of :func:`_family_positive`.
+
+    Parameters
+    ----------
+    N2, NG, NE, C2, CG, CE : ndarray
+        Centres, generators and error radii of ``N`` and ``C``.
+
+    Returns
+    -------
+    callable
+        ``t (B,) -> bool (B,)``.
+    """
+    if N2.shape[-1] == 2:
+        pencil = _PairPencil(N2, NG, NE, C2, CG, CE)
+        return lambda t: _pair_positive(t, pencil)
+    return lambda t: _family_positive(t, N2, NG, NE, C2, CG, CE)
+
+
 def _family_positive(t, N2, NG, NE, C2, CG, CE):
     """Whether ``t N − C ≻ 0`` for every member of both affine families (per box).
 
@@ -443,6 +472,62 @@ def _family_positive(t, N2, NG, NE, C2, CG, CE):
             ta[:, None, None, None] * np.abs(NG) + np.abs(CG), axis=-1))
         err = round_up((ta[:, None, None] * NE + CE + rounding) * (1 + 4 * _U_) + 1e-300)
         return _ldl_positive(centre, gens, err)
+
+
+class _PairPencil:
+    """The entries of two 2×2 affine families ``N``, ``C`` that :func:`_pair_positive` uses.
+
+    Parameters
+    ----------
+    N2, NG, NE, C2, CG, CE : ndarray
+        Centres ``(B, 2, 2)``, generators ``(B, 2, 2, k)`` and error radii
+        ``(B, 2, 2)`` of ``N`` and ``C``.
+    """
+
+    _ENTRIES = ((0, 0), (1, 1), (1, 0))
+
+    def __init__(self, N2, NG, NE, C2, CG, CE):
+        rows, cols = [i for i, _ in self._ENTRIES], [j for _, j in self._ENTRIES]
+        self.nc, self.cc = N2[:, rows, cols], C2[:, rows, cols]          # (B, 3)
+        self.ng = np.ascontiguousarray(NG[:, rows, cols])                # (B, 3, k)
+        self.cg = np.ascontiguousarray(CG[:, rows, cols])
+        self.ne, self.ce = NE[:, rows, cols], CE[:, rows, cols]
+        # magnitudes of the terms of every coefficient, for their rounding errors
+        self.nmag = np.abs(self.nc) + np.sum(np.abs(self.ng), axis=-1)
+        self.cmag = np.abs(self.cc) + np.sum(np.abs(self.cg), axis=-1)
+
+
+def _pair_positive(t, pencil: _PairPencil) -> np.ndarray:
+    """Whether every member of the 2×2 family ``t N − C`` is positive definite (per box).
+
+    Each member ``[[a, b], [b, c]]`` has ``a ≥ a̲``, ``|b| ≤ b̄`` and ``c ≥ c̲``,
+    the bounds of the entries' forms (centre ∓ the sum of the generators'
+    magnitudes and the error radius; the entry ``(1, 0)`` encloses the
+    symmetric value ``b``). A symmetric 2×2 matrix with ``a > 0`` is
+    positive definite exactly when its Schur complement ``c − b²/a`` is
+    positive, and ``c − b²/a ≥ c̲ − b̄²/a̲`` when ``a ≥ a̲ > 0``: so
+    ``a̲ > 0`` and ``c̲ > b̄²/a̲`` prove the family positive definite. The
+    congruence makes ``b``'s centre nearly zero, so ``b̄`` is the spread and
+    the test loses only at second order, like the LDLᵀ in affine arithmetic,
+    at a fraction of its cost. Rounding: the coefficients of ``t N − C``
+    carry ``4u`` of their terms' magnitudes (twice the two roundings of each,
+    which also covers summing the magnitudes in floating point), the sums of
+    magnitudes are rounded up (:func:`ccm_casadi.interval.up_sum`), and every
+    further operation is rounded outward; NaN anywhere fails a comparison,
+    so it proves nothing.
+    """
+    with np.errstate(all="ignore"):
+        ta = np.abs(t)[:, None]
+        centre = t[:, None] * pencil.nc - pencil.cc                               # (B, 3)
+        spread = up_sum(np.abs(t[:, None, None] * pencil.ng - pencil.cg), axis=-1)
+        rounding = 4 * _U_ * (ta * pencil.nmag + pencil.cmag)
+        err = round_up((ta * pencil.ne + pencil.ce + rounding) * (1 + 4 * _U_) + 1e-300)
+        radius = round_up(spread + err)
+        a_lo = round_down(centre[:, 0] - radius[:, 0])
+        c_lo = round_down(centre[:, 1] - radius[:, 1])
+        b_up = round_up(np.abs(centre[:, 2]) + radius[:, 2])
+        schur = round_up(round_up(b_up * b_up) / a_lo)
+        return (a_lo > 0) & (c_lo > schur)
 
 
 def _positive_definite(Mf, N, k) -> np.ndarray:
@@ -463,7 +548,7 @@ def _take(F, idx):
     return [[v[idx] if isinstance(v, Affine) else v for v in row] for row in F]
 
 
-def _rate_bound(M0, S, M1, N, k, structural: bool = False, steps: int = 12):
+def _rate_bound(M0, S, M1, N, k, structural: bool = False, steps: int = 16):
     """Lower bound of ``1 − λ_max(S, M0)`` over each box, and each noise symbol's weight.
 
     With ``M0 ≻ 0`` proved on the box (LDLᵀ of its affine family), ``t`` is a
@@ -500,11 +585,12 @@ def _rate_bound(M0, S, M1, N, k, structural: bool = False, steps: int = 12):
     metrics_pd = (np.ones(N, dtype=bool) if structural
                   else _ldl_positive(N2, NG, NE) & _positive_definite(M1, N, k))
     finite &= metrics_pd
-    t_hi = np.where(_family_positive(t_hi, N2, NG, NE, C2, CG, CE) & finite, t_hi, np.inf)
+    positive = _positivity_test(N2, NG, NE, C2, CG, CE)
+    t_hi = np.where(positive(t_hi) & finite, t_hi, np.inf)
     finite &= np.isfinite(t_hi)
     for _ in range(steps):
         t = np.where(finite, 0.5 * (t_lo + t_hi), 0.0)
-        proved = _family_positive(t, N2, NG, NE, C2, CG, CE) & finite
+        proved = positive(t) & finite
         t_hi = np.where(proved, t, t_hi)
         t_lo = np.where(proved, t_lo, t)
     with np.errstate(all="ignore"):
