@@ -7,11 +7,24 @@ smooth problem
     min_{z, v}  1 − vᵀ S(z) v   s.t.  vᵀ M(z) v = 1,  z in its box,  x+(z) ∈ X,
 
 built once on the composed CasADi graph (the plant's exact Jacobians and the
-metric Function) and solved by IPOPT from several starts. Every point it
-returns is re-evaluated in floating point
-(:func:`ccm_casadi.verify.centre_rates`) and kept only if its successor lies
-in ``X``: the result is a *sampled* figure, an upper bound of the minimum,
-never a certificate.
+metric Function) and solved by IPOPT from several starts.
+
+Worst rates often sit at corners and faces of the box, where an interior-point
+method only comes near: IPOPT pushes every start inward (``bound_push``,
+``bound_frac``) and stops at a point close to, but not on, the corner, or, from
+a corner whose successor leaves ``X``, walks away to another minimum. So the
+best few points found (local minima and starts moved into the domain) are
+*polished*: the coordinates within ``snap`` (a fraction of the box's width) of
+a bound are put exactly on it and the NLP is re-solved over the others with
+those fixed (equal bounds: IPOPT makes them parameters); a fixed coordinate
+whose bound multiplier pulls inward is then released and the NLP solved again,
+and so on for a few rounds (an active-set refinement, deterministic). The
+snapped points are tried as they are, too.
+
+Every point the falsifier returns is clipped to the box, re-evaluated in
+floating point (:func:`ccm_casadi.verify.centre_rates`, the package's rate
+kernel) and kept only if its successor lies in ``X``: the result is a
+*sampled* figure, an upper bound of the minimum, never a certificate.
 """
 
 from __future__ import annotations
@@ -40,13 +53,18 @@ class FalsifierResult:
     worst_point : dict
         That point (``x``, ``u``, ``r`` and, robust, ``r_hat``).
     points : ndarray, shape (k, d)
-        Every local minimum found inside the domain, worst first.
+        Every local minimum found inside the domain, worst first (each in the
+        box, with its successor in ``X``).
     rates : ndarray, shape (k,)
         Their rates.
     starts : int
         Number of starts.
     seconds : float
-        Wall time.
+        Wall time (the polish included).
+    polished : int
+        Points polished (snapped to their active bounds and re-solved).
+    polish_seconds : float
+        Wall time of the polish alone.
     """
 
     worst_rate: float
@@ -55,10 +73,21 @@ class FalsifierResult:
     rates: np.ndarray
     starts: int
     seconds: float
+    polished: int = 0
+    polish_seconds: float = 0.0
 
 
 class Falsifier:
     """Multi-start IPOPT search for the worst rate (built once, re-solved per start).
+
+    After the starts, the best ``polish`` distinct local minima and the best
+    ``polish`` distinct starts moved into the domain are polished (see the
+    module docstring): near-active coordinates put exactly on their bounds and
+    the NLP re-solved over the others, by a second IPOPT instance whose start
+    is not pushed off the bounds (``bound_push = bound_frac = 1e-9``). Both
+    instances keep ``bound_relax_factor = 0``, so IPOPT never steps outside
+    the box; every point is still clipped to it and its successor moved into
+    ``X`` before its rate is evaluated.
 
     Parameters
     ----------
@@ -73,12 +102,25 @@ class Falsifier:
     network : MetricNetwork, optional
         Search the pair of this network; its weights are a parameter of the
         NLP, given to :meth:`search` (training re-solves it every round).
+    polish : int
+        How many of the best distinct points found are polished (0: none).
+    snap : float
+        A coordinate within ``snap`` times its box width of a bound counts as
+        on it (snapped and fixed there while polishing).
+    polish_rounds : int
+        Fix / re-solve / release rounds per polished point.
     """
 
     def __init__(self, model: Model, metric: ca.Function | None = None, robust: bool = False,
-                 max_iter: int = 150, network=None):
+                 max_iter: int = 150, network=None, polish: int = 8, snap: float = 1e-2,
+                 polish_rounds: int = 4):
         self.model, self.robust = model, bool(robust)
         self.network, self.weights = network, None
+        self.polish, self.snap = int(polish), float(snap)
+        self.polish_rounds = int(polish_rounds)
+        if self.polish < 0 or self.polish_rounds < 0 or not 0 <= self.snap < 0.5:
+            raise ValueError(f"polish and polish_rounds must be ≥ 0 and 0 ≤ snap < 0.5, got "
+                             f"{polish}, {polish_rounds}, {snap}")
         n, m, l = model.n, model.m, model.l
         z = ca.SX.sym("z", n + m + l + (l if robust else 0))
         v = ca.SX.sym("v", n)
@@ -97,9 +139,15 @@ class Falsifier:
         S = ca.mtimes([Phi.T, M1, Phi])
         nlp = {"x": ca.vertcat(z, v), "p": theta, "f": 1 - ca.bilin(S, v, v),
                "g": ca.vertcat(ca.bilin(M0, v, v) - 1, xn)}
+        # bound_relax_factor 0: IPOPT never relaxes the box, so its iterates stay inside it
         opts = ipopt_options(tol=1e-9, max_iter=int(max_iter),
                              extra={"bound_relax_factor": 0.0})
         self.solver = ca.nlpsol("falsifier", "ipopt", nlp, opts)
+        # the polish starts on (or next to) the active bounds: pushing its start inward by
+        # IPOPT's default 1 % of the width would undo the snap of the free coordinates
+        polish_opts = ipopt_options(tol=1e-10, max_iter=int(max_iter), extra={
+            "bound_relax_factor": 0.0, "bound_push": 1e-9, "bound_frac": 1e-9})
+        self.polisher = ca.nlpsol("falsifier_polish", "ipopt", nlp, polish_opts)
         parts = [model.state_box, model.input_box, model.parameter_box]
         if robust:
             parts.append(model.parameter_box)
@@ -149,6 +197,8 @@ class Falsifier:
         z = np.clip(z, self.box[:, 0], self.box[:, 1])
         x, u, r = z[:n], z[n:n + m], z[n + m:n + m + l]
         xn, _, B = (np.array(a) for a in self.model.linearisation(x, u, r))
+        if not (np.all(np.isfinite(xn)) and np.all(np.isfinite(B))):
+            return z
         X = self.model.state_box
         span = X[:, 1] - X[:, 0]
         target = np.clip(xn.ravel(), X[:, 0] + 1e-12 * span, X[:, 1] - 1e-12 * span)
@@ -157,14 +207,115 @@ class Falsifier:
         z[n:n + m] = np.clip(u + du, self.model.input_box[:, 0], self.model.input_box[:, 1])
         return z
 
+    def _solve(self, solver, z0, p, fixed=None):
+        """One IPOPT solve from ``z0`` (``fixed`` coordinates held at their values in ``z0``).
+
+        Returns the minimiser moved into the domain and its bound multipliers
+        (CasADi's sign: negative pulls below a lower bound, positive above an
+        upper one), or None when IPOPT returned something not finite.
+        """
+        d, n = self.box.shape[0], self.model.n
+        lbx = np.concatenate([self.box[:, 0], np.full(n, -np.inf)])
+        ubx = np.concatenate([self.box[:, 1], np.full(n, np.inf)])
+        if fixed is not None:    # equal bounds: IPOPT treats these as parameters
+            lbx[:d][fixed] = ubx[:d][fixed] = z0[fixed]
+        w0 = np.concatenate([z0, self._start_direction(z0)])
+        sol = solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
+        w, lam = np.array(sol["x"]).ravel()[:d], np.array(sol["lam_x"]).ravel()[:d]
+        if not (np.all(np.isfinite(w)) and np.all(np.isfinite(lam))):
+            return None
+        return self._into_domain(w), lam
+
+    def _polish_point(self, z, p) -> list:
+        """Snap one point's near-active coordinates to their bounds and re-solve, a few rounds.
+
+        Each round fixes the coordinates within ``snap`` of a bound (exactly on
+        it), tries that snapped point, re-solves the NLP over the other
+        coordinates, and releases the fixed coordinates whose multiplier pulls
+        into the box (they are never fixed again). It stops when a round fixes
+        and releases nothing new (at once when nothing is near a bound).
+
+        Parameters
+        ----------
+        z : ndarray, shape (d,)
+            The point, in the box.
+        p : ndarray
+            The NLP's parameter (the network's weights).
+
+        Returns
+        -------
+        list of ndarray
+            Every point tried, in order (snapped points and re-solved minima).
+        """
+        lo, hi = self.box[:, 0], self.box[:, 1]
+        near = self.snap * (hi - lo)
+        fixed, released = np.zeros(z.size, bool), np.zeros(z.size, bool)
+        target = z.copy()
+        tried, changed = [], False
+        for _ in range(self.polish_rounds):
+            at_lo = ~fixed & ~released & (z - lo <= near)
+            at_hi = ~fixed & ~released & ~at_lo & (hi - z <= near)
+            target = np.where(at_lo, lo, np.where(at_hi, hi, target))
+            fixed |= at_lo | at_hi
+            if not (changed or at_lo.any() or at_hi.any()):
+                break
+            z = np.where(fixed, target, z)
+            if at_lo.any() or at_hi.any():
+                tried.append(z)
+            out = self._solve(self.polisher, z, p, fixed)
+            if out is None:
+                break
+            z, lam = out
+            tried.append(z)
+            pull = fixed & np.where(target == lo, lam > 1e-8, lam < -1e-8)
+            fixed &= ~pull
+            released |= pull
+            changed = bool(pull.any())
+        return tried
+
+    def _polish(self, groups, p):
+        """Polish the best ``polish`` distinct points of each group (finite rates, worst first).
+
+        Parameters
+        ----------
+        groups : list of (ndarray, ndarray)
+            ``(points, rates)``: the local minima, and the starts moved into the
+            domain (a start at a corner is often worse than the local minima
+            but next to the worst one, which IPOPT started there does not reach).
+        p : ndarray
+            The NLP's parameter (the network's weights).
+
+        Returns
+        -------
+        ndarray, shape (k, d)
+            Every point tried.
+        int
+            Points polished.
+        """
+        lo, span = self.box[:, 0], self.box[:, 1] - self.box[:, 0]
+        span = np.where(span > 0, span, 1.0)
+        chosen, keys = [], set()
+        for pts, rates in groups:
+            count = 0
+            for i in np.argsort(np.where(np.isfinite(rates), rates, np.inf), kind="stable"):
+                if count >= self.polish or not np.isfinite(rates[i]):
+                    break
+                key = tuple(np.round((pts[i] - lo) / span, 6))
+                if key not in keys:
+                    keys.add(key)
+                    chosen.append(pts[i])
+                    count += 1
+        tried = [q for z in chosen for q in self._polish_point(z, p)]
+        return np.array(tried).reshape(-1, self.box.shape[0]), len(chosen)
+
     def search(self, starts: np.ndarray, problem: RateProblem | None = None,
                weights=None) -> FalsifierResult:
-        """Run IPOPT from each start and keep the local minima inside the domain.
+        """Run IPOPT from each start, polish the best points and keep those inside the domain.
 
         Parameters
         ----------
         starts : ndarray, shape (k, d)
-            Start points ``z``.
+            Start points ``z`` (the box vertices are added).
         problem : RateProblem, optional
             Used to re-evaluate the rates in floating point (built if None).
         weights : array_like, optional
@@ -173,6 +324,9 @@ class Falsifier:
         Returns
         -------
         FalsifierResult
+            Every point returned lies in the box and has its successor in
+            ``X``; its rate is the floating-point one of
+            :func:`ccm_casadi.verify.centre_rates`.
         """
         from .verify import rate_problem
 
@@ -186,24 +340,30 @@ class Falsifier:
             self._metric = self.network.casadi_function(p)
         problem = problem or rate_problem(self.model, self._metric, self.robust,
                                           network=self.network, weights=weights)
-        starts = np.clip(np.atleast_2d(np.asarray(starts, float)), self.box[:, 0], self.box[:, 1])
-        found = []
-        d = self.box.shape[0]
-        lbx = np.concatenate([self.box[:, 0], -np.inf * np.ones(self.model.n)])
-        ubx = np.concatenate([self.box[:, 1], np.inf * np.ones(self.model.n)])
-        for z0 in starts:
-            w0 = np.concatenate([z0, self._start_direction(z0)])
-            sol = self.solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
-            found.append(self._into_domain(np.array(sol["x"]).ravel()[:d]))
-        pts = np.array(found + list(starts))
+        starts = np.clip(starts, self.box[:, 0], self.box[:, 1])
+        found = [out[0] for out in (self._solve(self.solver, z0, p) for z0 in starts)
+                 if out is not None]
+        # the starts too, moved into the domain (a corner whose successor leaves X is often
+        # next to the minimum, which IPOPT started there does not reach)
+        pts = np.array(found + [self._into_domain(z0) for z0 in starts])
         rates = centre_rates(problem, pts)
-        ok = np.isfinite(rates)
+        t1 = time.perf_counter()
+        k = len(found)
+        more, polished = (self._polish([(pts[:k], rates[:k]), (pts[k:], rates[k:])], p)
+                          if self.polish > 0 else (pts[:0], 0))
+        if more.size:
+            rates = np.concatenate([rates, centre_rates(problem, more)])
+            pts = np.vstack([pts, more])
+        polish_seconds = time.perf_counter() - t1
+        inside = np.all((pts >= self.box[:, 0]) & (pts <= self.box[:, 1]), axis=1)
+        ok = np.isfinite(rates) & inside
         pts, rates = pts[ok], rates[ok]
         order = np.argsort(rates, kind="stable")
         pts, rates = pts[order], rates[order]
         worst = float(rates[0]) if rates.size else float("inf")
         return FalsifierResult(worst, _point_dict(problem, pts[0]) if rates.size else {}, pts,
-                               rates, int(starts.shape[0]), time.perf_counter() - t0)
+                               rates, int(starts.shape[0]), time.perf_counter() - t0,
+                               polished, polish_seconds)
 
 
 class FalsifierCounterexamples:
