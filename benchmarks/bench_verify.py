@@ -4,16 +4,18 @@ Run from the repository root::
 
     python benchmarks/bench_verify.py reports/paper_example [--workers 2] [--scheduler ADDR]
 
-It loads the pair saved in the report folder (``weights.npz``), finds the
-worst rate ``β*`` with the falsifier, then runs one best-first branch and bound
-per domain (nominal, and robust with ``--robust``) until it proves
-``β* − tol`` or spends its budget. Best first splits only boxes whose bound is
-the lowest, so the moment the proved bound first reaches ``β* − δ`` is what a
-search for that target alone costs: the table gives, for decreasing ``δ``, the
-boxes and seconds at which each level was first proved (read off the run's
-history), and the boxes per second. It writes ``bench_verify.md`` and
-``bench_verify.json`` into ``reports/benchmarks/NAME/``, all measured in this
-run.
+It loads the pair saved in the report folder (``weights.npz``) and the
+scenario of the same name, finds the worst rate ``β*`` with the falsifier
+started as the run starts it (:func:`_run_starts`: the run's random starts
+plus the held-out grid's lowest points), then runs one best-first branch and
+bound per domain (nominal, and robust with ``--robust``), with the run's batch
+and chunk sizes, until it proves ``β* − tol`` or spends its budget. Best
+first splits only boxes whose bound is the lowest, so the moment the proved
+bound first reaches ``β* − δ`` is what a search for that target alone costs:
+the table gives, for decreasing ``δ``, the boxes and seconds at which each
+level was first proved (read off the run's history), and the boxes per
+second. It writes ``bench_verify.md`` and ``bench_verify.json`` into
+``reports/benchmarks/NAME/``, all measured in this run.
 """
 
 from __future__ import annotations
@@ -29,30 +31,66 @@ from pathlib import Path
 import numpy as np
 
 from ccm_casadi import storage
+from ccm_casadi.certificate import certify, robust_rate
+from ccm_casadi.continuous_certificate import VerificationSettings
 from ccm_casadi.engine import dask_client
 from ccm_casadi.falsify import Falsifier
-from ccm_casadi.model import load_model
 from ccm_casadi.network import MetricNetwork
+from ccm_casadi.run import heldout_counts, training_settings
+from ccm_casadi.scenario import load_scenario, resolve_scenario
 from ccm_casadi.verify import rate_problem, verify
 
 
 def _pair(folder: Path):
+    """The scenario named like the report folder, its network and the saved weights."""
+    scenario = load_scenario(resolve_scenario(folder.name))
     with np.load(folder / "weights.npz", allow_pickle=False) as z:
         weights = np.array(z["weights"])
         sizes = [int(v) for v in z["sizes"]]
         m_floor = float(z["m_floor"])
-    model = load_model(Path(__file__).resolve().parents[1] / "problems" / "cstr.py")
-    network = MetricNetwork.for_model(model, hidden_layers=sizes[1:-1], m_floor=m_floor)
-    return model, network, weights
+    network = MetricNetwork.for_model(scenario.model, hidden_layers=sizes[1:-1],
+                                      m_floor=m_floor)
+    return scenario, network, weights
 
 
-def _run(problem, model, metric, deltas, robust, client, budget, tol):
+def _run_starts(scenario, network, weights) -> dict:
+    """The extra falsifier starts the run gives ``certify_continuous`` (per domain).
+
+    As in ``ccm_casadi.run`` (``_certificate_stage`` and ``_verification_stage``):
+    the 16 lowest points of the held-out grid, failing or not, for the nominal
+    domain, and the robust grid's worst point for the robust one.
+    """
+    model = scenario.model
+    counts, robust_counts = heldout_counts(model, training_settings(scenario).resolved(model),
+                                           int(scenario.training.get("certify_factor", 3)))
+    batch = network.batch(weights)
+    cert = certify(batch, model, scenario.beta, counts["x"], counts["u"], counts["r"])
+    nominal = cert.points_xur[np.argsort(cert.rates, kind="stable")[:16]]
+    rw = robust_rate(batch, model, robust_counts["x"], robust_counts["u"],
+                     robust_counts["r"]).worst_point
+    robust = (np.concatenate([rw["x"], rw["u"], rw["r"], rw["r_hat"]])[None] if rw else None)
+    return {False: nominal, True: robust}
+
+
+def _falsify(problem, model, metric, settings, starts):
+    """The worst rate found from the run's starts: ``settings.falsifier_starts`` random
+    points (seeded as ``continuous_certificate`` seeds them) and ``starts``."""
     D = problem.domain_box
-    starts = np.random.default_rng(0).uniform(D[:, 0], D[:, 1], (64, D.shape[0]))
-    found = Falsifier(model, metric, robust=robust).search(starts, problem)
+    rng = np.random.default_rng(settings.seed + (1 if problem.robust else 0))
+    seeds = [rng.uniform(D[:, 0], D[:, 1], (settings.falsifier_starts, D.shape[0]))]
+    if starts is not None and len(starts):
+        seeds.append(np.atleast_2d(np.asarray(starts, float))[:, :D.shape[0]])
+    return Falsifier(model, metric, robust=problem.robust).search(np.vstack(seeds), problem)
+
+
+def _run(problem, model, metric, deltas, client, settings, starts):
+    robust = problem.robust
+    found = _falsify(problem, model, metric, settings, starts)
     worst = found.worst_rate
+    budget = settings.robust_max_boxes if robust else settings.max_boxes
     t0 = time.perf_counter()
-    res = verify(problem, tol=tol, max_boxes=budget, client=client,
+    res = verify(problem, tol=settings.tol, max_boxes=budget, batch=settings.batch,
+                 chunk=settings.chunk, client=client,
                  upper=(worst, found.points[0]) if found.rates.size else None)
     seconds = time.perf_counter() - t0
     rows = []
@@ -60,7 +98,8 @@ def _run(problem, model, metric, deltas, robust, client, budget, tol):
         level = res.falsified_worst - delta
         first = next((h for h in res.history if h["verified_beta"] >= level), None)
         rows.append({"domain": "robust" if robust else "nominal",
-                     "falsified_worst": res.falsified_worst, "delta": delta, "level": level,
+                     "falsifier_worst": worst, "falsified_worst": res.falsified_worst,
+                     "delta": delta, "level": level,
                      "proved": first is not None,
                      "boxes": first["boxes"] if first else None,
                      "seconds": first["seconds"] if first else None,
@@ -82,21 +121,30 @@ def main(argv=None) -> int:
     ap.add_argument("--deltas", default="0.1,0.05,0.02,0.01,0.005")
     ap.add_argument("--tol", type=float, default=0.005)
     args = ap.parse_args(argv)
-    model, network, weights = _pair(args.folder)
+    scenario, network, weights = _pair(args.folder)
+    model = scenario.model
     metric = network.casadi_function(weights)
     deltas = [float(v) for v in args.deltas.split(",")]
+    # the run's verification settings (seed, falsifier starts, batch, chunk), this budget
+    settings = VerificationSettings(**dict(dict(seed=scenario.seed, **scenario.verification),
+                                           tol=args.tol, max_boxes=args.budget,
+                                           robust_max_boxes=args.budget))
+    starts = _run_starts(scenario, network, weights)
     rows = []
     t0 = time.perf_counter()
     with dask_client(args.scheduler, args.workers) as client:
         workers = len(client.scheduler_info()["workers"])
         for robust in ([False, True] if args.robust else [False]):
             problem = rate_problem(model, metric, robust=robust, network=network, weights=weights)
-            rows += _run(problem, model, metric, deltas, robust, client, args.budget, args.tol)
+            rows += _run(problem, model, metric, deltas, client, settings, starts[robust])
     lines = [f"# Verifier benchmark ({args.folder.name})", "",
              f"Command: `python {' '.join(sys.argv)}`; {workers} Dask workers on "
              f"{platform.platform()} ({os.cpu_count()} cores); "
              f"total {time.perf_counter() - t0:.0f} s."
-             " One branch and bound per domain, stopped at the falsifier's worst rate minus "
+             " One branch and bound per domain (batch "
+             f"{settings.batch}, chunk {settings.chunk}, as the run), the falsifier started "
+             "from the run's start set (its random starts and the held-out grid's 16 lowest "
+             "points), stopped at the worst rate seen minus "
              f"tol = {args.tol} or at {args.budget} boxes; a level β* − δ is listed with the "
              "boxes and seconds at which the proved bound first reached it (— : not within the "
              "budget).", "",
@@ -109,7 +157,8 @@ def main(argv=None) -> int:
     for dom in dict.fromkeys(r["domain"] for r in rows):
         r = next(v for v in rows if v["domain"] == dom)
         lines.append(f"\n{dom}: {r['run_boxes']} boxes in {r['run_seconds']:.0f} s, proved "
-                     f"β ≥ {r['run_verified_beta']:.4f} (stopped: {r['stopped']}).")
+                     f"β ≥ {r['run_verified_beta']:.4f} (stopped: {r['stopped']}); the "
+                     f"falsifier's worst rate {r['falsifier_worst']:.4f}.")
     # beside, not inside, the run's report folder (that one holds only what the run writes)
     out = Path(__file__).resolve().parents[1] / "reports" / "benchmarks" / args.folder.name
     out.mkdir(parents=True, exist_ok=True)

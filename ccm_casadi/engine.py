@@ -14,7 +14,17 @@ import os
 
 import numpy as np
 
-__all__ = ["dask_client", "share", "map_chunks"]
+__all__ = ["dask_client", "share", "map_chunks", "WORKER_MALLOC"]
+
+# glibc's allocator in the local cluster's workers. Dask's default sets only
+# MALLOC_TRIM_THRESHOLD_ = 64 KiB, and setting it switches glibc's adaptive mmap
+# threshold off: every array above 128 KiB is then mapped and unmapped afresh, and
+# its pages faulted in again. The verifier's temporaries are megabytes (a chunk's
+# forms), so its workers spent as much time in the kernel as in numpy (on the paper
+# pair 711 µs per box instead of 372 in one process); with large arrays kept on the
+# heap (32 MiB, glibc's largest mmap threshold) and not trimmed below 256 MiB they
+# run as fast as one process. Memory is reused, not returned, between chunks.
+WORKER_MALLOC = {"MALLOC_MMAP_THRESHOLD_": 32 * 2 ** 20, "MALLOC_TRIM_THRESHOLD_": 256 * 2 ** 20}
 
 
 @contextlib.contextmanager
@@ -42,9 +52,13 @@ def dask_client(scheduler: str | None = None, workers: int | None = None):
         finally:
             client.close()
         return
+    import dask
+
     n = workers or os.cpu_count() or 1
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                           dashboard_address=":0", silence_logs=40)
+    environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}), **WORKER_MALLOC)
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                               dashboard_address=":0", silence_logs=40)
     with cluster, Client(cluster) as client:
         yield client
 
