@@ -397,11 +397,13 @@ def _transform_forms(P, C, G, E):
     """``P (C + Σ ε_i G_i ± E) Pᵀ`` as an affine matrix ``(C2, G2, E2)``, rounding included."""
     Pt = np.swapaxes(P, 1, 2)
     absP, absPt = np.abs(P), np.abs(Pt)
-    n = P.shape[-1]
-    Gk = np.moveaxis(G, 3, 1)                                 # (N, k, n, n)
+    B, n, k = G.shape[0], P.shape[-1], G.shape[-1]
     C2 = P @ C @ Pt
-    G2 = np.moveaxis(P[:, None] @ Gk @ Pt[:, None], 1, 3)     # (N, n, n, k)
-    mags = absP @ (np.abs(C) + np.sum(np.abs(Gk), axis=1)) @ absPt
+    # (P G_i) Pᵀ for all i at once: two batched products of n × n by n × (n k) matrices
+    # (the same sums, in the same order, as one product per symbol)
+    T = (P @ G.reshape(B, n, n * k)).reshape(B, n, n, k)              # T[a, b] = Σ P[a, c] G[c, b]
+    G2 = np.swapaxes((P @ np.swapaxes(T, 1, 2).reshape(B, n, n * k)).reshape(B, n, n, k), 1, 2)
+    mags = absP @ (np.abs(C) + np.sum(np.abs(G), axis=-1)) @ absPt
     E2 = round_up((absP @ E @ absPt + gamma(2 * n + 2) * mags) * (1 + 4 * gamma(n)))
     return C2, G2, E2
 
