@@ -180,7 +180,9 @@ class Affine:
         """
         s = np.asarray(s, float)
         c, G = s * self.c, (s * self.G if s.ndim == 0 else s[..., None] * self.G)
-        scale = np.abs(c) + _sum(np.abs(G))
+        # Σ |fl(s G_i)| ≤ (1 + u) |s| Σ |G_i| ≤ (1 + u) |s| R with R ≥ Σ |G_i| the (cached)
+        # radius; the factor (1 + 4u) also covers rounding |s| R itself
+        scale = np.abs(c) + np.abs(s) * self.radius() * (1 + 4 * _U)
         return self._rounded(c, G, round_up(np.abs(s) * self.e), scale)
 
     def shift(self, s: float):

@@ -20,7 +20,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from .affine import Affine
-from .interval import gamma, round_up
+from .interval import gamma, round_down, round_up
+
+_TINY = np.finfo(float).smallest_subnormal
 
 __all__ = ["NetworkProgram"]
 
@@ -160,28 +162,30 @@ class NetworkProgram:
         ``(2θ − θ²) L_c L_cᵀ + θ (L_c ΔLᵀ + ΔL L_cᵀ)``, linear in ``ΔL``;
         ``θ = 1`` is the tangent at the centre, ``θ = 0`` is ``M ⪰ m I``.
         Above: ``L Lᵀ = L_c L_cᵀ + L_c ΔLᵀ + ΔL L_cᵀ + ΔL ΔLᵀ`` with
-        ``ΔL ΔLᵀ ⪯ ‖ΔL‖²_F I ⪯ σ² I``, ``σ² ≥ Σ R(ΔL_iq)²``, rounded up.
+        ``ΔL ΔLᵀ ⪯ ‖ΔL‖₂² I ⪯ σ² I`` (:func:`_square_norm_bound`).
         Unlike the entrywise product, the quadratic remainder never lowers
         ``M``: where ``L ≈ 0`` (``M`` at its floor ``m I``) this keeps the
-        bound tight.
+        bound tight. The centre products ``L_c L_cᵀ`` are point dot products
+        (their rounding, ``γ`` of the terms' magnitudes, becomes the error
+        radius) and ``L_c ΔLᵀ`` are scaled forms (:meth:`Affine.scale`), so no
+        product of two forms is needed.
         """
         n = self.n
         if any(not 0.0 <= t <= 1.0 or t * 256.0 != int(t * 256.0) for t in thetas):
             raise ValueError("each θ must be a multiple of 1/256 in [0, 1] (so 2θ − θ² is exact)")
         L, K = self._factor(h)
-        P = [[0.0 if isinstance(v, float) else Affine(v.c, np.zeros_like(v.G), np.zeros_like(v.e))
-              for v in row] for row in L]
         D = [[0.0 if isinstance(v, float) else Affine(np.zeros_like(v.c), v.G, v.e)
               for v in row] for row in L]
-        radii = [D[i][q].radius() for i in range(n) for q in range(i + 1)]
-        sigma2 = round_up(sum(round_up(R * R) for R in radii) * (1 + gamma(len(radii) + 1)))
+        sigma2 = _square_norm_bound([[D[i][q].radius() if q <= i else 0.0 for q in range(n)]
+                                     for i in range(n)])
         square, linear = [], []
         for j in range(n):          # column-major
             for i in range(n):
-                terms = [(P[i][q] * P[j][q], P[i][q] * D[j][q] + D[i][q] * P[j][q])
-                         for q in range(min(i, j) + 1)]
-                square.append(_total([t[0] for t in terms]))
-                linear.append(_total([t[1] for t in terms]))
+                qs = range(min(i, j) + 1)
+                square.append(_point_dot([L[i][q].c for q in qs], [L[j][q].c for q in qs],
+                                         h.G.shape[-1]))
+                linear.append(_total([D[j][q].scale(L[i][q].c) + D[i][q].scale(L[j][q].c)
+                                      for q in qs]))
         up = [(sq + li).shift(self.m_floor).shift(sigma2) if e % (n + 1) == 0 else sq + li
               for e, (sq, li) in enumerate(zip(square, linear, strict=True))]
         return _Tangents(square, linear, self.m_floor, n, tuple(thetas)), up, K
@@ -228,6 +232,42 @@ class _Tangents:
         """The same bounds on the boxes ``idx`` only."""
         return _Tangents([v[idx] for v in self.square], [v[idx] for v in self.linear],
                          self.m_floor, self.n, self.thetas)
+
+
+def _point_dot(a: list, b: list, k: int) -> Affine:
+    """``Σ_q a_q b_q`` of point arrays as a form without noise symbols (rounding in its error).
+
+    The computed sum differs from the exact one by at most ``γ_{q+1} Σ |a_q b_q|``
+    (Higham, Thm 3.1), which is the form's error radius, rounded up.
+    """
+    c = sum(x * y for x, y in zip(a, b, strict=True))
+    mags = sum(np.abs(x * y) for x, y in zip(a, b, strict=True))
+    e = round_up(gamma(len(a) + 1) * mags + _TINY)
+    return Affine(c, np.zeros(c.shape + (k,)), e)
+
+
+def _square_norm_bound(R: list) -> np.ndarray:
+    """``σ²`` with ``A Aᵀ ⪯ σ² I`` for every ``A`` with ``|A_iq| ≤ R_iq`` (rounded up).
+
+    ``λ_max(A Aᵀ) = ‖A‖₂² ≤ ‖R‖₂²`` (the spectral norm is monotone on
+    non-negative matrices, and ``‖A‖₂ ≤ ‖ |A| ‖₂``). For ``n = 2`` that is the
+    largest eigenvalue of ``R Rᵀ`` in closed form, ``(τ + √(τ² − 4δ²))/2``
+    with ``τ = ‖R‖²_F`` and ``δ = det R = R₀₀ R₁₁`` (``R`` lower triangular;
+    rounded so the value only grows: ``τ`` up, ``δ`` down, as it increases
+    with ``τ`` and decreases with ``δ``), never above the Frobenius bound
+    ``τ``, which is used otherwise.
+    """
+    n = len(R)
+    terms = [round_up(R[i][q] * R[i][q]) for i in range(n) for q in range(n)
+             if not (isinstance(R[i][q], float) and R[i][q] == 0.0)]
+    tau = round_up(sum(terms) * (1 + gamma(len(terms) + 1)) + _TINY)
+    if n != 2 or not (isinstance(R[0][1], float) and R[0][1] == 0.0):
+        return tau
+    det_lo = round_down(R[0][0] * R[1][1])            # R lower triangular: det R = R₀₀ R₁₁
+    disc = np.maximum(round_up(round_up(tau * tau) - round_down(4.0 * round_down(det_lo * det_lo))),
+                      0.0)
+    lam = round_up(0.5 * round_up(tau + round_up(np.sqrt(disc))))
+    return np.minimum(lam, tau)
 
 
 def _total(forms: list) -> Affine:

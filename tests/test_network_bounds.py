@@ -107,3 +107,24 @@ def test_box_on_the_face_keeps_the_correlation_of_the_coordinates_inside():
         assert np.isfinite(rates).sum() > 100
         sampled = np.nanmin(rates)
         assert sampled - h <= out["lower"][0] <= sampled
+
+
+def test_square_norm_bound_covers_every_matrix_within_the_radii():
+    from ccm_casadi.network_bounds import _square_norm_bound
+
+    rng = np.random.default_rng(7)
+    B = 2000
+    R = [[rng.uniform(0, 1, B), 0.0], [rng.uniform(0, 1, B), rng.uniform(0, 1, B)]]
+    sigma2 = _square_norm_bound(R)
+    frob = R[0][0] ** 2 + R[1][0] ** 2 + R[1][1] ** 2
+    assert np.all(sigma2 <= frob * (1 + 1e-12))
+    for _ in range(20):   # the corners |A| = R hold the maximum; random signs and inner points
+        s = rng.choice([-1.0, 1.0], (3, B)) * rng.uniform(0.5, 1.0, (3, B)) ** 0.1
+        A = np.zeros((B, 2, 2))
+        A[:, 0, 0], A[:, 1, 0], A[:, 1, 1] = s[0] * R[0][0], s[1] * R[1][0], s[2] * R[1][1]
+        lam = np.linalg.eigvalsh(A @ np.swapaxes(A, 1, 2))[:, -1]
+        assert np.all(lam <= sigma2)
+    # known answer: R = r I gives ‖R‖₂² = r², half the Frobenius bound (the root of a
+    # vanishing discriminant is rounded up to about √u of τ)
+    r = np.array([0.3])
+    assert _square_norm_bound([[r, 0.0], [np.zeros(1), r]])[0] == pytest.approx(0.09, rel=1e-6)
