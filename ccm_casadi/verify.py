@@ -1000,9 +1000,19 @@ class _State:
         return target if target is not None else self.upper - tol
 
     def pick(self, goal, count):
-        order = np.argsort(self.frontier_lb, kind="stable")
-        below = order[self.frontier_lb[order] < goal]
-        return below[:count]
+        """The ``count`` lowest boxes below ``goal``, lowest first (ties by index).
+
+        The same boxes in the same order as a stable sort of the whole
+        frontier, found by a partition (linear, not ``n log n``: the
+        frontier grows to millions of boxes, and the workers wait meanwhile).
+        """
+        lb = self.frontier_lb
+        cand = np.flatnonzero(lb < goal)
+        if cand.size > count:
+            kth = np.partition(lb[cand], count - 1)[count - 1]
+            ties = cand[lb[cand] == kth][:count - int(np.sum(lb[cand] < kth))]
+            cand = np.concatenate([cand[lb[cand] < kth], ties])
+        return cand[np.lexsort((cand, lb[cand]))]
 
     def replace(self, pick, lo, hi, res):
         # a half of a box lies in the box, so the box's bound holds for it too (_bisect
