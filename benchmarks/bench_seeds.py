@@ -77,16 +77,19 @@ FACE_TOL = 1e-6
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
-def _design(scenario_path: str, seed: int):
+def _design(scenario_path: str, seed: int, hessian: str | None = None):
     """``(scenario, training settings, network)`` of the single-seed design ``design.seed = seed``.
 
     Candidate seeds (``[design] seeds``) are dropped: the design key is then the
     one a scenario with ``seed = seed`` alone has (the pair each candidate is).
+    ``hessian`` (``TrainingSettings.hessian``) replaces the scenario's, if given.
     """
     scenario = load_scenario(Path(scenario_path))
     extra = {"seeds": []} if hasattr(scenario, "seeds") else {}
     scenario = replace(scenario, seed=int(seed), **extra)
     tset = training_settings(scenario)
+    if hessian is not None:
+        tset = replace(tset, hessian=hessian)
     network = MetricNetwork.for_model(scenario.model, scenario.hidden_layers, scenario.m_floor)
     return scenario, tset, network
 
@@ -340,7 +343,8 @@ def judge(scenario, tset, network, weights, starts: int, samples: int = 200_000)
     return out
 
 
-def train_seed(scenario_path: str, seed: int, starts: int, samples: int = 200_000) -> dict:
+def train_seed(scenario_path: str, seed: int, starts: int, samples: int = 200_000,
+               hessian: str | None = None) -> dict:
     """The Dask task: train one seed's pair as ``run --retrain`` does, then judge it.
 
     The training is :func:`ccm_casadi.seeds.train_candidate`, the task
@@ -360,6 +364,8 @@ def train_seed(scenario_path: str, seed: int, starts: int, samples: int = 200_00
         Random falsifier starts per domain.
     samples : int
         Uniform (and as many face) sample points per domain (:func:`sample_domain`).
+    hessian : str, optional
+        IPOPT's Hessian (``TrainingSettings.hessian``; default: the scenario's).
 
     Returns
     -------
@@ -369,7 +375,7 @@ def train_seed(scenario_path: str, seed: int, starts: int, samples: int = 200_00
     from ccm_casadi.seeds import train_candidate
 
     t_task = time.perf_counter()
-    scenario, tset, network = _design(scenario_path, seed)
+    scenario, tset, network = _design(scenario_path, seed, hessian)
     t0 = time.perf_counter()
     cand = train_candidate(str(scenario.model_path), network, tset, int(seed), starts=starts)
     log = cand["log"]
@@ -504,7 +510,8 @@ def markdown(doc: dict) -> str:
     verified = any("verified" in r for r in runs)
     lines = [f"# Seed study: {doc['scenario']}", "",
              f"Command: `{doc['command']}`  ",
-             f"Seeds {doc['seed_list']}; {doc['workers']} Dask worker(s) "
+             f"Seeds {doc['seed_list']}; IPOPT Hessian in training: "
+             f"{doc.get('hessian', 'gauss-newton')}; {doc['workers']} Dask worker(s) "
              f"({doc['cluster']}); ccm_casadi {doc['versions']['ccm_casadi']}, casadi "
              f"{doc['versions']['casadi']}, numpy {doc['versions']['numpy']}, dask "
              f"{doc['versions']['dask']}; {doc['machine']['platform']}, "
@@ -750,6 +757,9 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=float, default=3600.0,
                     help="seconds to wait for the training tasks in all")
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--hessian", default=None, choices=("gauss-newton", "limited-memory"),
+                    help="IPOPT's Hessian in training (default: the scenario's); results "
+                         "go to seed_study_HESSIAN.md/json")
     ap.add_argument("--no-committed", action="store_true",
                     help="do not judge the committed pair of the same design")
     args = ap.parse_args(argv)
@@ -774,12 +784,12 @@ def main(argv=None) -> int:
     with dask_client(args.scheduler, args.workers) as client:
         workers = len(client.scheduler_info()["workers"])
         print(f"{len(seeds)} seeds on {workers} Dask worker(s)", flush=True)
-        futures = {client.submit(train_seed, path, s, args.starts, args.samples,
+        futures = {client.submit(train_seed, path, s, args.starts, args.samples, args.hessian,
                                  key=f"bench-seed-{s}", pure=False): s for s in seeds}
         for s in seeds:
             records[s]["status"] = "timed out"
         # the committed pair, if it is one of these seeds' pairs: judged the same way
-        c_seed = None if args.no_committed else committed_seed(path, seeds)
+        c_seed = None if args.no_committed or args.hessian else committed_seed(path, seeds)
         committed_future = None if c_seed is None else client.submit(
             judge_saved, path, str(ROOT / "reports" / scenario.name / "weights.npz"), c_seed,
             args.starts, args.samples, key="bench-committed", pure=False)
@@ -846,10 +856,12 @@ def main(argv=None) -> int:
                                               [round(v, 2) for v in load_start])},
            "wall_seconds": wall, "spread": spread, "seeds": [records[s] for s in seeds],
            "committed": committed}
+    doc["hessian"] = args.hessian or training_settings(scenario).hessian
     doc["findings"] = findings(doc)
-    storage.write_json(out_dir / "seed_study.json", doc)
-    storage.write_text(out_dir / "seed_study.md", markdown(doc))
-    print(f"wrote {out_dir / 'seed_study.md'} and seed_study.json ({wall:.0f} s)", flush=True)
+    stem = "seed_study" + (f"_{args.hessian}" if args.hessian else "")
+    storage.write_json(out_dir / f"{stem}.json", doc)
+    storage.write_text(out_dir / f"{stem}.md", markdown(doc))
+    print(f"wrote {out_dir / stem}.md and {stem}.json ({wall:.0f} s)", flush=True)
     return 0 if len(runs) == len(seeds) else 1
 
 

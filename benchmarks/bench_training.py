@@ -4,7 +4,8 @@ In one process and on the same data (the scenario's grid, face points,
 cross-parameter points and check sets), with the same network, parametrisation,
 loss, initial weights and counterexample-guided refinement, this runs
 
-* ``ipopt``: :func:`ccm_casadi.training.train` (IPOPT, Gauss–Newton Hessian);
+* ``ipopt``: :func:`ccm_casadi.training.train` (IPOPT, Gauss–Newton Hessian, the default);
+* ``ipopt-lm``: the same with IPOPT's limited-memory (L-BFGS) Hessian;
 * ``torch-lbfgs``: PyTorch full-batch L-BFGS (strong Wolfe line search);
 * ``torch-adam``: PyTorch full-batch Adam,
 
@@ -41,6 +42,8 @@ from ccm_casadi.seeds import falsified_rates
 from ccm_casadi.training import _BatchLoss, _check_sets, _refine, face_data, grid_data, train
 
 ROOT = Path(__file__).resolve().parents[1]
+#: The package's training, by the Hessian IPOPT uses (``TrainingSettings.hessian``).
+IPOPT_METHODS = {"ipopt": "gauss-newton", "ipopt-lm": "limited-memory"}
 
 
 def torch_loss_factory(network: MetricNetwork, epsilon: float):
@@ -108,7 +111,7 @@ def torch_loss_factory(network: MetricNetwork, epsilon: float):
 
 
 def torch_train(model, network, settings, method: str, progress=print, max_steps=None,
-                time_budget=None):
+                time_budget=None, threads: int = 1):
     """Counterexample-guided training with a PyTorch optimiser on the package's data.
 
     Parameters
@@ -129,6 +132,9 @@ def torch_train(model, network, settings, method: str, progress=print, max_steps
     max_steps : int, optional
         Optimiser steps per round (default: 20 × ``max_iter`` L-BFGS
         iterations, 20 000 Adam steps); the benchmark uses 2 000 and 3 000.
+    threads : int
+        PyTorch's intra-op threads (default 1, like the package's training,
+        which runs on one BLAS thread).
 
     Returns
     -------
@@ -137,7 +143,7 @@ def torch_train(model, network, settings, method: str, progress=print, max_steps
     """
     import torch
 
-    torch.set_num_threads(2)
+    torch.set_num_threads(threads)
     s = settings.resolved(model)
     t0 = time.perf_counter()
     data, _ = grid_data(model, s)
@@ -261,9 +267,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("scenario", nargs="?", default="paper_example")
     parser.add_argument("--out", default=None, help="folder for the table and json")
-    parser.add_argument("--methods", default="ipopt,torch-lbfgs,torch-adam")
+    parser.add_argument("--methods", default="ipopt,ipopt-lm,torch-lbfgs,torch-adam")
     parser.add_argument("--time-budget", type=float, default=300.0,
                         help="seconds after which a PyTorch peer stops (default 300)")
+    parser.add_argument("--peer-threads", type=int, default=1,
+                        help="PyTorch threads of the peers (default 1: the package's training "
+                             "runs on one BLAS thread)")
     parser.add_argument("--seed", type=int, default=None,
                         help="training seed (default: the scenario's seed, or its first seed)")
     parser.add_argument("--verify-boxes", type=int, default=0,
@@ -286,9 +295,10 @@ def main(argv=None) -> int:
     rows = []
     for method in args.methods.split(","):
         print(f"== {method}", flush=True)
-        if method == "ipopt":
+        if method in IPOPT_METHODS:
             t0 = time.perf_counter()
-            res = train(model, network, settings, progress=lambda line: print("  " + line))
+            res = train(model, network, replace(settings, hessian=IPOPT_METHODS[method]),
+                        progress=lambda line: print("  " + line))
             run = {"weights": res.weights, "seconds": time.perf_counter() - t0,
                    "rounds": len(res.rounds), "converged": res.converged,
                    "points": res.points, "fraction_satisfied": res.rounds[-1].fraction_satisfied}
@@ -296,7 +306,7 @@ def main(argv=None) -> int:
             kind = method.split("-", 1)[1]
             run = torch_train(model, network, settings, kind,
                               max_steps=2000 if kind == "lbfgs" else 3000,
-                              time_budget=args.time_budget)
+                              time_budget=args.time_budget, threads=args.peer_threads)
         verdict = judge(model, network, run["weights"], scenario, resolved, args.verify_boxes)
         row = {"method": method, "seconds": run["seconds"], "rounds": run["rounds"],
                "converged": run["converged"], "points": run["points"],
@@ -326,14 +336,20 @@ def main(argv=None) -> int:
              f"Seed {seed}. Command: `{info['command']}`.", "",
              "Fraction satisfied: training points of the last solve with λ_min(Ω) ≥ ε at the "
              f"training rate. PyTorch peers stop after {args.time_budget:.0f} s (2 000 L-BFGS "
-             "iterations or 3 000 Adam steps per round). Wall times depend on the machine's "
+             f"iterations or 3 000 Adam steps per round) and use {args.peer_threads} PyTorch "
+             "thread(s); the package's training uses one BLAS thread. Wall times depend on the "
+             "machine's "
              f"load (1-minute load average at the end: {os.getloadavg()[0]:.1f}).", "",
-             "| method | wall time (s) | rounds | converged | fraction satisfied | "
+             "Time / peer: wall time over the fastest PyTorch peer's in this run.", "",
+             "| method | wall time (s) | time / peer | rounds | converged | fraction satisfied | "
              "held-out fraction | held-out worst | robust grid β | worst found (nominal) | "
              "worst found (robust) | verified β |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    peers = [r["seconds"] for r in rows if r["method"].startswith("torch-")]
     for r in rows:
-        lines.append(f"| {r['method']} | {r['seconds']:.1f} | {r['rounds']} | {r['converged']} | "
+        ratio = r["seconds"] / min(peers) if peers else None
+        lines.append(f"| {r['method']} | {r['seconds']:.1f} | {fmt(ratio, '.2f')} | "
+                     f"{r['rounds']} | {r['converged']} | "
                      f"{r['fraction_satisfied']:.4f} | {r['heldout_fraction']:.5f} | "
                      f"{r['heldout_worst']:.4f} | {r['robust_beta']:.4f} | "
                      f"{r['falsified_nominal']:.4f} | {r['falsified_robust']:.4f} | "
