@@ -66,7 +66,8 @@ class Affine:
     e : ndarray, shape (N, ...)
         Non-negative error radii.
     _radius : ndarray, optional
-        Cache of :meth:`radius` (filled on first use; never passed by callers).
+        Cache of :meth:`radius` (filled on first use, or by an operation that
+        bounds it without a pass over ``G``; never passed by callers).
     """
 
     c: np.ndarray
@@ -129,7 +130,7 @@ class Affine:
         return Affine(self.c[idx], self.G[idx], self.e[idx])
 
     def radius(self) -> np.ndarray:
-        """Total radius ``Σ |G_i| + e`` (rounded up; computed once per form)."""
+        """Total radius: an upper bound of ``Σ |G_i| + e`` (computed once per form)."""
         if self._radius is None:
             self._radius = _sum_up(np.abs(self.G), self.e)
         return self._radius
@@ -239,7 +240,7 @@ class Affine:
         each (intersected with the hull) by interval arithmetic.
         """
         box = self.interval()
-        lo, hi = box.lo, box.hi
+        lo, hi, box_radius = box.lo, box.hi, self.radius()
         with np.errstate(all="ignore"):
             width = hi - lo
             alpha = np.where(width > 0, (fn(Interval.point(hi)).hi - fn(Interval.point(lo)).lo)
@@ -261,7 +262,12 @@ class Affine:
         zeta, delta = hull.mid_rad()
         out = self.scale(alpha)
         out = Affine(out.c + zeta, out.G, round_up(out.e + delta))
-        return out._rounded(out.c, out.G, out.e, np.abs(out.c))
+        out = out._rounded(out.c, out.G, out.e, np.abs(out.c))
+        # its radius without another pass over the generators: Σ |fl(α G_i)| ≤ (1 + u) |α| R
+        # (R ≥ Σ |G_i| this form's radius), and (1 + 4u) covers rounding |α| R too; an upper
+        # bound of Σ |G_i| + e is all any use of the radius needs
+        out._radius = round_up(round_up(np.abs(alpha) * box_radius * (1 + 4 * _U)) + out.e)
+        return out
 
     def tanh(self):
         """``tanh(x̂)``: critical points ``±atanh(√(1 − α))``."""

@@ -46,8 +46,12 @@ class NetworkProgram:
         terms onto noise symbols of their own when ``fresh`` is given. Measured
         on the paper's 3×15 network: on boxes of 4 % of the domain the median
         gap between the bound and the sampled minimum is 0.30 with 1, 0.11 with
-        3 and 0.086 with 4 layers, for 1×, 2.7× and 5.6× the time; 3 is the
-        default.
+        3 and 0.086 with 4 layers, for 1×, 2.7× and 5.6× the time. With the
+        cheaper arithmetic of verifier version 7 the fourth layer costs only
+        about 10 % more per box, and the search needs far fewer boxes
+        (``benchmarks/bench_verify.py``, 700 000 boxes on 2 workers: proved
+        0.2428 instead of 0.2010; level 0.2178 after 509 k instead of 872 k
+        boxes), so :meth:`from_network` moves the errors of up to 4 layers.
     """
 
     layers: tuple
@@ -78,7 +82,7 @@ class NetworkProgram:
         lo = np.concatenate([network.x_box[:, 0], network.r_box[:, 0]])
         hi = np.concatenate([network.x_box[:, 1], network.r_box[:, 1]])
         return cls(layers, lo, hi, network.n, network.m, float(network.m_floor),
-                   min(3, len(layers)))
+                   min(4, len(layers)))
 
     fresh_depth: int = 1
 
