@@ -18,7 +18,12 @@ Why the bounds are sound
   added to ``e`` (rounded up), which covers up to eight roundings per entry.
 * A product ``x̂ ŷ`` is ``c_x c_y + c_x Gy ε + c_y Gx ε`` plus a remainder
   whose magnitude is at most ``|c_x| e_y + |c_y| e_x + R_x R_y`` with
-  ``R = Σ |G_i| + e`` the total radius.
+  ``R = Σ |G_i| + e`` the total radius. Of the quadratic part, the squares
+  ``Σ_i Gx_i Gy_i ε_i²`` lie in ``½ s ± ½ Σ_i |Gx_i Gy_i|`` (``s = Σ_i Gx_i
+  Gy_i``, as ``ε_i² ∈ [0, 1]``) and the rest is at most ``R_x R_y −
+  Σ_i |Gx_i Gy_i|``: so ``½ s`` moves to the centre and ``½ Σ_i |Gx_i Gy_i|``
+  comes off the remainder (the rounding of both sums, ``γ_{k+1}`` of
+  ``Σ_i |Gx_i Gy_i|``, goes on it).
 * A square is ``c² + 2 c G ε`` plus ``(G ε + e η)² ∈ [0, R²]`` plus
   ``2 |c| e``, so the centre moves by ``R²/2`` and ``e`` grows by ``R²/2``.
 * A nonlinear function ``f`` is linearised on the interval hull
@@ -45,7 +50,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .interval import Interval, round_down, round_up
+from .interval import Interval, gamma, round_down, round_up
 
 __all__ = ["Affine"]
 
@@ -206,12 +211,20 @@ class Affine:
         if isinstance(other, (int, float)):
             return self.scale(float(other))
         o = _lift(other, self)
-        c = self.c * o.c
+        prod = self.G * o.G
+        s, s_abs = _sum(prod), _sum(np.abs(prod))
+        g = gamma(self.k + 1)
+        c = self.c * o.c + 0.5 * s
         G = self.c[..., None] * o.G + o.c[..., None] * self.G
         Ra, Rb = self.radius(), o.radius()
-        e = round_up(np.abs(self.c) * o.e + np.abs(o.c) * self.e + Ra * Rb)
-        scale = np.abs(c) + _sum(np.abs(self.c[..., None] * o.G) + np.abs(o.c[..., None] * self.G))
-        return self._rounded(c, G, e, scale + np.abs(e))
+        terms = np.abs(self.c) * o.e + np.abs(o.c) * self.e + Ra * Rb
+        # the squares' half (½ Σ G_i G'_i) is in the centre, so ½ Σ |G_i G'_i| comes off the
+        # remainder (at least; rounded down) and the rounding of Σ G_i G'_i (γ of Σ |G_i G'_i|,
+        # taken twice) goes on it
+        e = round_up(terms - round_down(0.5 * s_abs * (1 - 2 * g)) + g * s_abs)
+        scale = (np.abs(c) + 0.5 * s_abs + _sum(np.abs(self.c[..., None] * o.G)
+                                                 + np.abs(o.c[..., None] * self.G)))
+        return self._rounded(c, G, np.maximum(e, 0.0), scale + terms + g * s_abs)
 
     __rmul__ = __mul__
 

@@ -119,7 +119,7 @@ _U_ = np.finfo(float).eps / 2
 
 # Part of every cached verification's key: bump it whenever a change here (or in
 # the arithmetic it uses) can change a bound, so no report reuses an older verdict.
-VERIFIER_VERSION = 7
+VERIFIER_VERSION = 8
 
 __all__ = ["VERIFIER_VERSION", "RateProblem", "box_bounds", "VerificationResult", "verify",
            "rate_problem"]

@@ -74,3 +74,26 @@ def test_from_box_covers_the_box():
     for j, f in enumerate(forms):
         iv = f.interval()
         assert iv.lo[0] <= lo[0, j] and iv.hi[0] >= hi[0, j]
+
+
+def test_product_moves_the_squares_half_into_the_centre():
+    # x = ε₁: x · x lies in [0, 1]; the product (not only sq) now gives centre ½ and radius ½
+    x = Affine(np.zeros(1), np.array([[1.0, 0.0]]), np.zeros(1))
+    p = x * x
+    assert p.c[0] == pytest.approx(0.5)
+    assert p.radius()[0] == pytest.approx(0.5, rel=1e-12)
+    iv = p.interval()
+    assert iv.lo[0] <= 0.0 and iv.hi[0] >= 1.0
+
+
+def test_products_of_correlated_forms_contain_sampled_values():
+    rng = np.random.default_rng(11)
+    a, b = _forms(rng, k=4), _forms(rng, k=4)
+    b = Affine(b.c, b.G + 0.8 * a.G, b.e)             # strongly correlated with a
+    p = a * b
+    iv = p.interval()
+    for _ in range(200):
+        eps = rng.choice([-1.0, 1.0], a.G.shape) * rng.uniform(0.0, 1.0, a.G.shape) ** 0.2
+        va = a.c + np.sum(a.G * eps, axis=1) + a.e * rng.uniform(-1, 1, a.c.shape)
+        vb = b.c + np.sum(b.G * eps, axis=1) + b.e * rng.uniform(-1, 1, b.c.shape)
+        assert np.all((iv.lo <= va * vb) & (va * vb <= iv.hi))
