@@ -26,6 +26,7 @@ import os
 import platform
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -120,6 +121,8 @@ def main(argv=None) -> int:
     ap.add_argument("--budget", type=int, default=4_000_000)
     ap.add_argument("--deltas", default="0.1,0.05,0.02,0.01,0.005")
     ap.add_argument("--tol", type=float, default=0.005)
+    ap.add_argument("--batch", type=int, default=None,
+                    help="boxes split per round (default: the run's)")
     args = ap.parse_args(argv)
     scenario, network, weights = _pair(args.folder)
     model = scenario.model
@@ -129,8 +132,11 @@ def main(argv=None) -> int:
     settings = VerificationSettings(**dict(dict(seed=scenario.seed, **scenario.verification),
                                            tol=args.tol, max_boxes=args.budget,
                                            robust_max_boxes=args.budget))
+    if args.batch is not None:
+        settings = replace(settings, batch=args.batch)
     starts = _run_starts(scenario, network, weights)
     rows = []
+    load = os.getloadavg()[0]
     t0 = time.perf_counter()
     with dask_client(args.scheduler, args.workers) as client:
         workers = len(client.scheduler_info()["workers"])
@@ -140,9 +146,11 @@ def main(argv=None) -> int:
     lines = [f"# Verifier benchmark ({args.folder.name})", "",
              f"Command: `python {' '.join(sys.argv)}`; {workers} Dask workers on "
              f"{platform.platform()} ({os.cpu_count()} cores); "
-             f"total {time.perf_counter() - t0:.0f} s."
+             f"total {time.perf_counter() - t0:.0f} s; load average {load:.1f} at the start "
+             f"and {os.getloadavg()[0]:.1f} at the end (other processes slow the workers)."
              " One branch and bound per domain (batch "
-             f"{settings.batch}, chunk {settings.chunk}, as the run), the falsifier started "
+             f"{settings.batch}, chunk {settings.chunk}"
+             f"{'' if args.batch is not None else ', as the run'}), the falsifier started "
              "from the run's start set (its random starts and the held-out grid's 16 lowest "
              "points), stopped at the worst rate seen minus "
              f"tol = {args.tol} or at {args.budget} boxes; a level β* − δ is listed with the "
