@@ -46,7 +46,8 @@ ROOT = Path(__file__).resolve().parents[1]
 IPOPT_METHODS = {"ipopt": "gauss-newton", "ipopt-lm": "limited-memory"}
 
 
-def torch_loss_factory(network: MetricNetwork, epsilon: float):
+def torch_loss_factory(network: MetricNetwork, epsilon: float, diagonal_floor: float = 0.0,
+                       diagonal_weight: float = 1.0):
     """The package's loss (hinge at ``2ε`` on ``λ_min(Ω)``, n ≤ 2) in PyTorch.
 
     Parameters
@@ -55,6 +56,9 @@ def torch_loss_factory(network: MetricNetwork, epsilon: float):
         Architecture (the flat weight layout of :class:`MetricNetwork`).
     epsilon : float
         Margin ``ε``.
+    diagonal_floor, diagonal_weight : float
+        The hinge ``w·max(0, c − L_kk)`` on ``L``'s diagonal at every state and
+        successor (``TrainingSettings.diagonal_floor``, ``diagonal_weight``).
 
     Returns
     -------
@@ -77,7 +81,9 @@ def torch_loss_factory(network: MetricNetwork, epsilon: float):
         B = torch.tensor(data.B)
         omb = torch.tensor(1.0 - data.beta)[:, None, None]
 
-        def lam_min(theta):
+        diag = [j * (j + 1) // 2 + j for j in range(n)]
+
+        def outputs(theta):
             h, k = Z, 0
             for i, (a, o) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
                 W = theta[k:k + a * o].reshape(a, o).T  # column-major (o, a)
@@ -86,6 +92,10 @@ def torch_loss_factory(network: MetricNetwork, epsilon: float):
                 k += o
                 if i < len(sizes) - 2:
                     h = torch.tanh(h)
+            return h
+
+        def lam_min(theta, h=None):
+            h = outputs(theta) if h is None else h
             L = torch.zeros(2 * N, n, n, dtype=torch.float64)
             L[:, rows, cols] = h[:, :rows.size]
             M = L @ L.transpose(1, 2) + network.m_floor * torch.eye(n, dtype=torch.float64)
@@ -98,8 +108,10 @@ def torch_loss_factory(network: MetricNetwork, epsilon: float):
             return torch.linalg.eigvalsh(0.5 * (Om + Om.transpose(1, 2)))[:, 0]
 
         def loss(theta):
-            r = torch.clamp(2 * epsilon - lam_min(theta), min=0.0)
-            return 0.5 * (r * r).sum()
+            h = outputs(theta)
+            r = torch.clamp(2 * epsilon - lam_min(theta, h), min=0.0)
+            q = diagonal_weight * torch.clamp(diagonal_floor - h[:, diag], min=0.0)
+            return 0.5 * (r * r).sum() + (0.5 * (q * q).sum() if diagonal_floor > 0 else 0.0)
 
         def satisfied(theta):
             with torch.no_grad():
@@ -152,7 +164,7 @@ def torch_train(model, network, settings, method: str, progress=print, max_steps
     check_sets = _check_sets(model, s)
     theta = torch.tensor(network.initial_weights(s.seed), dtype=torch.float64,
                          requires_grad=True)
-    make = torch_loss_factory(network, s.epsilon)
+    make = torch_loss_factory(network, s.epsilon, s.diagonal_floor, s.diagonal_weight)
     converged, k = False, 0
 
     def out_of_time():

@@ -194,13 +194,16 @@ _SCHEMA = {
                  "robust_r_count": (int, False), "robust_x_count": (int, False),
                  "robust_check_x_count": (int, False),
                  "check_points": (int, False), "add_per_round": (int, False),
-                 "certify_factor": (int, False), "beta_margin": (float, False)},
+                 "certify_factor": (int, False), "beta_margin": (float, False),
+                 "diagonal_floor": (float, False), "diagonal_weight": (float, False)},
     "verification": {"tol": (float, False), "max_boxes": (int, False),
                      "robust_max_boxes": (int, False), "falsifier_starts": (int, False),
                      "robust": (bool, False)},
     "report": {"notes": ("str_list", False)},
 }
 _OPTIONAL_SECTIONS = {"reference", "noise", "training", "verification", "report"}
+#: ``[training]`` keys for which 0 is allowed (0 switches the term off).
+_MAY_BE_ZERO = {"diagonal_floor", "beta_margin"}
 
 
 def _fail(path, key, expected, got=None):
@@ -422,7 +425,9 @@ def _scenario_numbers(path, v, model) -> dict:
         _fail(path, "noise.measurement_std", f"{model.n} non-negative numbers", noise.tolist())
     training = {k.split(".", 1)[1]: val for k, val in v.items() if k.startswith("training.")}
     for k, val in training.items():
-        if val <= 0:
+        if k in _MAY_BE_ZERO and val < 0:
+            _fail(path, f"training.{k}", "a number ≥ 0", val)
+        elif k not in _MAY_BE_ZERO and val <= 0:
             _fail(path, f"training.{k}", "a positive number", val)
     verification = {k.split(".", 1)[1]: val for k, val in v.items()
                     if k.startswith("verification.")}

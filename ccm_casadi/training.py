@@ -18,7 +18,13 @@ Loss
     The residual of a point is the hinge ``max(0, 2ε − λ_min(Ω))`` for
     ``n ≤ 2`` (``λ_min`` in closed form) and, for larger ``n``, the paper's
     hinges ``max(0, −|Ω_(1,j)|)`` on the leading principal minors of
-    ``Ω − 2ε I``. The loss is half the sum of squared residuals. A point counts
+    ``Ω − 2ε I``. Beside them, the hinges ``w·max(0, c − L_kk)`` on the
+    diagonal of ``L`` at every state and successor (``diagonal_floor`` c,
+    ``diagonal_weight`` w) keep ``L Lᵀ`` away from 0: the gradient of
+    ``L ↦ L Lᵀ`` vanishes there, so a metric that has collapsed onto its floor
+    ``m I`` in some region stays there (on the paper example this took the
+    falsified worst rates of seeds 0/1/2 from 0.20/0.27/0.18 to
+    0.27/0.27/0.27). The loss is half the sum of squared residuals. A point counts
     as *satisfied* when ``λ_min(Ω) ≥ ε``: the hinge aims at twice the margin
     that is checked, so a solve ends with every point a margin ``ε`` inside
     (not on the rounding-level edge of the hinge).
@@ -203,6 +209,15 @@ class TrainingSettings:
         Gauss–Newton matrix), ``"limited-memory"`` (IPOPT's L-BFGS) or
         ``"proximal"`` (an outer Levenberg–Marquardt loop of ``inner_iter``-
         iteration IPOPT solves).
+    diagonal_floor : float
+        ``c``: the hinge ``w·max(0, c − L_kk)`` on the diagonal of ``L`` at every
+        training state and successor joins the loss (0: none). Where ``L → 0``
+        the metric sits on its floor ``m I`` and the gradient of ``L ↦ L Lᵀ``
+        vanishes, so a pair that collapses there cannot recover (measured on
+        the paper example: the seeds that failed had ``M ≈ m I`` at their worst
+        point).
+    diagonal_weight : float
+        ``w > 0`` of that hinge.
     seed : int
         Seed of the weight initialisation and of the random check points.
     jit : bool
@@ -227,6 +242,8 @@ class TrainingSettings:
     add_per_round: int | None = None
     face_points: bool = True
     hessian: str = "gauss-newton"
+    diagonal_floor: float = 0.1
+    diagonal_weight: float = 1.0
     seed: int = 0
     jit: bool = True
 
@@ -250,6 +267,11 @@ class TrainingSettings:
                 raise ConfigError(f"{name} must be an integer ≥ {least} or None, got {value!r}")
         if not (_is_integer(self.inner_iter) and self.inner_iter >= 1):
             raise ConfigError(f"inner_iter must be an integer ≥ 1, got {self.inner_iter!r}")
+        if not (_is_number(self.diagonal_floor) and self.diagonal_floor >= 0):
+            raise ConfigError(f"diagonal_floor must be a number ≥ 0, got {self.diagonal_floor!r}")
+        if not (_is_number(self.diagonal_weight) and self.diagonal_weight > 0):
+            raise ConfigError("diagonal_weight must be a positive number, got "
+                              f"{self.diagonal_weight!r}")
         if not (_is_number(self.damping) and self.damping > 0):
             raise ConfigError(f"damping must be a positive number, got {self.damping!r}")
         if self.hessian not in _HESSIANS:
@@ -543,10 +565,13 @@ class _BatchLoss:
     """
 
     def __init__(self, network: MetricNetwork, data: TrainingData, epsilon: float,
-                 flag: _InterruptFlag | None = None):
+                 flag: _InterruptFlag | None = None, diagonal_floor: float = 0.0,
+                 diagonal_weight: float = 1.0):
         self.flag = flag or _InterruptFlag()
         self.net = network
         self.n, self.m = network.n, network.m
+        self.floor, self.floor_weight = float(diagonal_floor), float(diagonal_weight)
+        self.diag = np.array([k * (k + 1) // 2 + k for k in range(self.n)])  # L_kk among outputs
         self.N = len(data)
         self.P = network.n_weights
         self.target = 2.0 * epsilon
@@ -628,8 +653,11 @@ class _BatchLoss:
             dets = np.stack([np.linalg.det(D[:, :j, :j]) for j in range(1, n + 1)], axis=1)
             res = np.maximum(0.0, -dets)
             aux = D
+        # hinge on L's diagonal at x and x+ (rows 0..N-1 and N..2N-1): keeps L Lᵀ off 0
+        floor = (self.floor_weight * np.maximum(0.0, self.floor - h[:, self.diag])
+                 if self.floor > 0 else np.zeros((2 * N, 0)))
         out = {"res": res, "lam": lam, "hs": hs, "L": L, "M": M, "Phi": Phi, "aux": aux,
-               "Ws": Ws}
+               "Ws": Ws, "floor": floor}
         self._cache[key] = out
         self._order.append(key)
         if len(self._order) > 2:
@@ -642,8 +670,10 @@ class _BatchLoss:
         return self._evaluate(theta)["res"]
 
     def loss(self, theta) -> float:
-        r = self._evaluate(theta)["res"].ravel()
-        return 0.5 * float(r @ r)
+        """``½‖r‖²`` over the contraction and the diagonal hinges."""
+        ev = self._evaluate(theta)
+        r, q = ev["res"].ravel(), ev["floor"].ravel()
+        return 0.5 * float(r @ r) + 0.5 * float(q @ q)
 
     def satisfied(self, theta) -> np.ndarray:
         """Mask of the points with ``λ_min(Ω) ≥ ε``."""
@@ -655,7 +685,13 @@ class _BatchLoss:
 
     # ---- backward ----
     def _output_gradients(self, ev):
-        """Rows of active residuals and ``∂r/∂(network outputs)`` at ``x`` and ``x+``."""
+        """Active residuals and ``∂r/∂(network outputs)`` at ``x`` and ``x+``.
+
+        Returns ``((rx, rn), r_a, delta)``: residual ``k`` depends on the network
+        rows ``rx[k]`` (its state) and ``rn[k]`` (its successor, zero ``delta``
+        for a diagonal hinge) of the stacked ``2N`` evaluations, ``delta`` is
+        ``(2R, outputs)`` (the ``rx`` half, then the ``rn`` half).
+        """
         n, N = self.n, self.N
         res = ev["res"]
         pi, ri = np.nonzero(res > 0)  # row-major: point by point, residual by residual
@@ -687,7 +723,19 @@ class _BatchLoss:
         delta[:R, :rows.size] = (2.0 * (G_M @ Lx))[:, rows, cols]
         delta[:R, rows.size:] = G_K.reshape(R, self.m * n)  # R = 0: no active residual
         delta[R:, :rows.size] = (2.0 * (G_Mn @ Ln))[:, rows, cols]
-        return pi, res[pi, ri], delta
+        return self._with_floor(ev, (pi, N + pi), res[pi, ri], delta)
+
+    def _with_floor(self, ev, rows, r_a, delta):
+        """Append the active diagonal hinges ``w·max(0, c − L_kk)`` to the residual rows."""
+        qi, di = np.nonzero(ev["floor"] > 0)
+        if qi.size == 0:
+            return rows, r_a, delta
+        R = rows[0].size
+        dq = np.zeros((qi.size, delta.shape[1]))
+        dq[np.arange(qi.size), self.diag[di]] = -self.floor_weight
+        delta = np.vstack([delta[:R], dq, delta[R:], np.zeros_like(dq)])
+        rows = (np.concatenate([rows[0], qi]), np.concatenate([rows[1], qi]))
+        return rows, np.concatenate([r_a, ev["floor"][qi, di]]), delta
 
     def jacobian(self, theta):
         """Active residuals ``r_a`` and their Jacobian ``J_a`` (rows, P)."""
@@ -696,14 +744,13 @@ class _BatchLoss:
             return ev["r_a"], ev["J"]
         t0 = time.perf_counter()
         self.jacobians += 1
-        N = self.N
-        pi, r_a, delta = self._output_gradients(ev)
-        R = pi.size
+        (rx, rn), r_a, delta = self._output_gradients(ev)
+        R = rx.size
         J = np.empty((R, self.P))
         hs, Ws = ev["hs"], ev["Ws"]
         for k in range(len(Ws) - 1, -1, -1):
             w, b, a, o = self.layout[k]
-            hx, hn = hs[k][pi], hs[k][N + pi]
+            hx, hn = hs[k][rx], hs[k][rn]
             Jw = J[:, w:b].reshape(R, a, o)  # a view: W is stored column-major (o, a)
             np.multiply(hx[:, :, None], delta[:R, None, :], out=Jw)
             Jw += hn[:, :, None] * delta[R:, None, :]
@@ -723,20 +770,17 @@ class _BatchLoss:
         if "g" in ev:
             return ev["g"]
         t0 = time.perf_counter()
-        N = self.N
-        pi, r_a, delta = self._output_gradients(ev)
-        R = pi.size
+        (rx, rn), r_a, delta = self._output_gradients(ev)
         delta *= np.concatenate([r_a, r_a])[:, None]
         g = np.zeros(self.P)
         hs, Ws = ev["hs"], ev["Ws"]
         for k in range(len(Ws) - 1, -1, -1):
             w, b, a, o = self.layout[k]
-            hcat = np.concatenate([hs[k][pi], hs[k][N + pi]])
+            hcat = np.concatenate([hs[k][rx], hs[k][rn]])
             g[w:b] = (hcat.T @ delta).ravel()
             g[b:b + o] = delta.sum(axis=0)
             if k > 0:
                 delta = (delta @ Ws[k][0]) * (1.0 - hcat * hcat)
-        del R
         ev["g"] = g
         self.seconds += time.perf_counter() - t0
         return g
@@ -1460,13 +1504,13 @@ class _Trainer:
         """One round: solve, check, add counterexamples, log and checkpoint."""
         s, k = self.s, self.k
         t_round = time.perf_counter()
-        oracle = _BatchLoss(self.network, self.data, s.epsilon, self.flag)
+        oracle = _BatchLoss(self.network, self.data, s.epsilon, self.flag,
+                            s.diagonal_floor, s.diagonal_weight)
         oracle_data = self.data
         t_solve = time.perf_counter()
         iterations, status, calls = self._solve(oracle)
         solve_s = time.perf_counter() - t_solve
-        res = oracle.residuals(self.theta).ravel()
-        loss = 0.5 * float(res @ res)
+        loss = oracle.loss(self.theta)
         sat = oracle.satisfied(self.theta)
         frac = float(sat.mean()) if sat.size else 1.0
         if not sat.all():

@@ -153,10 +153,22 @@ CASES = {
     "negative noise realisations": (
         "hidden_layers = [15, 15, 15]\n", "hidden_layers = [15, 15, 15]\n[noise]\n"
         "measurement_std = [0.01, 0.012]\nrealisations = -1\n", "noise.realisations"),
+    "negative diagonal floor": (
+        "hidden_layers = [15, 15, 15]\n", "hidden_layers = [15, 15, 15]\n[training]\n"
+        "diagonal_floor = -0.1\n", "training.diagonal_floor"),
+    "zero diagonal weight": (
+        "hidden_layers = [15, 15, 15]\n", "hidden_layers = [15, 15, 15]\n[training]\n"
+        "diagonal_weight = 0.0\n", "training.diagonal_weight"),
     "noise realisations without noise": (
         "hidden_layers = [15, 15, 15]\n", "hidden_layers = [15, 15, 15]\n[noise]\n"
         "measurement_std = [0.0, 0.0]\nrealisations = 3\n", "noise.realisations"),
 }
+
+
+def test_a_zero_diagonal_floor_switches_the_hinge_off(folder):
+    path = write(folder, edited("hidden_layers = [15, 15, 15]\n",
+                                "hidden_layers = [15, 15, 15]\n[training]\ndiagonal_floor = 0.0\n"))
+    assert load_scenario(path).training == {"diagonal_floor": 0.0}
 
 
 @pytest.mark.parametrize("old, new, key", CASES.values(), ids=list(CASES))

@@ -94,6 +94,48 @@ def _per_point_reference(network, model, data, theta, target):
     return np.array(res).ravel(), np.array(J)
 
 
+def _diagonal_reference(network, data, theta, floor, weight):
+    """The diagonal hinges ``w·max(0, c − L_kk)`` at every state, then every successor."""
+    th = ca.SX.sym("theta", network.n_weights)
+    lo = np.concatenate([network.x_box[:, 0], network.r_box[:, 0]])
+    hi = np.concatenate([network.x_box[:, 1], network.r_box[:, 1]])
+    diag = [k * (k + 1) // 2 + k for k in range(network.n)]
+    rows = []
+    for X in (data.x, data.x_next):
+        for i in range(len(data)):
+            h = (ca.DM(np.concatenate([X[i], data.r_metric[i]])) - lo) * (2.0 / (hi - lo)) - 1
+            layers = network._layers(th)
+            for j, (W, b, a, o) in enumerate(layers):
+                h = ca.mtimes(ca.reshape(W, o, a), h) + b
+                h = ca.tanh(h) if j < len(layers) - 1 else h
+            rows += [weight * ca.fmax(0, floor - h[k]) for k in diag]
+    r = ca.vertcat(*rows)
+    res, J = ca.Function("f", [th], [r, ca.jacobian(r, th)])(theta)
+    return np.array(res).ravel(), np.array(J)
+
+
+@pytest.mark.parametrize("which", ["cstr", "plant3"])
+def test_diagonal_floor_residuals_and_jacobian_match_casadi(which, cstr, plant3):
+    # the hinge on L's diagonal joins the loss, its gradient and its Gauss–Newton rows
+    model = {"cstr": cstr, "plant3": plant3}[which]
+    net = MetricNetwork.for_model(model, hidden_layers=(5, 4))
+    s = TrainingSettings(beta=0.2, x_count=2, u_count=2, r_count=2)
+    data, _ = grid_data(model, s)
+    theta = net.initial_weights(1) + 0.5 * np.random.default_rng(2).normal(size=net.n_weights)
+    plain = _BatchLoss(net, data, 1e-3)
+    oracle = _BatchLoss(net, data, 1e-3, diagonal_floor=0.6, diagonal_weight=0.7)
+    q_ref, Jq_ref = _diagonal_reference(net, data, theta, 0.6, 0.7)
+    assert 0 < (q_ref > 0).sum() < q_ref.size  # some hinges active, some not
+    assert oracle.loss(theta) == pytest.approx(plain.loss(theta) + 0.5 * q_ref @ q_ref,
+                                               rel=1e-12)
+    r_p, J_p = plain.jacobian(theta)
+    r_a, J = oracle.jacobian(theta)
+    np.testing.assert_allclose(r_a, np.concatenate([r_p, q_ref[q_ref > 0]]), atol=1e-12)
+    np.testing.assert_allclose(J, np.vstack([J_p, Jq_ref[q_ref > 0]]), atol=1e-10)
+    fresh = _BatchLoss(net, data, 1e-3, diagonal_floor=0.6, diagonal_weight=0.7)
+    np.testing.assert_allclose(fresh.gradient(theta), J.T @ r_a, atol=1e-10)
+
+
 @pytest.mark.parametrize("which", ["cstr", "plant3"])
 def test_batch_jacobian_matches_casadi(which, cstr, plant3):
     model = {"cstr": cstr, "plant3": plant3}[which]
@@ -353,7 +395,10 @@ def test_closed_form_rates_match_the_eigenvalue_certificate(cstr, network):
     ({"max_iter": 0}, "max_iter"), ({"inner_iter": 0}, "inner_iter"),
     ({"damping": 0.0}, "damping"), ({"check_points": 0}, "check_points"),
     ({"add_per_round": 0}, "add_per_round"), ({"hessian": "newton"}, "hessian"),
-    ({"seed": -1}, "seed"), ({"face_points": "yes"}, "face_points")])
+    ({"seed": -1}, "seed"), ({"face_points": "yes"}, "face_points"),
+    ({"diagonal_floor": -0.1}, "diagonal_floor"),
+    ({"diagonal_weight": float("inf")}, "diagonal_weight"),
+    ({"diagonal_weight": 0.0}, "diagonal_weight")])
 def test_settings_refuse_bad_values(bad, field):
     kw = {"beta": 0.2, **bad}
     with pytest.raises(ConfigError, match=field):
