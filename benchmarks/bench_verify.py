@@ -33,11 +33,11 @@ import numpy as np
 
 from ccm_casadi import storage
 from ccm_casadi.certificate import certify, robust_rate
-from ccm_casadi.continuous_certificate import VerificationSettings
+from ccm_casadi.continuous_certificate import VerificationSettings, falsifier_starts
 from ccm_casadi.engine import dask_client
 from ccm_casadi.falsify import Falsifier
 from ccm_casadi.network import MetricNetwork
-from ccm_casadi.run import heldout_counts, training_settings
+from ccm_casadi.run import grid_starts, heldout_counts, training_settings
 from ccm_casadi.scenario import load_scenario, resolve_scenario
 from ccm_casadi.verify import rate_problem, verify
 
@@ -66,22 +66,15 @@ def _run_starts(scenario, network, weights) -> dict:
                                            int(scenario.training.get("certify_factor", 3)))
     batch = network.batch(weights)
     cert = certify(batch, model, scenario.beta, counts["x"], counts["u"], counts["r"])
-    nominal = cert.points_xur[np.argsort(cert.rates, kind="stable")[:16]]
-    rw = robust_rate(batch, model, robust_counts["x"], robust_counts["u"],
-                     robust_counts["r"]).worst_point
-    robust = (np.concatenate([rw["x"], rw["u"], rw["r"], rw["r_hat"]])[None] if rw else None)
+    rob = robust_rate(batch, model, robust_counts["x"], robust_counts["u"], robust_counts["r"])
+    nominal, robust = grid_starts(cert, rob)
     return {False: nominal, True: robust}
 
 
 def _falsify(problem, model, metric, settings, starts):
-    """The worst rate found from the run's starts: ``settings.falsifier_starts`` random
-    points (seeded as ``continuous_certificate`` seeds them) and ``starts``."""
-    D = problem.domain_box
-    rng = np.random.default_rng(settings.seed + (1 if problem.robust else 0))
-    seeds = [rng.uniform(D[:, 0], D[:, 1], (settings.falsifier_starts, D.shape[0]))]
-    if starts is not None and len(starts):
-        seeds.append(np.atleast_2d(np.asarray(starts, float))[:, :D.shape[0]])
-    return Falsifier(model, metric, robust=problem.robust).search(np.vstack(seeds), problem)
+    """The worst rate found from the run's starts (``falsifier_starts``)."""
+    return Falsifier(model, metric, robust=problem.robust).search(
+        falsifier_starts(problem, settings, starts), problem)
 
 
 def _run(problem, model, metric, deltas, client, settings, starts):

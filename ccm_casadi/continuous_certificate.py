@@ -27,7 +27,7 @@ from .falsify import Falsifier
 from .model import Model
 from .verify import rate_problem, verify
 
-__all__ = ["VerificationSettings", "certify_continuous"]
+__all__ = ["VerificationSettings", "certify_continuous", "falsifier_starts"]
 
 
 @dataclass(frozen=True)
@@ -79,17 +79,38 @@ def _as_z(point: dict, robust: bool) -> np.ndarray:
     return np.concatenate([np.asarray(p, float) for p in parts])
 
 
+def falsifier_starts(problem, settings: VerificationSettings, starts=None) -> np.ndarray:
+    """The falsifier's start points on a domain, as the certificate seeds them.
+
+    Parameters
+    ----------
+    problem : RateProblem
+        The domain (:func:`ccm_casadi.verify.rate_problem`).
+    settings : VerificationSettings
+        Gives ``falsifier_starts`` random points, seeded by ``seed`` (+1 on the
+        robust domain).
+    starts : array_like, optional
+        Further points (rows of the domain's coordinates; extra columns are dropped).
+
+    Returns
+    -------
+    ndarray
+        The random points, then ``starts``.
+    """
+    D = problem.domain_box
+    rng = np.random.default_rng(settings.seed + (1 if problem.robust else 0))
+    seeds = [rng.uniform(D[:, 0], D[:, 1], (settings.falsifier_starts, D.shape[0]))]
+    if starts is not None and len(starts):
+        seeds.append(np.atleast_2d(np.asarray(starts, float))[:, :D.shape[0]])
+    return np.vstack(seeds)
+
+
 def _domain(model: Model, metric: ca.Function, robust: bool, settings: VerificationSettings,
             network, weights, starts, client, progress) -> dict:
     problem = rate_problem(model, metric, robust=robust, network=network, weights=weights)
     budget = settings.robust_max_boxes if robust else settings.max_boxes
-    D = problem.domain_box
-    rng = np.random.default_rng(settings.seed + (1 if robust else 0))
-    seeds = [rng.uniform(D[:, 0], D[:, 1], (settings.falsifier_starts, D.shape[0]))]
-    if starts is not None and len(starts):
-        seeds.append(np.atleast_2d(np.asarray(starts, float))[:, :D.shape[0]])
     falsifier = Falsifier(model, metric, robust=robust)
-    found = falsifier.search(np.vstack(seeds), problem)
+    found = falsifier.search(falsifier_starts(problem, settings, starts), problem)
     upper = (found.worst_rate, found.points[0]) if found.rates.size else None
     res = verify(problem, tol=settings.tol, max_boxes=budget, batch=settings.batch,
                  chunk=settings.chunk, client=client, progress=progress, upper=upper)

@@ -894,6 +894,32 @@ def _saved_verifications(folders, warn) -> dict:
     return entries
 
 
+def grid_starts(cert, robust) -> tuple:
+    """The falsifier's extra starts from the sampled certificates: ``(nominal, robust)``.
+
+    The held-out grid's 16 lowest points, failing or not (a pair whose grid all
+    holds still has its grid worst next to the minimum, often at a corner of the
+    box), and the robust grid's worst point.
+
+    Parameters
+    ----------
+    cert : Certificate
+        The held-out grid certificate (:func:`ccm_casadi.certificate.certify`).
+    robust : RobustRate
+        The robust grid rate (:func:`ccm_casadi.certificate.robust_rate`).
+
+    Returns
+    -------
+    tuple
+        Rows ``(x, u, r)`` (or ``None``) and one row ``(x, u, r, r̂)`` (or ``None``).
+    """
+    nominal = (cert.points_xur[np.argsort(cert.rates, kind="stable")[:16]]
+               if cert.rates is not None and cert.rates.size else None)
+    rw = robust.worst_point
+    return nominal, (np.concatenate([rw["x"], rw["u"], rw["r"], rw["r_hat"]])[None]
+                     if rw else None)
+
+
 def _verification_stage(scenario, metric, network, weights, cert, robust, common, scheduler,
                         workers, progress, saved=None):
     """Verified and falsified rates of the pair and of the common metrics (one Dask cluster).
@@ -908,13 +934,7 @@ def _verification_stage(scenario, metric, network, weights, cert, robust, common
     saved = saved or {}
     settings = VerificationSettings(seed=scenario.seed, **scenario.verification)
     model = scenario.model
-    # the falsifier starts from the grid's 16 lowest points, failing or not (a pair whose grid
-    # all holds still has its grid worst next to the minimum, often at a corner of the box)
-    starts = (cert.points_xur[np.argsort(cert.rates, kind="stable")[:16]]
-              if cert.rates is not None and cert.rates.size else None)
-    rw = robust.worst_point
-    robust_starts = (np.concatenate([rw["x"], rw["u"], rw["r"], rw["r_hat"]])[None]
-                     if rw else None)
+    starts, robust_starts = grid_starts(cert, robust)
     out = {}
     # a local cluster costs seconds to start (about 20 000 boxes' worth): small budgets run
     # here; the result is the same either way (the chunks are fixed, see verify.py)
