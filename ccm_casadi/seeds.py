@@ -51,7 +51,9 @@ def train_candidate(model_path: str, network, settings, seed: int, starts: int =
     t0 = time.perf_counter()
     model = load_model(model_path)
     tset = replace(settings, seed=int(seed))
-    counter = FalsifierCounterexamples(model, network, tset.beta, tset.beta_relaxed, seed=seed)
+    # points below the training's target β + beta_margin: none left means converged
+    counter = FalsifierCounterexamples(model, network, tset.beta, tset.beta_relaxed,
+                                       margin=tset.beta_margin, seed=seed)
     result = train(model, network, tset, counterexamples=counter)
     weights = np.asarray(result.weights, dtype=float)
     out = {"seed": int(seed), "weights": weights.tolist(),
