@@ -3,6 +3,7 @@
 import casadi as ca
 import numpy as np
 import pytest
+from toy_problems import face_problem
 
 from ccm_casadi.falsify import Falsifier
 from ccm_casadi.model import Model
@@ -29,18 +30,6 @@ def _corner_problem(r_opt=None, width=1e-2):
     tail = 0.1 * r if r_opt is None else 0.1 - 0.2 * (r - r_opt) ** 2
     phi = 0.4 + 0.3 * ca.exp((x - 1) / width) + tail
     metric = ca.Function("metric", [x, r], [1 + 0.5 * x, phi - 1], ["x", "r"], ["M", "K"])
-    return model, metric
-
-
-def _face_problem():
-    """``x+ = x + u`` on ``X = [0, 1]``, ``M = 1 + x``, ``K = −0.5``: minimum 0.5 at
-    ``x = 0``, ``x+ = 1`` (the corner ``x = 0``, ``u = 1`` of the box)."""
-    def dynamics(x, r):
-        return x + 0 * r, ca.DM([[1.0]])
-    model = Model(dynamics=dynamics, state_box=[[0, 1]], input_box=[[-1, 1]],
-                  parameter_box=[[0, 1]], dt=1.0, name="face")
-    x, r = ca.SX.sym("x", 1), ca.SX.sym("r", 1)
-    metric = ca.Function("metric", [x, r], [1 + x, ca.DM([[-0.5]])], ["x", "r"], ["M", "K"])
     return model, metric
 
 
@@ -97,7 +86,7 @@ def test_polish_releases_a_bound_and_finds_the_interior_optimum(robust):
 
 
 def test_face_minimum_is_on_the_bound_not_next_to_it():
-    model, metric = _face_problem()
+    model, metric = face_problem()
     f = Falsifier(model, metric)
     res = f.search(np.array([[0.5, 0.1, 0.5], [0.2, -0.3, 0.1]]))
     assert res.worst_rate == pytest.approx(0.5, abs=1e-12)
@@ -144,6 +133,6 @@ def test_points_stay_in_the_domain_when_snapping_leaves_it():
 @pytest.mark.parametrize("kwargs", [dict(polish=-1), dict(snap=-0.1), dict(snap=0.5),
                                     dict(polish_rounds=-2)])
 def test_bad_polish_settings_are_refused(kwargs):
-    model, metric = _face_problem()
+    model, metric = face_problem()
     with pytest.raises(ValueError):
         Falsifier(model, metric, **kwargs)

@@ -3,6 +3,7 @@
 import casadi as ca
 import numpy as np
 import pytest
+from toy_problems import face_problem
 
 from ccm_casadi.falsify import Falsifier
 from ccm_casadi.model import Model, load_model
@@ -57,21 +58,8 @@ def test_broken_pair_is_not_proved():
     assert res.verified_beta <= exact
 
 
-def _face_problem():
-    """x+ = x + u on X = [0, 1]: with M(x) = 1 + x and K = −0.5 the rate is
-    1 − 0.25 (1 + x+)/(1 + x), whose minimum over the domain (x+ ∈ X) is 0.5 at
-    x = 0, x+ = 1; without the face it would be 0.25."""
-    def dynamics(x, r):
-        return x + 0 * r, ca.DM([[1.0]])
-    model = Model(dynamics=dynamics, state_box=[[0, 1]], input_box=[[-1, 1]],
-                  parameter_box=[[0, 1]], dt=1.0, name="face")
-    x, r = ca.SX.sym("x", 1), ca.SX.sym("r", 1)
-    metric = ca.Function("metric", [x, r], [1 + x, ca.DM([[-0.5]])], ["x", "r"], ["M", "K"])
-    return model, metric
-
-
 def test_successor_face_is_handled_exactly():
-    model, metric = _face_problem()
+    model, metric = face_problem()
     res = verify(rate_problem(model, metric), tol=1e-3, max_boxes=50_000)
     assert res.verified_beta <= 0.5
     assert res.verified_beta >= 0.5 - 2e-3
@@ -80,7 +68,7 @@ def test_successor_face_is_handled_exactly():
 
 
 def test_falsifier_finds_the_minimum_on_the_face():
-    model, metric = _face_problem()
+    model, metric = face_problem()
     res = Falsifier(model, metric).search(np.array([[0.5, 0.1, 0.5], [0.2, -0.3, 0.1]]))
     assert res.worst_rate == pytest.approx(0.5, abs=1e-6)
     z = res.points[0]
@@ -147,7 +135,7 @@ def test_robust_known_answer_with_parameter_dependent_metric():
 def test_result_does_not_depend_on_the_number_of_workers():
     from ccm_casadi.engine import dask_client
 
-    model, metric = _face_problem()
+    model, metric = face_problem()
     prob = rate_problem(model, metric)
     kw = dict(tol=1e-4, max_boxes=4_000, batch=256, chunk=64)
     local = verify(prob, **kw)
