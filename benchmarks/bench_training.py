@@ -81,7 +81,7 @@ def torch_loss_factory(network: MetricNetwork, epsilon: float, diagonal_floor: f
         B = torch.tensor(data.B)
         omb = torch.tensor(1.0 - data.beta)[:, None, None]
 
-        diag = [j * (j + 1) // 2 + j for j in range(n)]
+        diag = network._diag_index()
 
         def outputs(theta):
             h, k = Z, 0

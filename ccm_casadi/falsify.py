@@ -406,6 +406,31 @@ class FalsifierCounterexamples:
                          self.searchers.items()}
         self.log = []
 
+    @classmethod
+    def for_training(cls, model: Model, network, settings, seed: int) -> "FalsifierCounterexamples":
+        """The counterexamples a training with ``settings`` uses.
+
+        Points below the training's target ``β + beta_margin`` (and
+        ``β_ℓ + beta_margin``), so that training converges once there are none.
+
+        Parameters
+        ----------
+        model : Model
+            The plant.
+        network : MetricNetwork
+            The architecture being trained.
+        settings : TrainingSettings
+            Gives ``beta``, ``beta_relaxed`` and ``beta_margin``.
+        seed : int
+            Seed of the random starts.
+
+        Returns
+        -------
+        FalsifierCounterexamples
+        """
+        return cls(model, network, settings.beta, settings.beta_relaxed,
+                   margin=settings.beta_margin, seed=seed)
+
     def __call__(self, weights, round_index: int) -> np.ndarray:
         """Training points ``(x, u, r, r̂)`` where the pair falls below the design rates.
 

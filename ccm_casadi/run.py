@@ -550,10 +550,8 @@ def _train_pair(run: _Run):
     run.say(f"training the metric network ({network.n_weights} weights, "
             f"β = {tset.beta}, β_ℓ = {tset.beta_relaxed})")
     # besides the grid check: the falsifier's worst points of the current pair,
-    # nominal and robust, where the grid never looks (next to the face x+ ∈ ∂X), below
-    # the training's target β + beta_margin (so training converges once there are none)
-    falsifier = FalsifierCounterexamples(model, network, tset.beta, tset.beta_relaxed,
-                                         margin=tset.beta_margin, seed=run.scenario.seed)
+    # nominal and robust, where the grid never looks (next to the face x+ ∈ ∂X)
+    falsifier = FalsifierCounterexamples.for_training(model, network, tset, run.scenario.seed)
     result = train(model, network, tset, progress=run.progress, checkpoint=save_checkpoint,
                    counterexamples=falsifier, **_train_kwargs(state))
     _raise_if_signalled()

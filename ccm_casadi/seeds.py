@@ -51,9 +51,7 @@ def train_candidate(model_path: str, network, settings, seed: int, starts: int =
     t0 = time.perf_counter()
     model = load_model(model_path)
     tset = replace(settings, seed=int(seed))
-    # points below the training's target β + beta_margin: none left means converged
-    counter = FalsifierCounterexamples(model, network, tset.beta, tset.beta_relaxed,
-                                       margin=tset.beta_margin, seed=seed)
+    counter = FalsifierCounterexamples.for_training(model, network, tset, seed)
     result = train(model, network, tset, counterexamples=counter)
     weights = np.asarray(result.weights, dtype=float)
     out = {"seed": int(seed), "weights": weights.tolist(),
@@ -87,18 +85,18 @@ def falsified_rates(model, network, weights, seed: int = 0, starts: int = 48) ->
     dict
         ``{"nominal": float, "robust": float}``: upper bounds of the true minima.
     """
+    from .continuous_certificate import VerificationSettings, falsifier_starts
     from .falsify import Falsifier
     from .verify import rate_problem
 
     weights = np.asarray(weights, dtype=float)
     metric = network.casadi_function(weights)
+    settings = VerificationSettings(seed=seed, falsifier_starts=starts)
     worst = {}
     for robust in (False, True):
         problem = rate_problem(model, metric, robust=robust, network=network, weights=weights)
-        D = problem.domain_box
-        rng = np.random.default_rng(seed + (1 if robust else 0))
         found = Falsifier(model, metric, robust=robust).search(
-            rng.uniform(D[:, 0], D[:, 1], (starts, D.shape[0])), problem)
+            falsifier_starts(problem, settings), problem)
         worst["robust" if robust else "nominal"] = float(found.worst_rate)
     return worst
 

@@ -571,7 +571,7 @@ class _BatchLoss:
         self.net = network
         self.n, self.m = network.n, network.m
         self.floor, self.floor_weight = float(diagonal_floor), float(diagonal_weight)
-        self.diag = np.array([k * (k + 1) // 2 + k for k in range(self.n)])  # L_kk among outputs
+        self.diag = np.array(network._diag_index())  # L_kk among the outputs
         self.N = len(data)
         self.P = network.n_weights
         self.target = 2.0 * epsilon

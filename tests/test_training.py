@@ -99,7 +99,7 @@ def _diagonal_reference(network, data, theta, floor, weight):
     th = ca.SX.sym("theta", network.n_weights)
     lo = np.concatenate([network.x_box[:, 0], network.r_box[:, 0]])
     hi = np.concatenate([network.x_box[:, 1], network.r_box[:, 1]])
-    diag = [k * (k + 1) // 2 + k for k in range(network.n)]
+    diag = network._diag_index()
     rows = []
     for X in (data.x, data.x_next):
         for i in range(len(data)):
