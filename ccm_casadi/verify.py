@@ -13,19 +13,28 @@ seen at a concrete point (an upper bound on the minimum), and the gap.
 
 Why the bound is sound, step by step
 ------------------------------------
-1. **Boxes.** Branch and bound keeps a list of boxes whose union is the whole
-   box ``X × U × R (× R)``; splitting a box into two halves keeps the union.
-   The verified rate is the smallest lower bound over the boxes that are
-   left, so it is a lower bound of ``ρ`` at every point of the domain. A half
-   lies inside its box, so it keeps the larger of its own bound and its box's.
+1. **Boxes.** Branch and bound keeps a list of boxes whose union holds every
+   point of the domain; splitting a box into two halves keeps the union, and
+   so does shrinking a box to a smaller one that holds all its domain points
+   (step 3). The verified rate is the smallest lower bound over the boxes that
+   are left, so it is a lower bound of ``ρ`` at every point of the domain. A
+   half lies inside its box, so it keeps the larger of its own bound and its
+   box's.
 2. **Affine forms.** In a box each coordinate becomes an affine form on its
    own noise symbol (:mod:`ccm_casadi.affine`). The plant's successor and
    exact Jacobians ``(x+, A, B)`` and the metric's ``(M, K)`` are evaluated by
    walking their CasADi graphs (:mod:`ccm_casadi.graph`) with rigorous
    affine operations, so each computed form contains the true value at every
    point of the box, rounding included.
-3. **The face x+ ∈ ∂X.** If the interval hull of ``x+`` misses ``X`` the box
-   holds no point of the domain and is discharged. If it lies inside ``X``
+3. **The face x+ ∈ ∂X.** A box whose successor's hull crosses a face is
+   first shrunk (:func:`_contract`): from the affine form of each ``x+_i``
+   over the box, a domain point's coordinate ``z_j`` must satisfy
+   ``X̲_i ≤ c + G_j ε_j ± R_j ≤ X̄_i`` (``R_j`` the rest of the form's radius),
+   which bounds ``ε_j`` and so ``z_j``; the bounds are rounded outward, so no
+   domain point is lost, and a side left empty means the box holds none (it is
+   discharged). The plant is evaluated again on the shrunk box, up to three
+   times while it keeps shrinking. If the interval hull of ``x+`` misses ``X``
+   the box holds no point of the domain and is discharged. If it lies inside ``X``
    the form of ``x+`` is used as it is (keeping its correlation with ``x``,
    ``u``, ``r``). Otherwise the box is cut by the face, and it gets the larger
    of two bounds, each sound for its domain points: (a) every coordinate of
@@ -119,7 +128,7 @@ _U_ = np.finfo(float).eps / 2
 
 # Part of every cached verification's key: bump it whenever a change here (or in
 # the arithmetic it uses) can change a bound, so no report reuses an older verdict.
-VERIFIER_VERSION = 8
+VERIFIER_VERSION = 9
 
 __all__ = ["VERIFIER_VERSION", "RateProblem", "box_bounds", "VerificationResult", "verify",
            "rate_problem"]
@@ -339,6 +348,86 @@ def _successor(problem, xn, N, k, y_slots, lift: bool = True):
         out.append(Affine(np.where(c, w.c, v.c), np.where(c[:, None], w.G, v.G),
                           np.where(c, w.e, v.e)))
     return out, empty, cut, bad
+
+
+def _contract(problem, xn, lo, hi):
+    """Shrink boxes to the points whose successor can lie in ``X`` (an affine contractor).
+
+    For a domain point of a box, each ``x+_i = c + Σ_s G_s ε_s + e η`` lies in
+    ``[X̲_i, X̄_i]``, so for a coordinate ``j`` (symbol ``ε_j``, ``z_j = mid_j +
+    rad_j ε_j``) ``G_j ε_j ∈ [X̲_i − c − R_j, X̄_i − c + R_j]``, where ``R_j``
+    bounds the rest of the form (the total radius less ``|G_j|``). Every bound
+    is rounded outward, so the returned box holds every domain point of the
+    given one. Returns ``(lo, hi, none)``; ``none`` marks boxes left with no
+    domain point (some side became empty).
+    """
+    X = problem.state_box
+    mid, rad = Interval(lo, hi).mid_rad()
+    elo, ehi = -np.ones_like(lo), np.ones_like(hi)
+    d = lo.shape[1]
+    for i, v in enumerate(xn):
+        if not isinstance(v, Affine):
+            continue
+        G = v.G[:, :d]
+        with np.errstate(all="ignore"):
+            rest = round_up(v.radius()[:, None] - np.abs(G))
+            a = round_down(round_down(X[i, 0] - v.c)[:, None] - rest)
+            b = round_up(round_up(X[i, 1] - v.c)[:, None] + rest)
+            qa, qb = a / G, b / G
+        ok = (G != 0.0) & np.isfinite(qa) & np.isfinite(qb)
+        low = np.where(G > 0, round_down(qa), round_down(qb))
+        high = np.where(G > 0, round_up(qb), round_up(qa))
+        elo = np.where(ok, np.maximum(elo, low), elo)
+        ehi = np.where(ok, np.minimum(ehi, high), ehi)
+    with np.errstate(all="ignore"):
+        nlo = np.maximum(lo, round_down(mid + round_down(rad * elo)))
+        nhi = np.minimum(hi, round_up(mid + round_up(rad * ehi)))
+    finite = np.all(np.isfinite(nlo) & np.isfinite(nhi), axis=1)
+    none = finite & np.any(nlo > nhi, axis=1)
+    keep = (finite & ~none)[:, None]
+    return np.where(keep, nlo, lo), np.where(keep, nhi, hi), none
+
+
+# Passes of the contractor on boxes cut by the face, and the shrink that earns another
+_CONTRACT_PASSES = 3
+_CONTRACT_WORTH = 0.9
+
+
+def _contract_boxes(problem, lo, hi):
+    """:func:`_contract` on the boxes whose successor's hull crosses a face of ``X``.
+
+    The plant is evaluated again on the boxes that shrank (each pass narrows
+    the forms), up to :data:`_CONTRACT_PASSES` times. Returns ``(lo, hi,
+    none)``.
+    """
+    n, m, l = problem.n, problem.m, problem.l
+    d = lo.shape[1]
+    lo, hi = lo.copy(), hi.copy()
+    none = np.zeros(lo.shape[0], dtype=bool)
+    idx = np.arange(lo.shape[0])
+    X = problem.state_box
+    for _ in range(_CONTRACT_PASSES):
+        z = Affine.from_box(lo[idx], hi[idx], list(range(d)), d)
+        xn = problem.plant(z[:n], z[n:n + m], z[n + m:n + m + l])[0]
+        xn = [_as_form(Interval.point(0.0) if isinstance(v, float) and v == 0.0 else v,
+                       idx.size, d) for v in xn]
+        hl = np.stack([v.interval().lo for v in xn], axis=1)
+        hh = np.stack([v.interval().hi for v in xn], axis=1)
+        cut = ~np.all((hl >= X[:, 0]) & (hh <= X[:, 1]), axis=1)
+        sub = np.flatnonzero(cut)
+        if sub.size == 0:
+            break
+        xs = [Affine(v.c[sub], v.G[sub], v.e[sub]) if isinstance(v, Affine) else v
+              for v in xn]
+        a, b = lo[idx[sub]], hi[idx[sub]]
+        nlo, nhi, gone = _contract(problem, xs, a, b)
+        lo[idx[sub]], hi[idx[sub]] = nlo, nhi
+        none[idx[sub]] |= gone
+        shrunk = ~gone & np.any(nhi - nlo < _CONTRACT_WORTH * (b - a), axis=1)
+        idx = idx[sub[shrunk]]
+        if idx.size == 0:
+            break
+    return lo, hi, none
 
 
 def _congruence(Mc, Sc):
@@ -633,15 +722,19 @@ def box_bounds(problem: RateProblem, lo: np.ndarray, hi: np.ndarray) -> dict:
         ``lower`` (N,): lower bound of ``ρ`` over the box's domain points
         (``+inf`` when the box holds none, ``−inf`` when nothing is proved);
         ``empty`` (N,) bool: no domain point in the box; ``split`` (N,) int:
-        coordinate to split next; ``centre_rate`` (N,): floating-point rate at
-        the centre (NaN when its successor leaves ``X``).
+        coordinate to split next; ``lo``, ``hi`` (N, d): the boxes shrunk to
+        their domain points (:func:`_contract`), which the bounds are for;
+        ``centre_rate`` (N,): floating-point rate at the shrunk box's centre
+        (NaN when its successor leaves ``X``).
     """
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     d, _, y_slots, _, _, _ = _slots(problem)
     D = problem.domain_box
+    lo, hi, none = _contract_boxes(problem, lo, hi)
     rel_width = (hi - lo) / (D[:, 1] - D[:, 0])
     at_x, xn = _forms_at_state(problem, lo, hi)
     xl, empty, cut, bad = _successor(problem, xn, lo.shape[0], at_x["k"], y_slots, True)
+    empty |= none & ~bad
     lower, weight = _bound(problem, at_x, xl, empty | bad)
     with np.errstate(invalid="ignore"):
         split = _split_choice(np.nan_to_num(weight), xn, cut, d, y_slots, rel_width)
@@ -664,7 +757,7 @@ def box_bounds(problem: RateProblem, lo: np.ndarray, hi: np.ndarray) -> dict:
     # where the weights mean nothing, halve the longest side (relative to the domain)
     longest = np.argmax(rel_width, axis=1)
     split = np.where(informed & np.isfinite(lower), split, longest)
-    return {"lower": lower, "empty": empty, "split": split,
+    return {"lower": lower, "empty": empty, "split": split, "lo": lo, "hi": hi,
             "centre_rate": centre_rates(problem, 0.5 * (lo + hi))}
 
 
@@ -981,6 +1074,7 @@ class _State:
 
     def _add(self, lo, hi, res):
         self.boxes += lo.shape[0]
+        lo, hi = res.get("lo", lo), res.get("hi", hi)   # contracted to their domain points
         rates = res["centre_rate"]
         if np.any(np.isfinite(rates)):
             i = int(np.nanargmin(rates))

@@ -180,3 +180,59 @@ def test_near_deadbeat_loop_gets_a_finite_bound():
     rates = centre_rates(prob, rng.uniform(D[:, 0], D[:, 1], (50_000, 3)))
     assert res.verified_beta <= np.nanmin(rates)
     assert res.verified_beta <= res.falsified_worst <= res.verified_beta + 0.05
+
+
+def _two_state_linear():
+    """``x+ = (x1 + x2, x1 − x2)`` on ``X = [0, 1]²``: two faces that can exclude each other."""
+    def dynamics(x, r):
+        return ca.vertcat(x[0] + x[1] + 0 * r[0], x[0] - x[1]), ca.vertcat(0, 0)
+    return Model(dynamics=dynamics, state_box=[[0, 1], [0, 1]], input_box=[[-1, 1]],
+                 parameter_box=[[0, 1]], dt=1.0, name="two-faces")
+
+
+def test_contraction_known_answer_on_the_face():
+    model, metric = face_problem()          # x+ = x + u, X = [0, 1]
+    prob = rate_problem(model, metric)
+    out = box_bounds(prob, np.array([[0.0, 0.5, 0.0]]), np.array([[1.0, 1.0, 1.0]]))
+    # x + u ≤ 1 with u ≥ 0.5 leaves x ≤ 0.5; u and r keep their sides
+    np.testing.assert_allclose(out["lo"][0], [0.0, 0.5, 0.0], atol=1e-12)
+    np.testing.assert_allclose(out["hi"][0], [0.5, 1.0, 1.0], atol=1e-12)
+    assert out["hi"][0, 0] >= 0.5           # rounded outward, never inward
+    assert out["lower"][0] <= 0.5 + 1e-12   # the minimum 0.5 at x = 0, u = 1 is kept
+
+
+def test_contraction_discharges_a_box_the_hull_test_keeps():
+    model = _two_state_linear()
+    prob = rate_problem(model, _constant_metric(np.eye(2), np.zeros((1, 2))))
+    # x1 + x2 ≤ 1 needs x1 ≤ 0.1 and x1 − x2 ≥ 0 needs x1 ≥ 0.9: no domain point,
+    # though each coordinate's hull crosses a face of X
+    out = box_bounds(prob, np.array([[0.0, 0.9, -1.0, 0.0]]), np.array([[1.0, 1.0, 1.0, 1.0]]))
+    assert out["empty"][0]
+    assert out["lower"][0] == np.inf
+    # one more point of x2 makes it a box with domain points again: not discharged
+    out = box_bounds(prob, np.array([[0.0, 0.0, -1.0, 0.0]]), np.array([[1.0, 1.0, 1.0, 1.0]]))
+    assert not out["empty"][0]
+
+
+def test_contracted_boxes_keep_every_domain_point():
+    model = load_model("problems/cstr.py")
+    net = MetricNetwork.for_model(model, hidden_layers=(4,))
+    w = net.initial_weights(3)
+    prob = rate_problem(model, net.casadi_function(w), network=net, weights=w)
+    rng = np.random.default_rng(4)
+    D = prob.domain_box
+    lo = rng.uniform(D[:, 0], D[:, 1], (300, 5))
+    hi = np.minimum(lo + (D[:, 1] - D[:, 0]) * rng.uniform(0.05, 0.4, (300, 5)), D[:, 1])
+    out = box_bounds(prob, lo, hi)
+    shrunk = np.any((out["lo"] > lo) | (out["hi"] < hi), axis=1)
+    assert shrunk.sum() > 30                 # the test exercises the contractor
+    assert np.all(out["lo"] >= lo) and np.all(out["hi"] <= hi)
+    plant = prob.function("plant")
+    X = prob.state_box
+    for _ in range(20):
+        Z = rng.uniform(lo, hi)
+        xn = np.array(plant.map(Z.shape[0])(Z[:, :2].T, Z[:, 2:3].T, Z[:, 3:].T)[0]).T
+        domain = np.all((xn >= X[:, 0] + 1e-12) & (xn <= X[:, 1] - 1e-12), axis=1)
+        inside = np.all((Z >= out["lo"]) & (Z <= out["hi"]), axis=1)
+        assert np.all(inside[domain])
+        assert not np.any(domain & out["empty"])
