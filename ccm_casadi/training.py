@@ -801,7 +801,14 @@ def _cofactors(D):
 
 
 class _OracleCallback(ca.Callback):
-    """A CasADi Callback on the loss oracle with fixed input and output sparsities."""
+    """A CasADi Callback on the loss oracle with fixed input and output sparsities.
+
+    IPOPT calls it through :meth:`eval_buffer`: the inputs are read from, and
+    the outputs written into, CasADi's own nonzero buffers, so no ``DM`` is
+    built per call (building the Gauss–Newton Hessian's ``DM`` cost more than
+    computing it). Subclasses implement ``_eval(args) -> list``: NumPy
+    nonzeros in, each output's nonzeros (column-major) out.
+    """
 
     def __init__(self, name, oracle, P, sparsity_in, sparsity_out):
         ca.Callback.__init__(self)
@@ -821,14 +828,30 @@ class _OracleCallback(ca.Callback):
     def get_sparsity_out(self, i):
         return self._out[i]
 
-    def eval(self, arg):
+    def has_eval_buffer(self):
+        return True
+
+    def _guarded(self, args):
         # after a Ctrl-C the values are still computed (so that IPOPT sees no failure
         # and prints nothing); the iteration callback then asks IPOPT to stop
         try:
-            return self._eval(arg)
+            return self._eval(args)
         except KeyboardInterrupt:
             self.oracle.interrupted = True
-            return self._eval(arg)
+            return self._eval(args)
+
+    def eval_buffer(self, arg, res):
+        args = [np.frombuffer(a, dtype=np.float64).copy() if a is not None else np.zeros(0)
+                for a in arg]
+        for buf, value in zip(res, self._guarded(args), strict=True):
+            if buf is not None:
+                np.frombuffer(buf, dtype=np.float64)[:] = np.ravel(value)
+        return 0
+
+    def eval(self, arg):
+        args = [np.asarray(a.nonzeros(), dtype=float) for a in arg]
+        return [ca.DM(sp, np.ravel(v).tolist())
+                for sp, v in zip(self._out, self._guarded(args), strict=True)]
 
 
 class _Loss(_OracleCallback):
@@ -837,8 +860,8 @@ class _Loss(_OracleCallback):
     def __init__(self, oracle, P):
         super().__init__("loss", oracle, P, [ca.Sparsity.dense(P, 1)], [ca.Sparsity.dense(1, 1)])
 
-    def _eval(self, arg):
-        return [self.oracle.loss(arg[0].full().ravel())]
+    def _eval(self, args):
+        return [self.oracle.loss(args[0])]
 
     def has_jacobian(self):
         return True
@@ -856,8 +879,8 @@ class _LossJacobian(_OracleCallback):
         super().__init__("loss_jacobian", oracle, P, [ca.Sparsity.dense(P, 1)],
                          [ca.Sparsity.dense(1, P)])
 
-    def _eval(self, arg):
-        return [ca.DM(self.oracle.gradient(arg[0].full().ravel())).T]
+    def _eval(self, args):
+        return [self.oracle.gradient(args[0])]
 
 
 class _Gradient(_OracleCallback):
@@ -868,9 +891,19 @@ class _Gradient(_OracleCallback):
                          [ca.Sparsity.dense(P, 1), ca.Sparsity.dense(0, 1)],
                          [ca.Sparsity.dense(1, 1), ca.Sparsity.dense(P, 1)])
 
-    def _eval(self, arg):
-        theta = arg[0].full().ravel()
-        return [self.oracle.loss(theta), self.oracle.gradient(theta)]
+    def _eval(self, args):
+        return [self.oracle.loss(args[0]), self.oracle.gradient(args[0])]
+
+
+def _gauss_newton_upper(J, index, diagonal, mu, sigma):
+    """Nonzeros of ``σ (Jᵀ J + μ I)``'s upper triangle, column by column."""
+    if J.shape[0]:
+        v = blas.dsyrk(1.0, J.T, trans=0, lower=0).ravel(order="F")[index]
+    else:
+        v = np.zeros(index.size)
+    v[diagonal] += mu
+    v *= sigma
+    return v
 
 
 class _Hessian(_OracleCallback):
@@ -887,11 +920,9 @@ class _Hessian(_OracleCallback):
         r, c = np.tril_indices(P)
         self.index = c + r * P  # upper triangle, column by column, of a Fortran array
         self.diagonal = np.flatnonzero(r == c)
-        self.sparsity = ca.Sparsity.upper(P)
 
-    def _eval(self, arg):
-        theta = arg[0].full().ravel()
-        sigma = float(arg[2])
+    def _eval(self, args):
+        theta, sigma = args[0], float(args[2][0])
         r, J = self.oracle.jacobian(theta)
         f = 0.5 * float(r @ r)
         trials = self.oracle.evaluations - self.evaluations
@@ -907,13 +938,7 @@ class _Hessian(_OracleCallback):
             elif trials <= 1 and rho > 0.75:  # the full step was good: damp less
                 self.mu = max(self.mu / 3.0, 1e-10)
         self.last = (theta, f, J.T @ r, J)
-        if J.shape[0]:
-            H = blas.dsyrk(1.0, J.T, trans=0, lower=0)
-            v = H.ravel(order="F")[self.index]
-        else:
-            v = np.zeros(self.index.size)
-        v[self.diagonal] += self.mu
-        return [ca.DM(self.sparsity, ca.DM((sigma * v).tolist()))]
+        return [_gauss_newton_upper(J, self.index, self.diagonal, self.mu, sigma)]
 
 
 class _ProxGradient(_OracleCallback):
@@ -924,9 +949,8 @@ class _ProxGradient(_OracleCallback):
                          [ca.Sparsity.dense(P, 1), ca.Sparsity.dense(P + 1, 1)],
                          [ca.Sparsity.dense(1, 1), ca.Sparsity.dense(P, 1)])
 
-    def _eval(self, arg):
-        theta = arg[0].full().ravel()
-        p = arg[1].full().ravel()
+    def _eval(self, args):
+        theta, p = args[0], args[1]
         step = theta - p[:-1]
         return [self.oracle.loss(theta) + 0.5 * p[-1] * float(step @ step),
                 self.oracle.gradient(theta) + p[-1] * step]
@@ -943,18 +967,11 @@ class _ProxHessian(_OracleCallback):
         r, c = np.tril_indices(P)
         self.index = c + r * P
         self.diagonal = np.flatnonzero(r == c)
-        self.sparsity = ca.Sparsity.upper(P)
 
-    def _eval(self, arg):
-        theta = arg[0].full().ravel()
-        mu = float(arg[1].full().ravel()[-1])
-        _, J = self.oracle.jacobian(theta)
-        if J.shape[0]:
-            v = blas.dsyrk(1.0, J.T, trans=0, lower=0).ravel(order="F")[self.index]
-        else:
-            v = np.zeros(self.index.size)
-        v[self.diagonal] += mu
-        return [ca.DM(self.sparsity, ca.DM((float(arg[2]) * v).tolist()))]
+    def _eval(self, args):
+        _, J = self.oracle.jacobian(args[0])
+        return [_gauss_newton_upper(J, self.index, self.diagonal, float(args[1][-1]),
+                                    float(args[2][0]))]
 
 
 class _Iteration(ca.Callback):

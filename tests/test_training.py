@@ -23,6 +23,9 @@ from ccm_casadi.network import MetricNetwork
 from ccm_casadi.training import (
     TrainingSettings,
     _BatchLoss,
+    _Gradient,
+    _Hessian,
+    _ProxHessian,
     face_data,
     grid_data,
     points_data,
@@ -154,6 +157,25 @@ def test_batch_jacobian_matches_casadi(which, cstr, plant3):
     np.testing.assert_allclose(J, J_ref[active], atol=1e-10)
     fresh = _BatchLoss(net, data, 1e-3)  # the gradient-only pass
     np.testing.assert_allclose(fresh.gradient(theta), J_ref.T @ res_ref, atol=1e-10)
+
+
+def test_ipopt_callbacks_write_the_oracle_values_into_casadi_buffers(cstr):
+    # IPOPT reads these through eval_buffer (no DM per call): the values it gets must be
+    # the oracle's, the Hessian the upper triangle of σ (JᵀJ + μ I), column by column
+    net = MetricNetwork.for_model(cstr, hidden_layers=(5, 4))
+    data, _ = grid_data(cstr, TrainingSettings(beta=0.2, x_count=2, u_count=2, r_count=2))
+    theta = net.initial_weights(1) + 0.3 * np.random.default_rng(0).normal(size=net.n_weights)
+    oracle, P = _BatchLoss(net, data, 1e-3), net.n_weights
+    f, g = _Gradient(oracle, P)(theta, ca.DM.zeros(0, 1))
+    assert float(f) == oracle.loss(theta)
+    np.testing.assert_array_equal(np.array(g).ravel(), oracle.gradient(theta))
+    _, J = oracle.jacobian(theta)
+    dense = 0.5 * (J.T @ J + 0.25 * np.eye(P))
+    H = np.array(_Hessian(oracle, P, 0.25)(theta, ca.DM.zeros(0, 1), 0.5, ca.DM.zeros(0, 1)))
+    np.testing.assert_allclose(H, np.triu(dense), rtol=1e-12, atol=1e-12)
+    prox = _ProxHessian(oracle, P)(theta, np.concatenate([theta, [0.25]]), 0.5,
+                                   ca.DM.zeros(0, 1))
+    np.testing.assert_allclose(np.array(prox), np.triu(dense), rtol=1e-12, atol=1e-12)
 
 
 def test_small_training_reaches_zero_loss(cstr, trained):
