@@ -85,15 +85,21 @@ def test_nan_metric_is_never_a_proof():
     assert not res.proved
 
 
-def test_bounds_of_a_network_pair_never_exceed_sampled_rates():
+def _cstr_network_boxes(hidden, seed, count, widths, box_seed):
+    """A CSTR network pair's nominal problem and ``count`` random boxes of relative ``widths``."""
     model = load_model("problems/cstr.py")
-    net = MetricNetwork.for_model(model, hidden_layers=(6,))
-    w = net.initial_weights(1)
+    net = MetricNetwork.for_model(model, hidden_layers=hidden)
+    w = net.initial_weights(seed)
     prob = rate_problem(model, net.casadi_function(w), network=net, weights=w)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(box_seed)
     D = prob.domain_box
-    lo = rng.uniform(D[:, 0], D[:, 1], (400, 5))
-    hi = np.minimum(lo + (D[:, 1] - D[:, 0]) * rng.uniform(0.002, 0.03, (400, 5)), D[:, 1])
+    lo = rng.uniform(D[:, 0], D[:, 1], (count, 5))
+    hi = np.minimum(lo + (D[:, 1] - D[:, 0]) * rng.uniform(*widths, (count, 5)), D[:, 1])
+    return prob, lo, hi, rng
+
+
+def test_bounds_of_a_network_pair_never_exceed_sampled_rates():
+    prob, lo, hi, rng = _cstr_network_boxes((6,), 1, 400, (0.002, 0.03), 0)
     out = box_bounds(prob, lo, hi)
     for _ in range(30):
         rates = centre_rates(prob, rng.uniform(lo, hi))
@@ -215,14 +221,7 @@ def test_contraction_discharges_a_box_the_hull_test_keeps():
 
 
 def test_contracted_boxes_keep_every_domain_point():
-    model = load_model("problems/cstr.py")
-    net = MetricNetwork.for_model(model, hidden_layers=(4,))
-    w = net.initial_weights(3)
-    prob = rate_problem(model, net.casadi_function(w), network=net, weights=w)
-    rng = np.random.default_rng(4)
-    D = prob.domain_box
-    lo = rng.uniform(D[:, 0], D[:, 1], (300, 5))
-    hi = np.minimum(lo + (D[:, 1] - D[:, 0]) * rng.uniform(0.05, 0.4, (300, 5)), D[:, 1])
+    prob, lo, hi, rng = _cstr_network_boxes((4,), 3, 300, (0.05, 0.4), 4)
     out = box_bounds(prob, lo, hi)
     shrunk = np.any((out["lo"] > lo) | (out["hi"] < hi), axis=1)
     assert shrunk.sum() > 30                 # the test exercises the contractor
