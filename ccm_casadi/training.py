@@ -848,11 +848,6 @@ class _OracleCallback(ca.Callback):
                 np.frombuffer(buf, dtype=np.float64)[:] = np.ravel(value)
         return 0
 
-    def eval(self, arg):
-        args = [np.asarray(a.nonzeros(), dtype=float) for a in arg]
-        return [ca.DM(sp, np.ravel(v).tolist())
-                for sp, v in zip(self._out, self._guarded(args), strict=True)]
-
 
 class _Loss(_OracleCallback):
     """``θ -> ½‖r(θ)‖²`` (the NLP's objective expression)."""

@@ -400,21 +400,15 @@ def _contract_boxes(problem, lo, hi):
     the forms), up to :data:`_CONTRACT_PASSES` times. Returns ``(lo, hi,
     none)``.
     """
-    n, m, l = problem.n, problem.m, problem.l
     d = lo.shape[1]
     lo, hi = lo.copy(), hi.copy()
     none = np.zeros(lo.shape[0], dtype=bool)
     idx = np.arange(lo.shape[0])
-    X = problem.state_box
     for _ in range(_CONTRACT_PASSES):
         z = Affine.from_box(lo[idx], hi[idx], list(range(d)), d)
-        xn = problem.plant(z[:n], z[n:n + m], z[n + m:n + m + l])[0]
-        xn = [_as_form(Interval.point(0.0) if isinstance(v, float) and v == 0.0 else v,
-                       idx.size, d) for v in xn]
-        hl = np.stack([v.interval().lo for v in xn], axis=1)
-        hh = np.stack([v.interval().hi for v in xn], axis=1)
-        cut = ~np.all((hl >= X[:, 0]) & (hh <= X[:, 1]), axis=1)
-        sub = np.flatnonzero(cut)
+        xn = _plant_forms(problem, z, idx.size, d)[0]
+        # boxes whose hull misses X are left as they are: the bound discharges them
+        sub = np.flatnonzero(_successor(problem, xn, idx.size, d, [], lift=False)[2])
         if sub.size == 0:
             break
         xs = [Affine(v.c[sub], v.G[sub], v.e[sub]) if isinstance(v, Affine) else v
@@ -771,16 +765,24 @@ def _forms_at_state(problem, lo, hi):
     n, m, l = problem.n, problem.m, problem.l
     d, z_slots, y_slots, fresh_x, fresh_y, k = _slots(problem)
     z = Affine.from_box(lo, hi, z_slots, k)
-    x, u, r = z[:n], z[n:n + m], z[n + m:n + m + l]
+    x, r = z[:n], z[n + m:n + m + l]
     q = z[n + m + l:] if problem.robust else r
-    xn, A, B = problem.plant(x, u, r)
-    xn = [_as_form(v, N, k) if not (isinstance(v, float) and v == 0.0) else _as_form(
-        Interval.point(0.0), N, k) for v in xn]
+    xn, A, B = _plant_forms(problem, z, N, k)
     lows, _, K = _metric(problem, x, q, fresh_x)
     at_x = {"A": _as_matrix(A, (n, n), N, k), "B": _as_matrix(B, (n, m), N, k),
             "K": _as_matrix(K, (m, n), N, k), "N": N, "k": k, "q": [q],
             "M0": _as_matrix(lows[0], (n, n), N, k), "lows": lows}
     return at_x, xn
+
+
+def _plant_forms(problem, z, N, k):
+    """``(x+, A, B)`` of the plant on the box's forms ``z``, with ``x+`` all forms."""
+    n, m, l = problem.n, problem.m, problem.l
+    xn, A, B = problem.plant(z[:n], z[n:n + m], z[n + m:n + m + l])
+    # a structurally zero successor coordinate is a point form too
+    xn = [_as_form(Interval.point(0.0) if isinstance(v, float) and v == 0.0 else v, N, k)
+          for v in xn]
+    return xn, A, B
 
 
 def _take_lows(lows, idx):
@@ -1020,7 +1022,7 @@ def verify(problem: RateProblem, *, target: float | None = None, tol: float = 2e
     lo = np.stack([axes[j][cells[:, j]] for j in range(d)], axis=1)
     hi = np.stack([axes[j][cells[:, j] + 1] for j in range(d)], axis=1)
     res = map_chunks(box_bounds, handle, lo, hi, chunk, client)
-    state = _State(problem, lo, hi, res)
+    state = _State(problem, res)
     if upper is not None and np.isfinite(upper[0]) and upper[0] < state.upper:
         state.upper, state.worst = float(upper[0]), np.asarray(upper[1], dtype=float)
     rounds, stopped, last_said = 0, "budget", time.perf_counter()
@@ -1038,7 +1040,7 @@ def verify(problem: RateProblem, *, target: float | None = None, tol: float = 2e
         pick = state.pick(goal, min(batch, max(1, (max_boxes - state.boxes) // 2)))
         clo, chi = _bisect(state.lo[pick], state.hi[pick], state.split[pick])
         res = map_chunks(box_bounds, handle, clo, chi, chunk, client)
-        state.replace(pick, clo, chi, res)
+        state.replace(pick, res)
         rounds += 1
         state.history.append({"boxes": state.boxes, "verified_beta": state.lower(),
                               "falsified_worst": state.upper,
@@ -1061,20 +1063,20 @@ def verify(problem: RateProblem, *, target: float | None = None, tol: float = 2e
 class _State:
     """The frontier of boxes with their bounds, and the best concrete point seen."""
 
-    def __init__(self, problem, lo, hi, res):
+    def __init__(self, problem, res):
         self.problem = problem
         self.boxes, self.discharged = 0, 0
         self.upper, self.worst = np.inf, None
         self.history = []
-        self.lo = np.zeros((0, lo.shape[1]))
+        self.lo = np.zeros((0, res["lo"].shape[1]))
         self.hi = self.lo.copy()
         self.frontier_lb = np.zeros(0)
         self.split = np.zeros(0, dtype=int)
-        self._add(lo, hi, res)
+        self._add(res)
 
-    def _add(self, lo, hi, res):
+    def _add(self, res):
+        lo, hi = res["lo"], res["hi"]   # the boxes as bounded: shrunk to their domain points
         self.boxes += lo.shape[0]
-        lo, hi = res.get("lo", lo), res.get("hi", hi)   # contracted to their domain points
         rates = res["centre_rate"]
         if np.any(np.isfinite(rates)):
             i = int(np.nanargmin(rates))
@@ -1108,7 +1110,7 @@ class _State:
             cand = np.concatenate([cand[lb[cand] < kth], ties])
         return cand[np.lexsort((cand, lb[cand]))]
 
-    def replace(self, pick, lo, hi, res):
+    def replace(self, pick, res):
         # a half of a box lies in the box, so the box's bound holds for it too (_bisect
         # returns the two halves of each picked box next to each other)
         inherited = np.repeat(self.frontier_lb[pick], 2)
@@ -1118,4 +1120,4 @@ class _State:
         keep[pick] = False
         self.lo, self.hi = self.lo[keep], self.hi[keep]
         self.frontier_lb, self.split = self.frontier_lb[keep], self.split[keep]
-        self._add(lo, hi, res)
+        self._add(res)
