@@ -166,10 +166,11 @@ class NetworkProgram:
         ``(2θ − θ²) L_c L_cᵀ + θ (L_c ΔLᵀ + ΔL L_cᵀ)``, linear in ``ΔL``;
         ``θ = 1`` is the tangent at the centre, ``θ = 0`` is ``M ⪰ m I``.
         Above: ``L Lᵀ = L_c L_cᵀ + L_c ΔLᵀ + ΔL L_cᵀ + ΔL ΔLᵀ`` with
-        ``ΔL ΔLᵀ ⪯ ‖ΔL‖₂² I ⪯ σ² I`` (:func:`_square_norm_bound`).
-        Unlike the entrywise product, the quadratic remainder never lowers
-        ``M``: where ``L ≈ 0`` (``M`` at its floor ``m I``) this keeps the
-        bound tight. The centre products ``L_c L_cᵀ`` are point dot products
+        ``ΔL ΔLᵀ ⪯ σ² I`` (:func:`_square_norm_bound`) or ``⪯ diag(D)``
+        (:func:`_weighted_diagonal_bound`), whichever the caller's weights
+        favour (:class:`_Upper`). Unlike the entrywise product, the quadratic
+        remainder never lowers ``M``: where ``L ≈ 0`` (``M`` at its floor
+        ``m I``) this keeps the bound tight. The centre products ``L_c L_cᵀ`` are point dot products
         (their rounding, ``γ`` of the terms' magnitudes, becomes the error
         radius) and ``L_c ΔLᵀ`` are scaled forms (:meth:`Affine.scale`), so no
         product of two forms is needed.
@@ -180,8 +181,7 @@ class NetworkProgram:
         L, K = self._factor(h)
         D = [[0.0 if isinstance(v, float) else Affine(np.zeros_like(v.c), v.G, v.e)
               for v in row] for row in L]
-        sigma2 = _square_norm_bound([[D[i][q].radius() if q <= i else 0.0 for q in range(n)]
-                                     for i in range(n)])
+        radii = [[D[i][q].radius() if q <= i else 0.0 for q in range(n)] for i in range(n)]
         square, linear = [], []
         for j in range(n):          # column-major
             for i in range(n):
@@ -190,9 +190,9 @@ class NetworkProgram:
                                          h.G.shape[-1]))
                 linear.append(_total([D[j][q].scale(L[i][q].c) + D[i][q].scale(L[j][q].c)
                                       for q in qs]))
-        up = [(sq + li).shift(self.m_floor).shift(sigma2) if e % (n + 1) == 0 else sq + li
-              for e, (sq, li) in enumerate(zip(square, linear, strict=True))]
-        return _Tangents(square, linear, self.m_floor, n, tuple(thetas)), up, K
+        core = [(sq + li).shift(self.m_floor) if e % (n + 1) == 0 else sq + li
+                for e, (sq, li) in enumerate(zip(square, linear, strict=True))]
+        return _Tangents(square, linear, self.m_floor, n, tuple(thetas)), _Upper(core, radii), K
 
     def _matrices(self, h: Affine) -> tuple:
         n = self.n
@@ -236,6 +236,108 @@ class _Tangents:
         """The same bounds on the boxes ``idx`` only."""
         return _Tangents([v[idx] for v in self.square], [v[idx] for v in self.linear],
                          self.m_floor, self.n, self.thetas)
+
+
+class _Upper:
+    """The upper bound ``M_up = core + (bound of ΔL ΔLᵀ)`` of :meth:`NetworkProgram._loewner`.
+
+    ``core = m I + L_c L_cᵀ + L_c ΔLᵀ + ΔL L_cᵀ`` (column-major forms) and
+    ``radii`` (``R_iq ≥ |ΔL_iq|``, lower triangular) are kept apart, so the
+    caller can choose per box how to bound the quadratic remainder: ``σ² I``
+    or a diagonal ``D`` shaped by weights (:meth:`forms`).
+    """
+
+    def __init__(self, core, radii):
+        self.core, self.radii = core, radii
+
+    @property
+    def n(self) -> int:
+        """Size of the matrix."""
+        return len(self.radii)
+
+    def forms(self, alpha=None) -> list:
+        """``M_up`` as column-major forms.
+
+        Parameters
+        ----------
+        alpha : ndarray, shape (N, n), optional
+            How much each diagonal entry of the remainder's bound costs the
+            caller (non-negative; e.g. ``‖row_i(Φ P)‖²``). Without it the
+            bound is ``σ² I``; with it, per box, whichever of ``σ² I`` and the
+            weighted ``diag(D)`` (weights ``√α_i``) has the smaller
+            ``Σ_i α_i D_i``. Any choice is sound; ``alpha`` only picks one.
+
+        Returns
+        -------
+        list of Affine
+        """
+        n = self.n
+        sigma2 = _square_norm_bound(self.radii)
+        diag = [sigma2] * n
+        if alpha is not None:
+            alpha = np.asarray(alpha, float)
+            weighted = _weighted_diagonal_bound(self.radii, np.sqrt(alpha))
+            with np.errstate(all="ignore"):
+                better = sum(a * d for a, d in zip(alpha.T, weighted, strict=True)) < sigma2 * \
+                    np.sum(alpha, axis=1)
+            diag = [np.where(better, d, sigma2) for d in weighted]
+        return [v.shift(diag[e // (n + 1)]) if e % (n + 1) == 0 else v
+                for e, v in enumerate(self.core)]
+
+    def take(self, idx):
+        """The same bound on the boxes ``idx`` only."""
+        return _Upper([v[idx] for v in self.core],
+                      [[v if isinstance(v, float) else v[idx] for v in row] for row in self.radii])
+
+
+def _weighted_diagonal_bound(R: list, w) -> list:
+    """``D`` with ``A Aᵀ ⪯ diag(D)`` for every ``A`` with ``|A_iq| ≤ R_iq`` (rounded up).
+
+    ``Q = A Aᵀ`` has ``Q_ii ≤ (R Rᵀ)_ii`` and ``|Q_ij| ≤ (R Rᵀ)_ij``. For
+    positive weights ``w``, ``W⁻¹ (diag(D) − Q) W`` (``W = diag(w)``) has the
+    eigenvalues of ``diag(D) − Q``, and by Gershgorin they are at least
+    ``min_i (D_i − Q_ii − Σ_{j≠i} |Q_ij| w_j / w_i)``, which is ``≥ 0`` for
+    ``D_i = (R Rᵀ)_ii + Σ_{j≠i} (R Rᵀ)_ij w_j / w_i``. The weights are any
+    positive floats (non-finite or tiny ones are replaced), and every product,
+    ratio and sum is rounded up. The Perron vector of ``R Rᵀ`` gives
+    ``D_i = ‖R‖₂²``, the isotropic bound; other weights move the bound to the
+    diagonal entries where it costs the caller least.
+
+    Parameters
+    ----------
+    R : list of list
+        Lower-triangular radii (arrays of shape (N,), or the float 0.0).
+    w : ndarray, shape (N, n)
+        Weights.
+
+    Returns
+    -------
+    list of ndarray
+        ``D_i``, shape (N,) each.
+    """
+    n = len(R)
+    w = np.asarray(w, float)
+    with np.errstate(all="ignore"):
+        top = np.max(np.where(np.isfinite(w), w, 0.0), axis=1, keepdims=True)
+        w = np.where(np.isfinite(w) & (w > 1e-6 * top) & (top > 0), w,
+                     np.where(top > 0, 1e-6 * top, 1.0))
+
+    def gram(i, j):          # an upper bound of Σ_q R_iq R_jq
+        terms = [round_up(R[i][q] * R[j][q]) for q in range(n)
+                 if not (isinstance(R[i][q], float) and R[i][q] == 0.0
+                         or isinstance(R[j][q], float) and R[j][q] == 0.0)]
+        if not terms:
+            return 0.0
+        return round_up(sum(terms) * (1 + gamma(len(terms) + 1)) + _TINY)
+
+    out = []
+    for i in range(n):
+        terms = [gram(i, i)]
+        for j in range(n):
+            if j != i:
+                terms.append(round_up(gram(i, j) * round_up(w[:, j] / w[:, i])))
+        out.append(round_up(sum(terms) * (1 + gamma(len(terms) + 1)) + _TINY))
+    return out
 
 
 def _point_dot(a: list, b: list, k: int) -> Affine:

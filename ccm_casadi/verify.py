@@ -56,6 +56,10 @@ Why the bound is sound, step by step
 5. **From matrices to a rate.** With affine forms of ``S = Φᵀ M(x+) Φ`` and
    ``M = M(x)`` and any invertible ``P`` (from the centres: ``P M_c Pᵀ ≈ I``
    and ``P S_c Pᵀ`` nearly diagonal), ``λ_max(S, M) = λ_max(PSPᵀ, PMPᵀ)``.
+   The products are formed in that frame (``Ψ = Φ Pᵀ`` by scaled forms, then
+   ``P S Pᵀ = Ψᵀ M(x+) Ψ``), so their remainders are not magnified by ``P``
+   afterwards; ``(PSPᵀ)_ij`` and ``(PSPᵀ)_ji`` enclose the same exact value,
+   so the narrower of the two forms serves both.
    For ``M ≻ 0`` (step 4), ``λ_max(S, M) < t`` exactly when
    ``t M − S ≻ 0``, and that is proved, as in step 4, by an LDLᵀ in affine
    arithmetic of ``t PMPᵀ − PSPᵀ`` whose entries carry every rounding error
@@ -78,7 +82,12 @@ Why the bound is sound, step by step
    ``M_low ⪯ M(x)`` and ``M(x+) ⪯ M_up`` at every point, so
    ``S ⪯ Φᵀ M_up Φ`` (congruence keeps the order) and, as ``t ≥ 0``,
    ``t M(x) − S ⪰ t M_low − Φᵀ M_up Φ``: proving the right-hand side
-   positive definite proves the left. ``M_low`` is the tangent of the matrix
+   positive definite proves the left. ``M_up`` bounds the quadratic
+   remainder ``ΔL ΔLᵀ`` by a diagonal matrix (any positive weights give a
+   sound one, :func:`ccm_casadi.network_bounds._weighted_diagonal_bound`),
+   shaped per box by float weights from the centre's ``Φ`` and ``M(x)``
+   (:func:`_remainder_costs`) so that little of it lands where the pencil is
+   most sensitive. ``M_low`` is the tangent of the matrix
    convex ``L ↦ L Lᵀ`` at ``θ L_c``, with ``θ = 1`` first and smaller ``θ``
    (down to ``M ⪰ m I``) where that proves nothing.
 6. **Not proved is never proved.** A NaN or infinite value anywhere, a
@@ -128,7 +137,7 @@ _U_ = np.finfo(float).eps / 2
 
 # Part of every cached verification's key: bump it whenever a change here (or in
 # the arithmetic it uses) can change a bound, so no report reuses an older verdict.
-VERIFIER_VERSION = 9
+VERIFIER_VERSION = 10
 
 __all__ = ["VERIFIER_VERSION", "RateProblem", "box_bounds", "VerificationResult", "verify",
            "rate_problem"]
@@ -793,29 +802,105 @@ def _take_lows(lows, idx):
 def _bound(problem, at_x, xl, skip):
     """Lower bounds and symbol weights on boxes, given the forms at ``x`` and of ``x+``.
 
+    The products are formed in the frame of the congruence ``P`` chosen at the
+    centre (:func:`_frame`): ``Ψ = Φ Pᵀ``, ``S = Ψᵀ M_up Ψ`` and ``P M_low Pᵀ``,
+    so the remainders of the products are not magnified by ``P`` afterwards.
     ``skip`` marks boxes whose bound does not matter (no domain point, or NaN):
     no fallback bound is tried on them.
     """
     n, N, k = problem.n, at_x["N"], at_x["k"]
     fresh_y = _slots(problem)[4]
     M1s, M1_up, _ = _metric(problem, xl, at_x["q"][0], fresh_y)
+    Phi = _add(at_x["A"], _matmul(at_x["B"], at_x["K"]))
+    P = _frame(Phi, at_x["M0"], M1_up, N, k)
+    Psi = _transpose(_congruent(P, _transpose(Phi)))
+    if hasattr(M1_up, "forms"):    # the network's bound: shape its remainder for this Ψ
+        M1_up = M1_up.forms(_remainder_costs(Psi, N, k))
     M1_up = _as_matrix(M1_up, (n, n), N, k)
+    S = _symmetric(_matmul(_transpose(Psi), _matmul(M1_up, Psi)))
     structural = _structurally_positive(problem)
     # M(x+) ≻ 0 needs a proof only when the metric is not positive by construction
     M1 = None if structural else _as_matrix(M1s[0], (n, n), N, k)
-    Phi = _add(at_x["A"], _matmul(at_x["B"], at_x["K"]))
-    S = _matmul(_transpose(Phi), _matmul(M1_up, Phi))
-    lower, weight = _rate_bound(at_x["M0"], S, M1, N, k, structural)
+    lower, weight = _rate_bound(_both_sides(P, at_x["M0"]), S, M1, N, k, structural)
     # further lower bounds of M(x), only where the tangent at the centre proves nothing
     # (the weights stay those of the tangent at the centre: they say what makes it fail)
     idx = np.flatnonzero(~np.isfinite(lower) & ~skip)
     if idx.size and structural and len(at_x["lows"]) > 1:
         lows, S_idx = _take_lows(at_x["lows"], idx), _take(S, idx)
         for t in range(1, len(lows)):
-            lb, _ = _rate_bound(_as_matrix(lows[t], (n, n), idx.size, k), S_idx, None,
-                                idx.size, k, structural)
+            low = _both_sides(P[idx], _as_matrix(lows[t], (n, n), idx.size, k))
+            lb, _ = _rate_bound(low, S_idx, None, idx.size, k, structural)
             lower[idx] = np.maximum(lower[idx], lb)
     return lower, weight
+
+
+def _frame(Phi, M0, M1_up, N, k) -> np.ndarray:
+    """The congruence ``P`` of the centres (:func:`_congruence`), identity where it fails.
+
+    ``P`` is a float matrix; any invertible one keeps ``t M − S ≻ 0`` as it is,
+    and a singular one cannot prove it (the transformed matrix is singular).
+    """
+    n = len(Phi)
+    up = M1_up.core if hasattr(M1_up, "core") else M1_up
+    Pc = _stack(Phi, N, k)[0]
+    Sc = np.swapaxes(Pc, 1, 2) @ _stack(_as_matrix(up, (n, n), N, k), N, k)[0] @ Pc
+    P = _congruence(_stack(M0, N, k)[0], Sc)
+    return np.where(np.all(np.isfinite(P), axis=(1, 2))[:, None, None], P, np.eye(n))
+
+
+def _congruent(P, A):
+    """``P A`` for float matrices ``P`` (N, r, n) and a nested list ``A`` (n × c) of forms."""
+    out = []
+    for i in range(P.shape[1]):
+        row = []
+        for j in range(len(A[0])):
+            acc = 0.0
+            for b in range(len(A)):
+                a = A[b][j]
+                if isinstance(a, Affine):
+                    term = a.scale(P[:, i, b])
+                    acc = term if isinstance(acc, float) else acc + term
+            row.append(acc)
+        out.append(row)
+    return out
+
+
+def _both_sides(P, A):
+    """``P A Pᵀ`` for a nested list of forms ``A``."""
+    return _transpose(_congruent(P, _transpose(_congruent(P, A))))
+
+
+def _symmetric(S):
+    """A symmetric matrix of forms: each pair ``S_ij``, ``S_ji`` takes the narrower form.
+
+    Both enclose the same exact value (``Ψᵀ M_up Ψ`` is symmetric at every
+    point), computed in two orders, so either is sound for both entries.
+    """
+    n = len(S)
+    out = [list(row) for row in S]
+    for i in range(n):
+        for j in range(i + 1, n):
+            a, b = S[i][j], S[j][i]
+            if not (isinstance(a, Affine) and isinstance(b, Affine)):
+                continue
+            use = a.radius() <= b.radius()
+            out[i][j] = out[j][i] = Affine(np.where(use, a.c, b.c),
+                                           np.where(use[:, None], a.G, b.G),
+                                           np.where(use, a.e, b.e))
+    return out
+
+
+def _remainder_costs(Psi, N, k) -> np.ndarray:
+    """``α_i = ‖row_i(Ψ_c)‖²`` (``Ψ = Φ Pᵀ`` at the box centres), shape (N, n).
+
+    A diagonal term ``D`` added to ``M(x+)`` adds ``Ψᵀ D Ψ`` to the pencil in
+    the frame where ``M(x) ≈ I``; its trace is ``Σ_i α_i D_i``: the weights
+    with which :meth:`ccm_casadi.network_bounds._Upper.forms` shapes the bound
+    of ``ΔL ΔLᵀ``. A heuristic only (plain floats): any value is sound.
+    """
+    Yc = _stack(Psi, N, k)[0]
+    alpha = np.sum(Yc * Yc, axis=2)
+    return np.where(np.all(np.isfinite(alpha), axis=1)[:, None], alpha, 1.0)
 
 
 # Tangent points θ L_c of the network's lower bounds of M(x) (NetworkProgram._loewner):

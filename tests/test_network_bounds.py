@@ -32,13 +32,15 @@ def test_loewner_bounds_hold_at_sampled_points(scale):
     hi = lo + rng.uniform(0.002, 0.1, (N, 4))
     k = 4 + program.n_outputs
     z = Affine.from_box(lo, hi, range(4), k)
-    lows, up, _ = program(z[:2], z[2:], fresh=list(range(4, k)), loewner=(1.0, 0.5, 0.0))
+    lows, upper, _ = program(z[:2], z[2:], fresh=list(range(4, k)), loewner=(1.0, 0.5, 0.0))
+    weights = rng.uniform(0.0, 3.0, (N, 2)) ** 3      # any weights: the bound stays sound
+    ups = [upper.forms(), upper.forms(weights)]
     f = net.casadi_function(w).map(N)
     for _ in range(20):
         Z = rng.uniform(lo, hi)
         eps = (Z - 0.5 * (lo + hi)) / (0.5 * (hi - lo))
         M = np.array(f(Z[:, :2].T, Z[:, 2:].T)[0]).reshape(2, N, 2).transpose(1, 0, 2)
-        for forms, sign in [(low, 1.0) for low in lows[:]] + [(up, -1.0)]:
+        for forms, sign in [(low, 1.0) for low in lows[:]] + [(up, -1.0) for up in ups]:
             c, G, e = _matrix(forms, np.arange(N))
             at = c + np.einsum("nijk,nk->nij", G[..., :4], eps)
             # the fresh symbols and the errors are unknown within their radii
@@ -56,9 +58,9 @@ def test_floor_metric_gets_exact_bounds_and_zero_floor_is_not_positive():
     program = NetworkProgram.from_network(net, w)
     D = np.vstack([model.state_box, model.parameter_box])
     z = Affine.from_box(D[:, 0][None], D[:, 1][None], range(4), 4 + program.n_outputs)
-    lows, up, _ = program(z[:2], z[2:], fresh=list(range(4, 4 + program.n_outputs)),
+    lows, upper, _ = program(z[:2], z[2:], fresh=list(range(4, 4 + program.n_outputs)),
                           loewner=(1.0,))
-    for forms in (lows[0], up):
+    for forms in (lows[0], upper.forms(), upper.forms(np.ones((1, 2)))):
         assert abs(forms[0].c[0] - net.m_floor) < 1e-12 and forms[0].radius()[0] < 1e-12
         assert forms[1].radius()[0] < 1e-12
     with pytest.raises(ValueError, match="multiple of 1/256"):
@@ -128,3 +130,55 @@ def test_square_norm_bound_covers_every_matrix_within_the_radii():
     # vanishing discriminant is rounded up to about √u of τ)
     r = np.array([0.3])
     assert _square_norm_bound([[r, 0.0], [np.zeros(1), r]])[0] == pytest.approx(0.09, rel=1e-6)
+
+
+def test_weighted_diagonal_bound_covers_every_matrix_within_the_radii():
+    from ccm_casadi.network_bounds import _square_norm_bound, _weighted_diagonal_bound
+
+    rng = np.random.default_rng(11)
+    B = 2000
+    R = [[rng.uniform(0, 1, B), 0.0], [rng.uniform(0, 1, B), rng.uniform(0, 1, B)]]
+    w = rng.uniform(0.0, 2.0, (B, 2)) ** 4               # includes tiny weights
+    D = _weighted_diagonal_bound(R, w)
+    for _ in range(20):
+        s = rng.choice([-1.0, 1.0], (3, B)) * rng.uniform(0.5, 1.0, (3, B)) ** 0.1
+        A = np.zeros((B, 2, 2))
+        A[:, 0, 0], A[:, 1, 0], A[:, 1, 1] = s[0] * R[0][0], s[1] * R[1][0], s[2] * R[1][1]
+        gap = np.stack(D, axis=1)[:, :, None] * np.eye(2) - A @ np.swapaxes(A, 1, 2)
+        assert np.all(np.linalg.eigvalsh(gap)[:, 0] >= -1e-15)
+    # known answers: the Perron vector of R Rᵀ gives the isotropic ‖R‖₂²; without coupling
+    # (R₁₀ = 0) the bound is the exact diagonal whatever the weights
+    r = [[np.array([0.3]), 0.0], [np.array([0.4]), np.array([0.5])]]
+    G = np.array([[0.09, 0.12], [0.12, 0.41]])
+    lam, vec = np.linalg.eigh(G)
+    perron = _weighted_diagonal_bound(r, np.abs(vec[:, -1])[None])
+    sigma2 = _square_norm_bound(r)[0]
+    assert perron[0][0] == pytest.approx(sigma2, rel=1e-9)
+    assert perron[1][0] == pytest.approx(sigma2, rel=1e-9)
+    free = _weighted_diagonal_bound([[np.array([0.3]), 0.0], [np.zeros(1), np.array([0.5])]],
+                                    np.array([[1.0, 7.0]]))
+    assert free[0][0] == pytest.approx(0.09, rel=1e-12)
+    assert free[1][0] == pytest.approx(0.25, rel=1e-12)
+
+
+def test_upper_bound_follows_the_costs_and_never_exceeds_the_isotropic_one_in_them():
+    model = load_model("problems/cstr.py")
+    net = MetricNetwork.for_model(model, hidden_layers=(6, 5))
+    w = net.initial_weights(4)
+    program = NetworkProgram.from_network(net, w)
+    rng = np.random.default_rng(5)
+    D = np.vstack([model.state_box, model.parameter_box])
+    N = 100
+    lo = rng.uniform(D[:, 0], D[:, 1] - 0.3, (N, 4))
+    z = Affine.from_box(lo, lo + 0.3, range(4), 4 + program.n_outputs)
+    _, upper, _ = program(z[:2], z[2:], fresh=list(range(4, 4 + program.n_outputs)),
+                          loewner=(1.0,))
+    iso = upper.forms()
+    for alpha in (np.array([1.0, 0.0]), np.array([0.0, 1.0]), np.array([1.0, 10.0])):
+        shaped = upper.forms(np.tile(alpha, (N, 1)))
+        added = np.stack([shaped[0].c - iso[0].c, shaped[3].c - iso[3].c], axis=1)
+        assert np.all(added @ alpha <= 1e-12)         # never costs more than σ² I
+        assert np.all(shaped[1].c == iso[1].c)        # off-diagonal entries are untouched
+    # all the cost on one entry: the other one carries the remainder instead
+    shaped = upper.forms(np.tile([1.0, 0.0], (N, 1)))
+    assert np.mean(shaped[0].c < iso[0].c) > 0.9

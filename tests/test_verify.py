@@ -235,3 +235,33 @@ def test_contracted_boxes_keep_every_domain_point():
         inside = np.all((Z >= out["lo"]) & (Z <= out["hi"]), axis=1)
         assert np.all(inside[domain])
         assert not np.any(domain & out["empty"])
+
+
+def test_products_in_the_congruence_frame_enclose_the_transformed_matrices():
+    from ccm_casadi.affine import Affine
+    from ccm_casadi.verify import _both_sides, _congruent, _symmetric, _transpose
+
+    rng = np.random.default_rng(8)
+    N, k = 50, 3
+    forms = [[Affine(rng.normal(size=N), rng.normal(size=(N, k)), rng.uniform(0, 0.1, N))
+              for _ in range(2)] for _ in range(2)]
+    P = rng.normal(size=(N, 2, 2))
+    PA, PAP = _congruent(P, forms), _both_sides(P, forms)
+    for _ in range(50):
+        eps = rng.uniform(-1, 1, (N, k))
+        eta = rng.uniform(-1, 1, (N, 2, 2))
+        A = np.stack([np.stack([f.c + np.sum(f.G * eps, axis=1) + f.e * eta[:, i, j]
+                                for j, f in enumerate(row)], axis=1)
+                      for i, row in enumerate(forms)], axis=1)
+        for got, want in ((PA, P @ A), (PAP, P @ A @ np.swapaxes(P, 1, 2))):
+            for i in range(2):
+                for j in range(2):
+                    g = got[i][j]
+                    at = g.c + np.sum(g.G * eps, axis=1)
+                    assert np.all(np.abs(want[:, i, j] - at) <= g.e * (1 + 1e-12) + 1e-14)
+    # a symmetric pair of enclosures: both entries take the narrower form
+    S = _symmetric(_transpose(_congruent(P, _transpose(forms))))
+    wide = [S[0][1].radius(), S[1][0].radius()]
+    assert np.all(wide[0] == wide[1])
+    T = _transpose(_congruent(P, _transpose(forms)))
+    assert np.all(wide[0] == np.minimum(T[0][1].radius(), T[1][0].radius()))
