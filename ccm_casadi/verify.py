@@ -134,6 +134,7 @@ from .model import Model
 from .rates import point_rates
 
 _U_ = np.finfo(float).eps / 2
+_TINY_ = np.finfo(float).smallest_subnormal
 
 # Part of every cached verification's key: bump it whenever a change here (or in
 # the arithmetic it uses) can change a bound, so no report reuses an older verdict.
@@ -816,22 +817,54 @@ def _bound(problem, at_x, xl, skip):
     Psi = _transpose(_congruent(P, _transpose(Phi)))
     if hasattr(M1_up, "forms"):    # the network's bound: shape its remainder for this Ψ
         M1_up = M1_up.forms(_remainder_costs(Psi, N, k))
-    M1_up = _as_matrix(M1_up, (n, n), N, k)
-    S = _symmetric(_matmul(_transpose(Psi), _matmul(M1_up, Psi)))
+    S = _symmetric(_sandwich(Psi, _symmetric_part(_as_matrix(M1_up, (n, n), N, k)), N, k))
     structural = _structurally_positive(problem)
     # M(x+) ≻ 0 needs a proof only when the metric is not positive by construction
     M1 = None if structural else _as_matrix(M1s[0], (n, n), N, k)
-    lower, weight = _rate_bound(_both_sides(P, at_x["M0"]), S, M1, N, k, structural)
+    lower, weight = _rate_bound(_both_sides(P, _symmetric_part(at_x["M0"])), S, M1, N, k,
+                                structural)
     # further lower bounds of M(x), only where the tangent at the centre proves nothing
     # (the weights stay those of the tangent at the centre: they say what makes it fail)
     idx = np.flatnonzero(~np.isfinite(lower) & ~skip)
     if idx.size and structural and len(at_x["lows"]) > 1:
         lows, S_idx = _take_lows(at_x["lows"], idx), _take(S, idx)
         for t in range(1, len(lows)):
-            low = _both_sides(P[idx], _as_matrix(lows[t], (n, n), idx.size, k))
+            low = _symmetric_part(_as_matrix(lows[t], (n, n), idx.size, k))
+            low = _both_sides(P[idx], low)
             lb, _ = _rate_bound(low, S_idx, None, idx.size, k, structural)
             lower[idx] = np.maximum(lower[idx], lb)
     return lower, weight
+
+
+def _sandwich(Psi, M, N, k):
+    """``Ψᵀ M Ψ`` as ``(R Ψ)ᵀ (R Ψ) + Ψᵀ (M − Rᵀ R) Ψ`` with ``Rᵀ R ≈`` the centre of ``M``.
+
+    ``R`` is any float matrix (from the eigenvalues of ``M``'s centre, the
+    negative ones dropped); the identity is exact because ``M − Rᵀ R`` is
+    enclosed rigorously: its centre is the rounded difference and its error
+    radius adds the rounding of both (``γ_n |R|ᵀ|R|`` for the product, ``u``
+    of the difference). The square term keeps the metric's ill-conditioning
+    inside the linear coefficients of ``R Ψ``, where directions that ``M``
+    weighs little cancel, instead of in ``|Ψ|ᵀ |M| |Ψ|``.
+    """
+    n = len(M)
+    Mc = _stack(M, N, k)[0]
+    ok = np.all(np.isfinite(Mc), axis=(1, 2))
+    lam, Q = np.linalg.eigh(np.where(ok[:, None, None], 0.5 * (Mc + np.swapaxes(Mc, 1, 2)),
+                                     np.eye(n)))
+    R = np.where(ok[:, None, None],
+                 np.sqrt(np.maximum(lam, 0.0))[:, :, None] * np.swapaxes(Q, 1, 2), 0.0)
+    T = np.swapaxes(R, 1, 2) @ R
+    with np.errstate(all="ignore"):
+        d = Mc - T
+        rad = round_up(round_up(gamma(n + 1) * (np.abs(np.swapaxes(R, 1, 2)) @ np.abs(R)))
+                       + round_up(_U_ * np.abs(d)) + _TINY_)
+    M = [[v if isinstance(v, Affine) else _as_form(Interval.point(0.0), N, k) for v in row]
+         for row in M]
+    rest = [[Affine(d[:, i, j], M[i][j].G, round_up(M[i][j].e + rad[:, i, j]))
+             for j in range(n)] for i in range(n)]
+    W = _congruent(R, Psi)
+    return _add(_matmul(_transpose(W), W), _matmul(_transpose(Psi), _matmul(rest, Psi)))
 
 
 def _frame(Phi, M0, M1_up, N, k) -> np.ndarray:
@@ -868,6 +901,29 @@ def _congruent(P, A):
 def _both_sides(P, A):
     """``P A Pᵀ`` for a nested list of forms ``A``."""
     return _transpose(_congruent(P, _transpose(_congruent(P, A))))
+
+
+def _symmetric_part(A):
+    """``(A + Aᵀ)/2`` of a nested list of forms: the part every quadratic form sees.
+
+    The contraction condition ``δᵀ Ω δ > 0`` depends only on the symmetric
+    parts of the metrics, and every later step (the frame's products, the
+    pencil's entry ``(1, 0)``) assumes symmetric matrices; for a metric that
+    is symmetric already the two forms are the same objects and are kept.
+    """
+    n = len(A)
+    out = [list(row) for row in A]
+    for i in range(n):
+        for j in range(i + 1, n):
+            a, b = A[i][j], A[j][i]
+            if a is b or (isinstance(a, float) and isinstance(b, float) and a == b) or (
+                    isinstance(a, Affine) and isinstance(b, Affine) and np.array_equal(a.c, b.c)
+                    and np.array_equal(a.G, b.G) and np.array_equal(a.e, b.e)):
+                continue
+            half = _add([[a]], [[b]])[0][0]
+            half = half.scale(0.5) if isinstance(half, Affine) else 0.5 * half
+            out[i][j] = out[j][i] = half
+    return out
 
 
 def _symmetric(S):

@@ -265,3 +265,16 @@ def test_products_in_the_congruence_frame_enclose_the_transformed_matrices():
     assert np.all(wide[0] == wide[1])
     T = _transpose(_congruent(P, _transpose(forms)))
     assert np.all(wide[0] == np.minimum(T[0][1].radius(), T[1][0].radius()))
+
+
+def test_a_metric_given_unsymmetric_is_bounded_by_its_symmetric_part():
+    """δᵀ M δ sees only (M + Mᵀ)/2: an unsymmetric M gets the bound of its symmetric part."""
+    model = _linear_plant()
+    K = np.array([[-0.05, -0.4]])
+    sym = np.array([[2.0, 0.3], [0.3, 1.0]])
+    skew = np.array([[2.0, 1.3], [-0.7, 1.0]])          # the same symmetric part
+    D = rate_problem(model, _constant_metric(sym, K)).domain_box
+    lo, hi = D[:, 0][None] + 0.3 * (D[:, 1] - D[:, 0]), D[:, 0][None] + 0.4 * (D[:, 1] - D[:, 0])
+    a = box_bounds(rate_problem(model, _constant_metric(sym, K)), lo, hi)["lower"]
+    b = box_bounds(rate_problem(model, _constant_metric(skew, K)), lo, hi)["lower"]
+    assert np.isfinite(a[0]) and b[0] == pytest.approx(a[0], abs=1e-9)
