@@ -14,7 +14,9 @@ first splits only boxes whose bound is the lowest, so the moment the proved
 bound first reaches ``β* − δ`` is what a search for that target alone costs:
 the table gives, for decreasing ``δ``, the boxes and seconds at which each
 level was first proved (read off the run's history), and the boxes per
-second. It writes ``bench_verify.md`` and ``bench_verify.json`` into
+second; absolute levels (``--levels``; by default the scenario's design β
+for the nominal domain, its β_ℓ and the issue's 0.18 for the robust one) are
+timed the same way. It writes ``bench_verify.md`` and ``bench_verify.json`` into
 ``reports/benchmarks/NAME/``, all measured in this run.
 """
 
@@ -77,7 +79,7 @@ def _falsify(problem, model, metric, settings, starts):
         falsifier_starts(problem, settings, starts), problem)
 
 
-def _run(problem, model, metric, deltas, client, settings, starts):
+def _run(problem, model, metric, deltas, levels, client, settings, starts):
     robust = problem.robust
     found = _falsify(problem, model, metric, settings, starts)
     worst = found.worst_rate
@@ -88,12 +90,13 @@ def _run(problem, model, metric, deltas, client, settings, starts):
                  upper=(worst, found.points[0]) if found.rates.size else None)
     seconds = time.perf_counter() - t0
     rows = []
-    for delta in deltas:
-        level = res.falsified_worst - delta
+    targets = [(res.falsified_worst - delta, delta, "") for delta in deltas] + [
+        (level, res.falsified_worst - level, "given") for level in levels]
+    for level, delta, kind in targets:
         first = next((h for h in res.history if h["verified_beta"] >= level), None)
         rows.append({"domain": "robust" if robust else "nominal",
                      "falsifier_worst": worst, "falsified_worst": res.falsified_worst,
-                     "delta": delta, "level": level,
+                     "delta": delta, "level": level, "kind": kind,
                      "proved": first is not None,
                      "boxes": first["boxes"] if first else None,
                      "seconds": first["seconds"] if first else None,
@@ -113,6 +116,9 @@ def main(argv=None) -> int:
     ap.add_argument("--robust", action="store_true")
     ap.add_argument("--budget", type=int, default=4_000_000)
     ap.add_argument("--deltas", default="0.1,0.05,0.02,0.01,0.005")
+    ap.add_argument("--levels", default=None,
+                    help="absolute levels to time as well, 'nominal;robust' lists "
+                         "(default: the scenario's design β and β_ℓ, and 0.18 robust)")
     ap.add_argument("--tol", type=float, default=0.005)
     ap.add_argument("--batch", type=int, default=None,
                     help="boxes split per round (default: the run's)")
@@ -121,6 +127,12 @@ def main(argv=None) -> int:
     model = scenario.model
     metric = network.casadi_function(weights)
     deltas = [float(v) for v in args.deltas.split(",")]
+    if args.levels is None:
+        levels = {False: [scenario.beta], True: [scenario.beta_relaxed, 0.18]}
+    else:
+        parts = (args.levels.split(";") + [""])[:2]
+        levels = {r: [float(v) for v in part.split(",") if v] for r, part in
+                  zip((False, True), parts, strict=True)}
     # the run's verification settings (seed, falsifier starts, batch, chunk), this budget
     settings = VerificationSettings(**dict(dict(seed=scenario.seed, **scenario.verification),
                                            tol=args.tol, max_boxes=args.budget,
@@ -135,7 +147,8 @@ def main(argv=None) -> int:
         workers = len(client.scheduler_info()["workers"])
         for robust in ([False, True] if args.robust else [False]):
             problem = rate_problem(model, metric, robust=robust, network=network, weights=weights)
-            rows += _run(problem, model, metric, deltas, client, settings, starts[robust])
+            rows += _run(problem, model, metric, deltas, levels[robust], client, settings,
+                         starts[robust])
     lines = [f"# Verifier benchmark ({args.folder.name})", "",
              f"Command: `python {' '.join(sys.argv)}`; {workers} Dask workers on "
              f"{platform.platform()} ({os.cpu_count()} cores); "
@@ -148,11 +161,13 @@ def main(argv=None) -> int:
              "points), stopped at the worst rate seen minus "
              f"tol = {args.tol} or at {args.budget} boxes; a level β* − δ is listed with the "
              "boxes and seconds at which the proved bound first reached it (— : not within the "
-             "budget).", "",
+             "budget). Rows marked *given* are absolute levels (the scenario's design rates, "
+             "and the issue's robust target 0.18) rather than offsets from β*.", "",
              "| domain | falsified worst β* | δ | level | boxes | seconds | run boxes/s |",
              "|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['domain']} | {r['falsified_worst']:.4f} | {r['delta']} | "
+        delta = f"{r['delta']:.4f} (*given*)" if r["kind"] else f"{r['delta']}"
+        lines.append(f"| {r['domain']} | {r['falsified_worst']:.4f} | {delta} | "
                      f"{r['level']:.4f} | {r['boxes'] if r['proved'] else '—'} | "
                      f"{_fmt(r['seconds'])} | {r['boxes_per_second']:.0f} |")
     for dom in dict.fromkeys(r["domain"] for r in rows):
