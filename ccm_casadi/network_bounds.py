@@ -284,11 +284,6 @@ class _Upper:
         return [v.shift(diag[e // (n + 1)]) if e % (n + 1) == 0 else v
                 for e, v in enumerate(self.core)]
 
-    def take(self, idx):
-        """The same bound on the boxes ``idx`` only."""
-        return _Upper([v[idx] for v in self.core],
-                      [[v if isinstance(v, float) else v[idx] for v in row] for row in self.radii])
-
 
 def _weighted_diagonal_bound(R: list, w) -> list:
     """``D`` with ``A Aᵀ ⪯ diag(D)`` for every ``A`` with ``|A_iq| ≤ R_iq`` (rounded up).
