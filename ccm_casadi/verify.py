@@ -1202,20 +1202,36 @@ def verify(problem: RateProblem, *, target: float | None = None, tol: float = 2e
 
 
 class _State:
-    """The frontier of boxes with their bounds, and the best concrete point seen."""
+    """The frontier of boxes with their bounds, and the best concrete point seen.
+
+    The frontier lives in arrays with spare capacity: a round writes the kept
+    halves into the slots of the boxes it split and appends the rest, so its
+    cost grows with the batch, not with the frontier (which reaches millions
+    of boxes while the workers wait). Every box carries its birth number (the
+    order in which boxes were added), and ties are broken by it: the boxes
+    picked are exactly those of a frontier kept in birth order.
+    """
 
     def __init__(self, problem, res):
         self.problem = problem
         self.boxes, self.discharged = 0, 0
         self.upper, self.worst = np.inf, None
         self.history = []
-        self.lo = np.zeros((0, res["lo"].shape[1]))
-        self.hi = self.lo.copy()
-        self.frontier_lb = np.zeros(0)
-        self.split = np.zeros(0, dtype=int)
+        d = res["lo"].shape[1]
+        self.size, self._born = 0, 0
+        self._lo, self._hi = np.zeros((0, d)), np.zeros((0, d))
+        self._lb, self._split = np.zeros(0), np.zeros(0, dtype=int)
+        self._birth = np.zeros(0, dtype=np.int64)
         self._add(res)
 
-    def _add(self, res):
+    lo = property(lambda self: self._lo[:self.size])
+    hi = property(lambda self: self._hi[:self.size])
+    frontier_lb = property(lambda self: self._lb[:self.size])
+    split = property(lambda self: self._split[:self.size])
+    birth = property(lambda self: self._birth[:self.size])
+
+    def _kept(self, res):
+        """Count the boxes and the discharged ones, update the worst point; the kept rows."""
         lo, hi = res["lo"], res["hi"]   # the boxes as bounded: shrunk to their domain points
         self.boxes += lo.shape[0]
         rates = res["centre_rate"]
@@ -1225,40 +1241,72 @@ class _State:
                 self.upper, self.worst = float(rates[i]), 0.5 * (lo[i] + hi[i])
         keep = ~res["empty"]
         self.discharged += int(np.sum(~keep))
-        self.lo = np.concatenate([self.lo, lo[keep]])
-        self.hi = np.concatenate([self.hi, hi[keep]])
-        self.frontier_lb = np.concatenate([self.frontier_lb, res["lower"][keep]])
-        self.split = np.concatenate([self.split, res["split"][keep]])
+        m = int(np.sum(keep))
+        birth = self._born + np.arange(m, dtype=np.int64)
+        self._born += m
+        return lo[keep], hi[keep], res["lower"][keep], res["split"][keep], birth
+
+    def _write(self, slots, rows):
+        for array, values in zip((self._lo, self._hi, self._lb, self._split, self._birth), rows,
+                                 strict=True):
+            array[slots] = values
+
+    def _append(self, rows):
+        m = rows[0].shape[0]
+        if self.size + m > self._lb.size:
+            cap = max(self.size + m, int(1.5 * self._lb.size) + 1024)
+            self._lo, self._hi, self._lb, self._split, self._birth = (
+                np.concatenate([a[:self.size], np.zeros((cap - self.size,) + a.shape[1:],
+                                                        dtype=a.dtype)])
+                for a in (self._lo, self._hi, self._lb, self._split, self._birth))
+        self._write(slice(self.size, self.size + m), rows)
+        self.size += m
+
+    def _add(self, res):
+        self._append(self._kept(res))
 
     def lower(self) -> float:
-        return float(self.frontier_lb.min()) if self.frontier_lb.size else float("inf")
+        return float(self.frontier_lb.min()) if self.size else float("inf")
 
     def goal(self, target, tol) -> float:
         return target if target is not None else self.upper - tol
 
     def pick(self, goal, count):
-        """The ``count`` lowest boxes below ``goal``, lowest first (ties by index).
+        """The ``count`` lowest boxes below ``goal``, lowest first (ties by birth).
 
-        The same boxes in the same order as a stable sort of the whole
-        frontier, found by a partition (linear, not ``n log n``: the
-        frontier grows to millions of boxes, and the workers wait meanwhile).
+        The same boxes in the same order as a stable sort of the frontier in
+        birth order, found by a partition (linear, not ``n log n``).
         """
-        lb = self.frontier_lb
+        lb, birth = self.frontier_lb, self.birth
         cand = np.flatnonzero(lb < goal)
         if cand.size > count:
             kth = np.partition(lb[cand], count - 1)[count - 1]
-            ties = cand[lb[cand] == kth][:count - int(np.sum(lb[cand] < kth))]
-            cand = np.concatenate([cand[lb[cand] < kth], ties])
-        return cand[np.lexsort((cand, lb[cand]))]
+            less = cand[lb[cand] < kth]
+            ties = cand[lb[cand] == kth]
+            ties = ties[np.argsort(birth[ties], kind="stable")][:count - less.size]
+            cand = np.concatenate([less, ties])
+        return cand[np.lexsort((birth[cand], lb[cand]))]
 
     def replace(self, pick, res):
+        """Remove the boxes ``pick`` and add the results of their halves (:func:`_bisect`)."""
         # a half of a box lies in the box, so the box's bound holds for it too (_bisect
         # returns the two halves of each picked box next to each other)
         inherited = np.repeat(self.frontier_lb[pick], 2)
         res = dict(res, lower=np.where(res["empty"], res["lower"],
                                        np.maximum(res["lower"], inherited)))
-        keep = np.ones(self.frontier_lb.size, dtype=bool)
-        keep[pick] = False
-        self.lo, self.hi = self.lo[keep], self.hi[keep]
-        self.frontier_lb, self.split = self.frontier_lb[keep], self.split[keep]
-        self._add(res)
+        rows = self._kept(res)
+        holes = np.sort(pick)
+        m = rows[0].shape[0]
+        fill = min(m, holes.size)
+        self._write(holes[:fill], tuple(r[:fill] for r in rows))
+        if m >= holes.size:
+            self._append(tuple(r[fill:] for r in rows))
+            return
+        # fewer halves kept than boxes split: move the last boxes into the remaining holes
+        holes = holes[fill:]
+        end = self.size - holes.size
+        movers = np.setdiff1d(np.arange(end, self.size), holes, assume_unique=True)
+        targets = holes[holes < end]
+        self._write(targets, tuple(a[movers] for a in (self._lo, self._hi, self._lb,
+                                                       self._split, self._birth)))
+        self.size = end
