@@ -58,8 +58,11 @@ Why the bound is sound, step by step
    and ``P S_c Pᵀ`` nearly diagonal), ``λ_max(S, M) = λ_max(PSPᵀ, PMPᵀ)``.
    The products are formed in that frame (``Ψ = Φ Pᵀ`` by scaled forms, then
    ``P S Pᵀ = Ψᵀ M(x+) Ψ``), so their remainders are not magnified by ``P``
-   afterwards; ``(PSPᵀ)_ij`` and ``(PSPᵀ)_ji`` enclose the same exact value,
-   so the narrower of the two forms serves both.
+   afterwards, and as ``(RΨ)ᵀ(RΨ) + Ψᵀ(M(x+) − RᵀR)Ψ`` with ``RᵀR`` the
+   centre of ``M(x+)`` and the residual enclosed rigorously
+   (:func:`_sandwich`). The metrics enter by their symmetric parts (all that
+   ``δᵀ Ω δ`` sees), so ``(PSPᵀ)_ij`` and ``(PSPᵀ)_ji`` enclose the same
+   exact value and the narrower of the two forms serves both.
    For ``M ≻ 0`` (step 4), ``λ_max(S, M) < t`` exactly when
    ``t M − S ≻ 0``, and that is proved, as in step 4, by an LDLᵀ in affine
    arithmetic of ``t PMPᵀ − PSPᵀ`` whose entries carry every rounding error
@@ -85,7 +88,7 @@ Why the bound is sound, step by step
    positive definite proves the left. ``M_up`` bounds the quadratic
    remainder ``ΔL ΔLᵀ`` by a diagonal matrix (any positive weights give a
    sound one, :func:`ccm_casadi.network_bounds._weighted_diagonal_bound`),
-   shaped per box by float weights from the centre's ``Φ`` and ``M(x)``
+   shaped per box by float weights from the centre's ``Ψ = Φ Pᵀ``
    (:func:`_remainder_costs`) so that little of it lands where the pencil is
    most sensitive. ``M_low`` is the tangent of the matrix
    convex ``L ↦ L Lᵀ`` at ``θ L_c``, with ``θ = 1`` first and smaller ``θ``
@@ -909,7 +912,7 @@ def _symmetric_part(A):
     The contraction condition ``δᵀ Ω δ > 0`` depends only on the symmetric
     parts of the metrics, and every later step (the frame's products, the
     pencil's entry ``(1, 0)``) assumes symmetric matrices; for a metric that
-    is symmetric already the two forms are the same objects and are kept.
+    is symmetric already the two forms are equal and are kept as they are.
     """
     n = len(A)
     out = [list(row) for row in A]
