@@ -182,30 +182,22 @@ class NetworkProgram:
         D = [[0.0 if isinstance(v, float) else Affine(np.zeros_like(v.c), v.G, v.e)
               for v in row] for row in L]
         radii = [[D[i][q].radius() if q <= i else 0.0 for q in range(n)] for i in range(n)]
-        square, linear = [], []
-        for j in range(n):          # column-major
-            for i in range(n):
-                qs = range(min(i, j) + 1)
-                square.append(_point_dot([L[i][q].c for q in qs], [L[j][q].c for q in qs],
-                                         h.G.shape[-1]))
-                linear.append(_total([D[j][q].scale(L[i][q].c) + D[i][q].scale(L[j][q].c)
-                                      for q in qs]))
-        core = [(sq + li).shift(self.m_floor) if e % (n + 1) == 0 else sq + li
-                for e, (sq, li) in enumerate(zip(square, linear, strict=True))]
+        square = _symmetric_entries(n, lambda i, j: _point_dot(
+            [L[i][q].c for q in range(j + 1)], [L[j][q].c for q in range(j + 1)], h.G.shape[-1]))
+        linear = _symmetric_entries(n, lambda i, j: _total(
+            [D[j][q].scale(L[i][q].c) + D[i][q].scale(L[j][q].c) for q in range(j + 1)]))
+        core = _symmetric_entries(n, lambda i, j: (square[i + j * n] + linear[i + j * n]).shift(
+            self.m_floor) if i == j else square[i + j * n] + linear[i + j * n])
         return _Tangents(square, linear, self.m_floor, n, tuple(thetas)), _Upper(core, radii), K
 
     def _matrices(self, h: Affine) -> tuple:
         n = self.n
         L, K = self._factor(h)
-        M = []
-        for j in range(n):          # column-major
-            for i in range(n):
-                acc = None
-                for q in range(min(i, j) + 1):
-                    term = L[i][q] * L[j][q]
-                    acc = term if acc is None else acc + term
-                M.append(acc.shift(self.m_floor) if i == j else acc)
-        return M, K
+
+        def entry(i, j):
+            acc = _total([L[i][q] * L[j][q] for q in range(j + 1)])
+            return acc.shift(self.m_floor) if i == j else acc
+        return _symmetric_entries(n, entry), K
 
 
 class _Tangents:
@@ -226,16 +218,32 @@ class _Tangents:
     def __getitem__(self, i):
         if isinstance(i, slice):
             return [self[j] for j in range(*i.indices(len(self)))]
-        theta = self.thetas[i]
+        theta, n = self.thetas[i], self.n
         a = 2.0 * theta - theta * theta
-        low = [(sq.scale(a) + li.scale(theta)) if theta > 0 else sq.scale(0.0)
-               for sq, li in zip(self.square, self.linear, strict=True)]
-        return [v.shift(self.m_floor) if e % (self.n + 1) == 0 else v for e, v in enumerate(low)]
+
+        def entry(r, c):
+            sq, li = self.square[r + c * n], self.linear[r + c * n]
+            low = (sq.scale(a) + li.scale(theta)) if theta > 0 else sq.scale(0.0)
+            return low.shift(self.m_floor) if r == c else low
+        return _symmetric_entries(n, entry)
 
     def take(self, idx):
         """The same bounds on the boxes ``idx`` only."""
-        return _Tangents([v[idx] for v in self.square], [v[idx] for v in self.linear],
-                         self.m_floor, self.n, self.thetas)
+        n = self.n
+        return _Tangents(_symmetric_entries(n, lambda r, c: self.square[r + c * n][idx]),
+                         _symmetric_entries(n, lambda r, c: self.linear[r + c * n][idx]),
+                         self.m_floor, n, self.thetas)
+
+
+def _symmetric_entries(n: int, entry) -> list:
+    """Column-major entries of a symmetric ``n × n`` matrix, ``entry(i, j)`` called for ``i ≥ j``.
+
+    The entry ``(j, i)`` is the same object as ``(i, j)``: each off-diagonal
+    value is computed once (both orders give the same floats), and the
+    verifier sees at once that the matrix is symmetric.
+    """
+    lower = {(i, j): entry(i, j) for j in range(n) for i in range(j, n)}
+    return [lower[(max(i, j), min(i, j))] for j in range(n) for i in range(n)]
 
 
 class _Upper:

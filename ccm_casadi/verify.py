@@ -1249,9 +1249,12 @@ class _State:
         self._born += m
         return lo[keep], hi[keep], res["lower"][keep], res["split"][keep], birth
 
+    def _arrays(self) -> tuple:
+        """The frontier's arrays, whole capacity, in the order of :meth:`_kept`'s rows."""
+        return self._lo, self._hi, self._lb, self._split, self._birth
+
     def _write(self, slots, rows):
-        for array, values in zip((self._lo, self._hi, self._lb, self._split, self._birth), rows,
-                                 strict=True):
+        for array, values in zip(self._arrays(), rows, strict=True):
             array[slots] = values
 
     def _append(self, rows):
@@ -1261,7 +1264,7 @@ class _State:
             self._lo, self._hi, self._lb, self._split, self._birth = (
                 np.concatenate([a[:self.size], np.zeros((cap - self.size,) + a.shape[1:],
                                                         dtype=a.dtype)])
-                for a in (self._lo, self._hi, self._lb, self._split, self._birth))
+                for a in self._arrays())
         self._write(slice(self.size, self.size + m), rows)
         self.size += m
 
@@ -1310,6 +1313,5 @@ class _State:
         end = self.size - holes.size
         movers = np.setdiff1d(np.arange(end, self.size), holes, assume_unique=True)
         targets = holes[holes < end]
-        self._write(targets, tuple(a[movers] for a in (self._lo, self._hi, self._lb,
-                                                       self._split, self._birth)))
+        self._write(targets, tuple(a[movers] for a in self._arrays()))
         self.size = end
