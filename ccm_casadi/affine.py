@@ -154,8 +154,12 @@ class Affine:
     def __add__(self, other):
         o = _lift(other, self)
         c, G = self.c + o.c, self.G + o.G
-        scale = np.abs(self.c) + np.abs(o.c) + _sum(np.abs(self.G) + np.abs(o.G))
-        return self._rounded(c, G, round_up(self.e + o.e), scale)
+        # one rounding per sum, at most u of the computed value (Higham (2.5)), so u of the
+        # result's magnitudes covers it: the pass that bounds them gives the radius as well
+        absG = _sum(np.abs(G))
+        out = self._rounded(c, G, round_up(self.e + o.e), np.abs(c) + absG)
+        out._radius = _radius_up(absG, out.e, G.shape[-1])
+        return out
 
     __radd__ = __add__
 
@@ -212,18 +216,21 @@ class Affine:
             return self.scale(float(other))
         o = _lift(other, self)
         prod = self.G * o.G
-        s, s_abs = _sum(prod), _sum(np.abs(prod))
+        s = _sum(prod)
+        s_abs = _sum(np.abs(prod, out=prod))
         g = gamma(self.k + 1)
         c = self.c * o.c + 0.5 * s
-        G = self.c[..., None] * o.G + o.c[..., None] * self.G
+        G = self.c[..., None] * o.G
+        G += o.c[..., None] * self.G
         Ra, Rb = self.radius(), o.radius()
         terms = np.abs(self.c) * o.e + np.abs(o.c) * self.e + Ra * Rb
         # the squares' half (½ Σ G_i G'_i) is in the centre, so ½ Σ |G_i G'_i| comes off the
         # remainder (at least; rounded down) and the rounding of Σ G_i G'_i (γ of Σ |G_i G'_i|,
         # taken twice) goes on it
         e = round_up(terms - round_down(0.5 * s_abs * (1 - 2 * g)) + g * s_abs)
-        scale = (np.abs(c) + 0.5 * s_abs + _sum(np.abs(self.c[..., None] * o.G)
-                                                 + np.abs(o.c[..., None] * self.G)))
+        # Σ |c G'_i| + |c' G_i| ≤ |c| R' + |c'| R (the radii bound Σ |G_i|), and (1 + 4u)
+        # covers rounding those two products and their sum
+        scale = np.abs(c) + 0.5 * s_abs + (np.abs(self.c) * Rb + np.abs(o.c) * Ra) * (1 + 4 * _U)
         return self._rounded(c, G, np.maximum(e, 0.0), scale + terms + g * s_abs)
 
     __rmul__ = __mul__
@@ -253,18 +260,22 @@ class Affine:
         each (intersected with the hull) by interval arithmetic.
         """
         box = self.interval()
+        return self._linearise_at(box, *_ends(box, fn), fn, slope, critical)
+
+    def _linearise_at(self, box, f_lo, f_hi, fn, slope, critical):
+        """:meth:`_linearise` given the hull ``box`` and ``fn``'s bounds at its end points."""
         lo, hi, box_radius = box.lo, box.hi, self.radius()
         with np.errstate(all="ignore"):
             width = hi - lo
-            alpha = np.where(width > 0, (fn(Interval.point(hi)).hi - fn(Interval.point(lo)).lo)
-                             / np.where(width > 0, width, 1.0), 0.0)
+            alpha = np.where(width > 0, (f_hi.hi - f_lo.lo) / np.where(width > 0, width, 1.0),
+                             0.0)
         alpha = np.where(np.isfinite(alpha), alpha, 0.0) if slope is None else slope(alpha)
         a = Interval.point(alpha)
 
         def g(t: Interval) -> Interval:
             return fn(t) - a * t
 
-        parts = [g(Interval.point(lo)), g(Interval.point(hi))]
+        parts = [f_lo - a * Interval.point(lo), f_hi - a * Interval.point(hi)]
         for t in critical(a):
             t = Interval(np.maximum(t.lo, lo), np.minimum(t.hi, hi))
             inside = t.lo <= t.hi
@@ -289,17 +300,20 @@ class Affine:
             root = Interval(np.minimum(root.lo, 1.0), np.minimum(root.hi, 1.0))
             t = root.monotone(np.arctanh)
             return [t, -t]
+        # tanh increases, so its bound on the hull is [bound at lo, bound at hi]
+        box = self.interval()
+        f_lo, f_hi = _ends(box, Interval.tanh)
         with np.errstate(all="ignore"):
-            return self._narrower(self._linearise(Interval.tanh, None, critical), Interval.tanh)
+            form = self._linearise_at(box, f_lo, f_hi, Interval.tanh, None, critical)
+            return self._narrower(form, Interval(f_lo.lo, f_hi.hi))
 
-    def _narrower(self, form, fn_interval):
-        """Per entry, ``form`` or the interval bound of ``fn`` on the hull, whichever is narrower.
+    def _narrower(self, form, iv: Interval):
+        """Per entry, ``form`` or the interval bound ``iv`` of ``f`` on the hull, the narrower.
 
         On wide boxes a linearisation can be far wider than the function's range
         (``tanh`` is in ``[−1, 1]``); both are sound. The form keeps correlations, so it is
         kept unless it is more than twice as wide.
         """
-        iv = fn_interval(self.interval())
         c, rad = iv.mid_rad()
         use_iv = ~(form.radius() <= 2.0 * rad)
         if not np.any(use_iv):
@@ -376,9 +390,19 @@ def _sum(a):
     return np.sum(a, axis=-1)
 
 
+def _ends(box: Interval, fn):
+    """``fn`` at the end points of ``box``, each a point interval evaluated once."""
+    with np.errstate(all="ignore"):
+        return fn(Interval(box.lo, box.lo)), fn(Interval(box.hi, box.hi))
+
+
 def _sum_up(absG, e):
-    k = absG.shape[-1]
-    return round_up((np.sum(absG, axis=-1) + e) * (1 + (k + 2) * 2 * _U) + (k + 1) * _TINY)
+    return _radius_up(np.sum(absG, axis=-1), e, absG.shape[-1])
+
+
+def _radius_up(total, e, k: int):
+    """An upper bound of ``Σ |G_i| + e`` from the computed sum ``total`` of ``k`` terms."""
+    return round_up((total + e) * (1 + (k + 2) * 2 * _U) + (k + 1) * _TINY)
 
 
 def _lift(v, like: Affine) -> Affine:

@@ -9,8 +9,9 @@ Why the bounds are sound
 ------------------------
 1. IEEE-754 double arithmetic rounds ``+ − × ÷ √`` to nearest, so the error of
    one operation is at most half a unit in the last place (ulp). Each lower
-   bound is moved one ulp down and each upper bound one ulp up with
-   ``numpy.nextafter`` after every such operation, which more than covers it.
+   bound is moved down and each upper bound up by at least one ulp after
+   every such operation (:func:`round_down`, :func:`round_up`), which more
+   than covers it.
 2. ``exp``, ``log``, ``tanh`` and the other monotone functions are evaluated
    at the end points and widened by :data:`TRANSCENDENTAL_ULPS` ulps (plus
    the smallest subnormal). NumPy's and glibc's float64 kernels of these
@@ -65,16 +66,45 @@ def gamma(k: int) -> float:
     return float(np.nextafter(k * _U / (1 - k * _U), np.inf)) * (1 + 4 * _EPS)
 
 
+_MAX = np.finfo(float).max
+
+
+def _step(v):
+    """``min(|v| ε + ν, max)`` (ε one ulp at 1, ν the smallest subnormal), and ``v``.
+
+    For a finite ``v`` this is at least the spacing of the doubles next to
+    ``v`` on either side: it is ``|v| ε`` exactly (a power of two times
+    ``v``) or, where that is subnormal, rounded to nearest from a value above
+    the spacing, which is a double; ``ν`` covers zero and the subnormals.
+    """
+    v = np.asarray(v, dtype=float)
+    step = np.abs(v)
+    if step.ndim == 0:
+        return v, np.minimum(step * _EPS + _TINY, _MAX)
+    step *= _EPS
+    step += _TINY
+    np.minimum(step, _MAX, out=step)
+    return v, step
+
+
 def _down(v):
-    return np.nextafter(v, -np.inf)
+    v, step = _step(v)
+    return v - step if step.ndim == 0 else np.subtract(v, step, out=step)
 
 
 def _up(v):
-    return np.nextafter(v, np.inf)
+    v, step = _step(v)
+    return v + step if step.ndim == 0 else np.add(v, step, out=step)
 
 
 def round_down(v):
-    """``v`` moved one ulp towards −inf (covers one rounding to nearest).
+    """``v`` moved towards −inf by one to two ulps (covers one rounding to nearest).
+
+    ``v − min(|v| ε + ν, max)``: since that step is at least the spacing of
+    the doubles below ``v`` (:func:`_step`) and rounding is monotone, the
+    result is at most ``nextafter(v, −inf)``, at two to three times the speed.
+    ``+inf`` stays ``+inf`` (as ``−inf`` stays ``−inf`` in :func:`round_up`):
+    not finite, so never a proof.
 
     Parameters
     ----------
@@ -88,7 +118,10 @@ def round_down(v):
 
 
 def round_up(v):
-    """``v`` moved one ulp towards +inf (covers one rounding to nearest).
+    """``v`` moved towards +inf by one to two ulps (covers one rounding to nearest).
+
+    ``v + min(|v| ε + ν, max)``, at least ``nextafter(v, +inf)`` (see
+    :func:`round_down`).
 
     Parameters
     ----------
@@ -237,7 +270,8 @@ class Interval:
         Interval
         """
         with np.errstate(all="ignore"):
-            a, b = fn(self.lo), fn(self.hi)
+            a = fn(self.lo)
+            b = a if self.hi is self.lo else fn(self.hi)     # a point: one evaluation
         lo, hi = (a, b) if increasing else (b, a)
         lo, hi = _widen(lo, hi, TRANSCENDENTAL_ULPS)
         return Interval(np.maximum(lo, lower), np.minimum(hi, upper))

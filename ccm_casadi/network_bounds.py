@@ -125,23 +125,27 @@ class NetworkProgram:
         fresh = list(fresh) if fresh is not None else []
         if fresh and len(fresh) != self.n_outputs:
             raise ValueError(f"fresh needs {self.n_outputs} unused noise symbols")
-        # compute on the live noise symbols only (the inputs' and the fresh ones), then expand
-        live = np.union1d(np.flatnonzero(np.any(G != 0, axis=(0, 1))), fresh).astype(int)
-        fresh = list(np.searchsorted(live, fresh))
-        h = Affine(np.stack([v.c for v in scaled], axis=1), G[..., live],
+        # compute on the live noise symbols only: the inputs' at first, then each layer's
+        # fresh ones as it takes them over (a column that is zero stays zero through a layer),
+        # and expand to all k symbols at the end
+        cols = np.flatnonzero(np.any(G != 0, axis=(0, 1)))
+        if np.intersect1d(cols, fresh).size:
+            raise ValueError("the noise symbols for the errors are already in use")
+        h = Affine(np.stack([v.c for v in scaled], axis=1), G[..., cols],
                    np.stack([v.e for v in scaled], axis=1))
+        cols = list(cols)
         first_fresh = len(self.layers) - self.fresh_depth
         for i, (W, b) in enumerate(self.layers):
-            h = _linear(h, W, b)
+            moves = bool(fresh) and i >= first_fresh
+            h = _linear(h, W, b, extra=W.shape[0] if moves else 0)
             if i < len(self.layers) - 1:
                 h = h.tanh()
-            if fresh and i >= first_fresh:
-                h, fresh = _errors_to_symbols(h, fresh)
-        full = np.zeros(h.G.shape[:-1] + (k,))
-        full[..., live] = h.G
+            if moves:
+                width = h.c.shape[1]
+                h, cols, fresh = _errors_to_symbols(h), cols + fresh[:width], fresh[width:]
         if loewner:
-            return self._loewner(Affine(h.c, full, h.e), loewner)
-        return self._matrices(Affine(h.c, full, h.e))
+            return self._loewner(h, loewner, cols, k)
+        return self._matrices(h, cols, k)
 
     def _factor(self, h: Affine) -> tuple:
         """``L`` (nested lists of forms, zeros above the diagonal) and ``K``'s entries."""
@@ -155,7 +159,7 @@ class NetworkProgram:
         K = [entry[k + a + b * n] for a in range(n) for b in range(m)]  # K[b][a], column-major
         return L, K
 
-    def _loewner(self, h: Affine, thetas) -> tuple:
+    def _loewner(self, h: Affine, thetas, cols, k) -> tuple:
         """Affine families ``M_low ⪯ M ⪯ M_up`` at every point (Loewner order), and ``K``.
 
         Write ``L = L_c + ΔL`` with ``L_c`` the centres (a split that is exact
@@ -188,16 +192,19 @@ class NetworkProgram:
             [D[j][q].scale(L[i][q].c) + D[i][q].scale(L[j][q].c) for q in range(j + 1)]))
         core = _symmetric_entries(n, lambda i, j: (square[i + j * n] + linear[i + j * n]).shift(
             self.m_floor) if i == j else square[i + j * n] + linear[i + j * n])
+        square, linear, core, K = ([_expand(v, cols, k) for v in forms]
+                                   for forms in (square, linear, core, K))
         return _Tangents(square, linear, self.m_floor, n, tuple(thetas)), _Upper(core, radii), K
 
-    def _matrices(self, h: Affine) -> tuple:
+    def _matrices(self, h: Affine, cols, k) -> tuple:
         n = self.n
         L, K = self._factor(h)
 
         def entry(i, j):
             acc = _total([L[i][q] * L[j][q] for q in range(j + 1)])
             return acc.shift(self.m_floor) if i == j else acc
-        return _symmetric_entries(n, entry), K
+        return ([_expand(v, cols, k) for v in _symmetric_entries(n, entry)],
+                [_expand(v, cols, k) for v in K])
 
 
 class _Tangents:
@@ -387,23 +394,44 @@ def _total(forms: list) -> Affine:
     return acc
 
 
-def _errors_to_symbols(h: Affine, fresh: list) -> tuple:
-    """Move the error of each entry of ``h`` onto the next unused noise symbol."""
-    width = h.c.shape[1]
-    slots, rest = fresh[:width], fresh[width:]
-    if np.any(h.G[:, :, slots]):
+def _errors_to_symbols(h: Affine) -> Affine:
+    """Move the error of each entry of ``h`` onto a noise symbol of its own.
+
+    Those symbols are ``h``'s last ``width`` columns, zero so far (:func:`_linear`'s
+    ``extra``); entry ``j``'s error becomes the coefficient of column ``j`` of them.
+    """
+    N, width = h.c.shape
+    G = h.G
+    if np.any(G[..., G.shape[-1] - width:]):
         raise ValueError("the noise symbols for the errors are already in use")
-    G = h.G.copy()
-    G[:, np.arange(width), slots] = h.e
-    return Affine(h.c, G, np.zeros_like(h.e)), rest
+    G[:, np.arange(width), G.shape[-1] - width + np.arange(width)] = h.e
+    return Affine(h.c, G, np.zeros_like(h.e))
 
 
-def _linear(h: Affine, W: np.ndarray, b: np.ndarray) -> Affine:
-    """``W h + b`` on a batch of affine vectors, with rounding bounded (module docstring)."""
+def _expand(v, cols, k: int):
+    """A form on the noise symbols ``cols`` (its columns, in that order) as one on all ``k``.
+
+    The coefficients are the same numbers in other places, so the cached
+    radius (an upper bound of their absolute sum) holds as it is.
+    """
+    if not isinstance(v, Affine):
+        return v
+    G = np.zeros(v.G.shape[:-1] + (k,))
+    G[..., cols] = v.G
+    return Affine(v.c, G, v.e, v._radius)
+
+
+def _linear(h: Affine, W: np.ndarray, b: np.ndarray, extra: int = 0) -> Affine:
+    """``W h + b`` on a batch of affine vectors, with rounding bounded (module docstring).
+
+    ``extra`` zero columns (noise symbols not used yet) are appended to the coefficients.
+    """
     absW = np.abs(W)
     width = W.shape[1]
     c = h.c @ W.T + b
-    G = np.matmul(W, h.G)
+    N, k = h.G.shape[0], h.G.shape[-1]
+    G = np.zeros((N, W.shape[0], k + extra)) if extra else np.empty((N, W.shape[0], k))
+    np.matmul(W, h.G, out=G[..., :k])
     g = gamma(width + 1)
     mags = np.abs(h.c) @ absW.T + np.abs(b) + np.sum(np.abs(h.G), axis=2) @ absW.T
     e = round_up((h.e @ absW.T) * (1 + g) + g * mags + width * 1e-300)

@@ -37,7 +37,10 @@ Why the bound is sound, step by step
    the box holds no point of the domain and is discharged. If it lies inside ``X``
    the form of ``x+`` is used as it is (keeping its correlation with ``x``,
    ``u``, ``r``). Otherwise the box is cut by the face, and it gets the larger
-   of two bounds, each sound for its domain points: (a) every coordinate of
+   of two bounds, each sound for its domain points (the second is tried only
+   where every coordinate of ``x+`` keeps at least :data:`_WHOLE_WORTH` of
+   its hull inside ``X``, a choice of cost: a maximum of fewer sound bounds
+   is still sound): (a) every coordinate of
    ``x+`` whose hull crosses a face is replaced by an independent form
    covering ``hull(x+_i) ∩ X_i`` on a noise symbol of its own (the others keep
    their forms); every domain point of the box has its successor in that set;
@@ -141,7 +144,7 @@ _TINY_ = np.finfo(float).smallest_subnormal
 
 # Part of every cached verification's key: bump it whenever a change here (or in
 # the arithmetic it uses) can change a bound, so no report reuses an older verdict.
-VERIFIER_VERSION = 10
+VERIFIER_VERSION = 11
 
 __all__ = ["VERIFIER_VERSION", "RateProblem", "box_bounds", "VerificationResult", "verify",
            "rate_problem"]
@@ -747,8 +750,10 @@ def box_bounds(problem: RateProblem, lo: np.ndarray, hi: np.ndarray) -> dict:
         split = _split_choice(np.nan_to_num(weight), xn, cut, d, y_slots, rel_width)
     informed = np.isfinite(lower) & np.all(np.isfinite(weight[:, :d]), axis=1)
     # a box cut by the face: also bound it over all its points, successors kept correlated
-    # with (x, u, r); both bounds are sound for its domain points, so the larger one holds
-    idx = np.flatnonzero(cut & ~empty & ~bad)
+    # with (x, u, r); both bounds are sound for its domain points, so the larger one holds.
+    # Only where the face cuts off little of the successor's hull (_WHOLE_WORTH): elsewhere
+    # the lifted bound is the larger one (a heuristic of cost; either choice is sound)
+    idx = np.flatnonzero(cut & ~empty & ~bad & (_kept_share(problem, xn) >= _WHOLE_WORTH))
     if idx.size:
         sub = dict(at_x, N=idx.size, A=_take(at_x["A"], idx), B=_take(at_x["B"], idx),
                    K=_take(at_x["K"], idx), q=_take(at_x["q"], idx), M0=_take(at_x["M0"], idx),
@@ -766,6 +771,28 @@ def box_bounds(problem: RateProblem, lo: np.ndarray, hi: np.ndarray) -> dict:
     split = np.where(informed & np.isfinite(lower), split, longest)
     return {"lower": lower, "empty": empty, "split": split, "lo": lo, "hi": hi,
             "centre_rate": centre_rates(problem, 0.5 * (lo + hi))}
+
+
+# The bound over all points of a box cut by the face is tried only where every coordinate
+# of the successor keeps at least this share of its hull inside X. Measured on 4 096 boxes
+# of the paper pair's robust frontier: where a coordinate keeps less than 0.8 (62 % of the
+# cut boxes) it was larger in 1 box of 1 339, by 1e-5; above 0.8 in 349 boxes of 806.
+_WHOLE_WORTH = 0.8
+
+
+def _kept_share(problem, xn) -> np.ndarray:
+    """Per box, the smallest share of a successor coordinate's hull that lies inside ``X``."""
+    X = problem.state_box
+    share = np.ones(xn[0].c.shape[0] if isinstance(xn[0], Affine) else 1)
+    for j, v in enumerate(xn):
+        if not isinstance(v, Affine):
+            continue
+        iv = v.interval()
+        with np.errstate(all="ignore"):
+            inside = np.minimum(iv.hi, X[j, 1]) - np.maximum(iv.lo, X[j, 0])
+            part = np.where(iv.hi > iv.lo, np.maximum(inside, 0.0) / (iv.hi - iv.lo), 1.0)
+        share = np.minimum(share, np.where(np.isfinite(part), part, 1.0))
+    return share
 
 
 def _forms_at_state(problem, lo, hi):

@@ -1,5 +1,7 @@
 """Affine forms: the hull of every result contains the function at sampled noise values."""
 
+from fractions import Fraction
+
 import numpy as np
 import pytest
 
@@ -97,3 +99,41 @@ def test_products_of_correlated_forms_contain_sampled_values():
         va = a.c + np.sum(a.G * eps, axis=1) + a.e * rng.uniform(-1, 1, a.c.shape)
         vb = b.c + np.sum(b.G * eps, axis=1) + b.e * rng.uniform(-1, 1, b.c.shape)
         assert np.all((iv.lo <= va * vb) & (va * vb <= iv.hi))
+
+
+def _exact_value(form: Affine, i: int, eps, eta: int):
+    """``c + Σ G ε + η e`` of box ``i`` in exact rationals."""
+    v = Fraction(float(form.c[i])) + sum(Fraction(float(g)) * Fraction(float(x))
+                                          for g, x in zip(form.G[i], eps, strict=True))
+    return v + eta * Fraction(float(form.e[i]))
+
+
+@pytest.mark.parametrize("op", ["add", "mul"])
+def test_rounding_of_sums_and_products_is_covered_exactly(op):
+    """Checked in exact rationals: at any noise values, the exact result of the exact operands
+    lies in the computed form (with its error radius), whatever the cancellation."""
+    rng = np.random.default_rng(12)
+    N, k = 60, 5
+    a = Affine(rng.normal(size=N) * 10.0 ** rng.integers(-3, 9, N),
+               rng.normal(size=(N, k)) * 10.0 ** rng.integers(-9, 6, (N, k)),
+               np.abs(rng.normal(size=N)) * 10.0 ** rng.integers(-30, 0, N))
+    if op == "add":     # b nearly cancels a, so the rounding is as large as it gets
+        b = Affine(-a.c * (1 + rng.normal(size=N) * 1e-12), -a.G * (1 + 1e-13) + rng.normal(
+            size=(N, k)) * 1e-7, np.zeros(N))
+        out = a + b
+    else:   # a point times a form with a zero centre: only the coefficients' rounding is left
+        a = Affine(rng.normal(size=N) / 3, np.zeros((N, k)), np.zeros(N))
+        b = Affine(np.zeros(N), rng.normal(size=(N, k)) / 7, np.zeros(N))
+        out = a * b
+    for _ in range(6):
+        eps = rng.choice([-1.0, 1.0, 0.3, -0.7], (N, k))
+        for i in range(N):
+            for ea in ((-1, 1) if op == "add" else (0,)):
+                va, vb = _exact_value(a, i, eps[i], ea), _exact_value(b, i, eps[i], 0)
+                exact = va + vb if op == "add" else va * vb
+                assert _exact_value(out, i, eps[i], -1) <= exact <= _exact_value(
+                    out, i, eps[i], 1)
+    # the cached radius (the sum sets it without another pass) bounds the total radius
+    for i in range(N):
+        total = sum(abs(Fraction(float(g))) for g in out.G[i]) + Fraction(float(out.e[i]))
+        assert total <= Fraction(float(out.radius()[i]))

@@ -5,7 +5,15 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from ccm_casadi.interval import Interval, gamma, interval_matmul, point_matmul, up_sum
+from ccm_casadi.interval import (
+    Interval,
+    gamma,
+    interval_matmul,
+    point_matmul,
+    round_down,
+    round_up,
+    up_sum,
+)
 
 
 def _random_intervals(rng, N, scale=10.0):
@@ -86,3 +94,30 @@ def test_gamma_and_up_sum_are_upper_bounds():
     assert gamma(10) > 10 * 2.0 ** -53
     terms = np.full(1000, 0.1)
     assert Fraction(float(up_sum(terms, axis=0))) >= 1000 * Fraction(0.1)
+
+
+def test_directed_rounding_moves_at_least_one_ulp_and_at_most_three():
+    rng = np.random.default_rng(4)
+    tiny, big = np.finfo(float).smallest_subnormal, np.finfo(float).max
+    v = rng.normal(size=20000) * 10.0 ** rng.integers(-320, 308, 20000)
+    special = np.array([0.0, -0.0, tiny, -tiny, 3 * tiny, 2.0 ** -1022, -(2.0 ** -1022),
+                        2.0 ** -1021, 1.0, -1.0, 2.0, -2.0, 1 - 2.0 ** -53, big, -big])
+    v = np.concatenate([v, special])
+    with np.errstate(over="ignore"):
+        up, down = round_up(v), round_down(v)
+        assert np.all(up >= np.nextafter(v, np.inf)) and np.all(down <= np.nextafter(v, -np.inf))
+        three_up, three_down = v, v
+        for _ in range(3):
+            three_up, three_down = np.nextafter(three_up, np.inf), np.nextafter(three_down, -np.inf)
+    assert np.all(up <= three_up) and np.all(down >= three_down)
+    # exact check at a few values: the step covers the exact rounding error of a sum
+    for a, b in [(0.1, 0.2), (1e16, 1.0), (-2.0 ** -1022, 2.0 ** -1074)]:
+        s = np.float64(a) + np.float64(b)
+        assert Fraction(float(round_down(s))) <= Fraction(a) + Fraction(b) <= Fraction(
+            float(round_up(s)))
+    # not finite stays not finite (never a finite bound made from an overflow), NaN stays NaN
+    odd = np.array([np.inf, -np.inf, np.nan])
+    with np.errstate(invalid="ignore"):
+        assert not np.any(np.isfinite(round_up(odd))) and not np.any(np.isfinite(round_down(odd)))
+        assert np.isnan(round_up(odd)[2]) and np.isnan(round_down(odd)[2])
+    assert round_up(np.float64(1.0)) > 1.0 and round_down(0.0) < 0.0     # scalars too

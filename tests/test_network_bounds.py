@@ -182,3 +182,16 @@ def test_upper_bound_follows_the_costs_and_never_exceeds_the_isotropic_one_in_th
     # all the cost on one entry: the other one carries the remainder instead
     shaped = upper.forms(np.tile([1.0, 0.0], (N, 1)))
     assert np.mean(shaped[0].c < iso[0].c) > 0.9
+
+
+def test_error_symbols_must_be_unused():
+    model = load_model("problems/cstr.py")
+    net = MetricNetwork.for_model(model, hidden_layers=(4,))
+    program = NetworkProgram.from_network(net, net.initial_weights(0))
+    D = np.vstack([model.state_box, model.parameter_box])
+    k = 4 + program.n_outputs
+    z = Affine.from_box(D[:, 0][None], D[:, 1][None], range(4), k)
+    with pytest.raises(ValueError, match="already in use"):
+        program(z[:2], z[2:], fresh=list(range(3, 3 + program.n_outputs)))
+    with pytest.raises(ValueError, match="unused noise symbols"):
+        program(z[:2], z[2:], fresh=list(range(4, k - 1)))

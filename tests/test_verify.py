@@ -278,3 +278,20 @@ def test_a_metric_given_unsymmetric_is_bounded_by_its_symmetric_part():
     a = box_bounds(rate_problem(model, _constant_metric(sym, K)), lo, hi)["lower"]
     b = box_bounds(rate_problem(model, _constant_metric(skew, K)), lo, hi)["lower"]
     assert np.isfinite(a[0]) and b[0] == pytest.approx(a[0], abs=1e-9)
+
+
+def test_share_of_the_successor_hull_inside_the_state_box():
+    from ccm_casadi.affine import Affine
+    from ccm_casadi.verify import _kept_share
+
+    model, metric = face_problem()          # X = [0, 1]
+    prob = rate_problem(model, metric)
+    lo, hi = np.array([[0.5], [-1.0], [0.2], [2.0]]), np.array([[1.5], [3.0], [0.8], [2.0]])
+    xn = Affine.from_box(lo, hi, [0], 1)
+    share = _kept_share(prob, xn)
+    # half, a quarter, all and none of the hull inside X
+    np.testing.assert_allclose(share, [0.5, 0.25, 1.0, 0.0], atol=1e-12)
+    # and the bound of a box on the face does not depend on whether the whole-box bound
+    # is tried (here the lifted one is exact): both are sound, the larger is kept
+    out = box_bounds(prob, np.array([[0.0, 0.5, 0.0]]), np.array([[1.0, 1.0, 1.0]]))
+    assert out["lower"][0] <= 0.5 + 1e-12
