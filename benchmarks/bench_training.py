@@ -24,6 +24,7 @@ PyTorch is an optional dependency (``pip install -e .[bench]``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import platform
 import sys
@@ -35,6 +36,7 @@ import numpy as np
 
 from ccm_casadi import storage
 from ccm_casadi.certificate import certify, heldout_axis, robust_rate
+from ccm_casadi.engine import dask_client
 from ccm_casadi.network import MetricNetwork
 from ccm_casadi.run import resolve_scenario, training_settings
 from ccm_casadi.scenario import load_scenario
@@ -219,7 +221,8 @@ def torch_train(model, network, settings, method: str, progress=print, max_steps
                                         .satisfied(last_w).mean())}
 
 
-def judge(model, network, weights, scenario, settings, verify_boxes: int = 0) -> dict:
+def judge(model, network, weights, scenario, settings, verify_boxes: int = 0,
+          client=None) -> dict:
     """Held-out grid, robust rate, the falsifier and (with a budget) the verifier for one pair.
 
     Parameters
@@ -235,14 +238,19 @@ def judge(model, network, weights, scenario, settings, verify_boxes: int = 0) ->
     settings : TrainingSettings
         Resolved settings (grid counts).
     verify_boxes : int
-        Box budget of the verifier (:func:`ccm_casadi.verify.verify`); 0: not run.
+        Box budget of the verifier (:func:`ccm_casadi.verify.verify`, nominal
+        domain, target ``β``: it stops once the design rate is proved or
+        refuted); 0: not run.
+    client : dask.distributed.Client, optional
+        Where the verifier's boxes run (this process when None).
 
     Returns
     -------
     dict
         ``heldout_fraction``, ``heldout_worst``, ``robust_beta`` (sampled grids),
         ``falsified_nominal``, ``falsified_robust`` (worst points found on the
-        continuous domain) and ``verified_beta`` (None without a budget).
+        continuous domain), ``verified_beta``, ``verified_seconds`` and
+        ``design_proved`` (None without a budget).
     """
     batch = network.batch(weights)
     factor = int(scenario.training.get("certify_factor", 3))
@@ -252,14 +260,18 @@ def judge(model, network, weights, scenario, settings, verify_boxes: int = 0) ->
     found = falsified_rates(model, network, weights, seed=scenario.seed)
     out = {"heldout_fraction": cert.fraction, "heldout_worst": cert.worst_rate,
            "robust_beta": rob.beta_robust, "falsified_nominal": found["nominal"],
-           "falsified_robust": found["robust"], "verified_beta": None}
+           "falsified_robust": found["robust"], "verified_beta": None,
+           "verified_seconds": None, "design_proved": None}
     if verify_boxes:
         from ccm_casadi.verify import rate_problem, verify
 
         problem = rate_problem(model, network.casadi_function(weights), network=network,
                                weights=weights)
-        res = verify(problem, tol=0.005, max_boxes=int(verify_boxes))
-        out["verified_beta"], out["verified_boxes"] = res.verified_beta, res.boxes
+        res = verify(problem, target=scenario.beta, tol=0.005, max_boxes=int(verify_boxes),
+                     client=client)
+        out.update(verified_beta=res.verified_beta, verified_boxes=res.boxes,
+                   verified_seconds=res.seconds, verified_stopped=res.stopped,
+                   design_proved=bool(res.proved))
     return out
 
 
@@ -288,7 +300,10 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=None,
                         help="training seed (default: the scenario's seed, or its first seed)")
     parser.add_argument("--verify-boxes", type=int, default=0,
-                        help="box budget of the verifier per pair (default 0: not run)")
+                        help="box budget of the verifier per pair, which stops once the design "
+                             "rate is proved (default 0: not run)")
+    parser.add_argument("--workers", type=int, default=2,
+                        help="Dask workers of the verifier (default 2; 0: this process)")
     parser.add_argument("--keep-weights", action="store_true",
                         help="also save each method's weights next to the table")
     args = parser.parse_args(argv)
@@ -304,29 +319,46 @@ def main(argv=None) -> int:
     network = MetricNetwork.for_model(model, scenario.hidden_layers)
     settings = training_settings(scenario)
     resolved = settings.resolved(model)
-    rows = []
-    for method in args.methods.split(","):
-        print(f"== {method}", flush=True)
-        if method in IPOPT_METHODS:
-            t0 = time.perf_counter()
-            res = train(model, network, replace(settings, hessian=IPOPT_METHODS[method]),
-                        progress=lambda line: print("  " + line))
-            run = {"weights": res.weights, "seconds": time.perf_counter() - t0,
-                   "rounds": len(res.rounds), "converged": res.converged,
-                   "points": res.points, "fraction_satisfied": res.rounds[-1].fraction_satisfied}
-        else:
-            kind = method.split("-", 1)[1]
-            run = torch_train(model, network, settings, kind,
-                              max_steps=2000 if kind == "lbfgs" else 3000,
-                              time_budget=args.time_budget, threads=args.peer_threads)
-        verdict = judge(model, network, run["weights"], scenario, resolved, args.verify_boxes)
-        row = {"method": method, "seconds": run["seconds"], "rounds": run["rounds"],
-               "converged": run["converged"], "points": run["points"],
-               "fraction_satisfied": run["fraction_satisfied"], **verdict}
-        if args.keep_weights:
-            np.save(out / f".bench_weights_{method}.npy", run["weights"])
-        print("  ", {k: v for k, v in row.items()}, flush=True)
-        rows.append(row)
+    with contextlib.ExitStack() as stack:
+        client = (stack.enter_context(dask_client(None, args.workers))
+                  if args.verify_boxes and args.workers > 0 else None)
+        rows = [_bench_method(method, model, network, settings, resolved, scenario, args, out,
+                              client) for method in args.methods.split(",")]
+    return _write(rows, out, path, scenario, network, seed, args, argv)
+
+
+def _bench_method(method, model, network, settings, resolved, scenario, args, out,
+                  client) -> dict:
+    """Train one method's pair and judge it: one row of the table."""
+    print(f"== {method}", flush=True)
+    if method in IPOPT_METHODS:
+        t0 = time.perf_counter()
+        res = train(model, network, replace(settings, hessian=IPOPT_METHODS[method]),
+                    progress=lambda line: print("  " + line))
+        run = {"weights": res.weights, "seconds": time.perf_counter() - t0,
+               "rounds": len(res.rounds), "converged": res.converged,
+               "points": res.points, "fraction_satisfied": res.rounds[-1].fraction_satisfied}
+    else:
+        kind = method.split("-", 1)[1]
+        run = torch_train(model, network, settings, kind,
+                          max_steps=2000 if kind == "lbfgs" else 3000,
+                          time_budget=args.time_budget, threads=args.peer_threads)
+    verdict = judge(model, network, run["weights"], scenario, resolved, args.verify_boxes,
+                    client)
+    row = {"method": method, "seconds": run["seconds"], "rounds": run["rounds"],
+           "converged": run["converged"], "points": run["points"],
+           "fraction_satisfied": run["fraction_satisfied"], **verdict}
+    # training and then verifying the design rate, the time a user waits for a proved pair
+    row["to_verified_design"] = (run["seconds"] + verdict["verified_seconds"]
+                                 if verdict["design_proved"] else None)
+    if args.keep_weights:
+        np.save(out / f".bench_weights_{method}.npy", run["weights"])
+    print("  ", {k: v for k, v in row.items()}, flush=True)
+    return row
+
+
+def _write(rows, out, path, scenario, network, seed, args, argv) -> int:
+    """Write ``bench_training.json`` and ``bench_training.md``."""
     info = {"scenario": str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path),
             "beta": scenario.beta, "beta_relaxed": scenario.beta_relaxed,
             "weights": network.n_weights, "machine": platform.platform(),
@@ -338,36 +370,25 @@ def main(argv=None) -> int:
     def fmt(v, spec):
         return "—" if v is None else format(v, spec)
 
-    lines = [f"# Training benchmark ({path.stem})", "",
-             f"β = {scenario.beta}, β_ℓ = {scenario.beta_relaxed}, {network.n_weights} weights, "
-             "same grid, face points, check sets, initial weights and refinement for every "
-             "method, one process, 2 cores. Held-out grid and robust rate from "
-             "`ccm_casadi.certificate` (sampled); worst rates found on the continuous domain by "
-             "the falsifier (`ccm_casadi.seeds.falsified_rates`, sampled upper bounds); verified "
-             f"β from `ccm_casadi.verify` with {args.verify_boxes} boxes (— : not run). "
-             f"Seed {seed}. Command: `{info['command']}`.", "",
-             "Fraction satisfied: training points of the last solve with λ_min(Ω) ≥ ε at the "
-             f"training rate. PyTorch peers stop after {args.time_budget:.0f} s (2 000 L-BFGS "
-             f"iterations or 3 000 Adam steps per round) and use {args.peer_threads} PyTorch "
-             "thread(s); the package's training uses one BLAS thread. Wall times depend on the "
-             "machine's "
-             f"load (1-minute load average at the end: {os.getloadavg()[0]:.1f}).", "",
-             "Time / peer: wall time over the fastest PyTorch peer's in this run.", "",
-             "| method | wall time (s) | time / peer | rounds | converged | fraction satisfied | "
-             "held-out fraction | held-out worst | robust grid β | worst found (nominal) | "
-             "worst found (robust) | verified β |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    template = (Path(__file__).parent / "bench_training.md.in").read_text()
     peers = [r["seconds"] for r in rows if r["method"].startswith("torch-")]
+    table = []
     for r in rows:
         ratio = r["seconds"] / min(peers) if peers else None
-        lines.append(f"| {r['method']} | {r['seconds']:.1f} | {fmt(ratio, '.2f')} | "
+        table.append(f"| {r['method']} | {r['seconds']:.1f} | {fmt(ratio, '.2f')} | "
                      f"{r['rounds']} | {r['converged']} | "
                      f"{r['fraction_satisfied']:.4f} | {r['heldout_fraction']:.5f} | "
                      f"{r['heldout_worst']:.4f} | {r['robust_beta']:.4f} | "
                      f"{r['falsified_nominal']:.4f} | {r['falsified_robust']:.4f} | "
-                     f"{fmt(r['verified_beta'], '.4f')} |")
-    storage.write_text(out / "bench_training.md", "\n".join(lines) + "\n")
-    print("\n".join(lines))
+                     f"{fmt(r['verified_beta'], '.4f')} | {fmt(r['verified_seconds'], '.1f')} | "
+                     f"{fmt(r['to_verified_design'], '.1f')} |")
+    text = template.format(
+        name=path.stem, beta=scenario.beta, beta_relaxed=scenario.beta_relaxed,
+        weights=network.n_weights, boxes=args.verify_boxes, workers=args.workers, seed=seed,
+        command=info["command"], budget=f"{args.time_budget:.0f}", threads=args.peer_threads,
+        load=f"{os.getloadavg()[0]:.1f}", table="\n".join(table))
+    storage.write_text(out / "bench_training.md", text)
+    print(text)
     return 0
 
 

@@ -777,6 +777,8 @@ def box_bounds(problem: RateProblem, lo: np.ndarray, hi: np.ndarray) -> dict:
 # of the successor keeps at least this share of its hull inside X. Measured on 4 096 boxes
 # of the paper pair's robust frontier: where a coordinate keeps less than 0.8 (62 % of the
 # cut boxes) it was larger in 1 box of 1 339, by 1e-5; above 0.8 in 349 boxes of 806.
+# It is tuned on that pair: the chemostat's nominal search to its tolerance needs 4-15 %
+# more boxes with it (batches of 4 096 and 16 384 boxes), though each box costs less.
 _WHOLE_WORTH = 0.8
 
 
