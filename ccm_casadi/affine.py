@@ -16,6 +16,10 @@ Why the bounds are sound
   rounding error of each computed coefficient is at most ``u`` times its
   magnitude (``u = 2⁻⁵³``), and ``8 u`` times the magnitudes of all terms is
   added to ``e`` (rounded up), which covers up to eight roundings per entry.
+  A sum rounds each coefficient once, with an error of at most ``u`` of the
+  *computed* value (Higham (2.5)), so there the magnitudes are the result's,
+  and the same pass bounds its radius. In a product the coefficients
+  ``c G'_i + c' G_i`` are bounded in magnitude by ``|c| R' + |c'| R``.
 * A product ``x̂ ŷ`` is ``c_x c_y + c_x Gy ε + c_y Gx ε`` plus a remainder
   whose magnitude is at most ``|c_x| e_y + |c_y| e_x + R_x R_y`` with
   ``R = Σ |G_i| + e`` the total radius. Of the quadratic part, the squares
