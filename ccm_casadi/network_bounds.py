@@ -400,10 +400,7 @@ def _errors_to_symbols(h: Affine) -> Affine:
     Those symbols are ``h``'s last ``width`` columns, zero so far (:func:`_linear`'s
     ``extra``); entry ``j``'s error becomes the coefficient of column ``j`` of them.
     """
-    N, width = h.c.shape
-    G = h.G
-    if np.any(G[..., G.shape[-1] - width:]):
-        raise ValueError("the noise symbols for the errors are already in use")
+    width, G = h.c.shape[1], h.G
     G[:, np.arange(width), G.shape[-1] - width + np.arange(width)] = h.e
     return Affine(h.c, G, np.zeros_like(h.e))
 

@@ -346,8 +346,7 @@ def _successor(problem, xn, N, k, y_slots, lift: bool = True):
     form is kept as it is, covering the successors of all points of the box.
     """
     X = problem.state_box
-    hull_lo = np.stack([v.interval().lo for v in xn], axis=1)
-    hull_hi = np.stack([v.interval().hi for v in xn], axis=1)
+    hull_lo, hull_hi = _hull(xn)
     bad = ~(np.all(np.isfinite(hull_lo), axis=1) & np.all(np.isfinite(hull_hi), axis=1))
     empty = np.any((hull_hi < X[:, 0]) | (hull_lo > X[:, 1]), axis=1) & ~bad
     crossing = ~((hull_lo >= X[:, 0]) & (hull_hi <= X[:, 1])) & ~empty[:, None]
@@ -364,6 +363,12 @@ def _successor(problem, xn, N, k, y_slots, lift: bool = True):
         out.append(Affine(np.where(c, w.c, v.c), np.where(c[:, None], w.G, v.G),
                           np.where(c, w.e, v.e)))
     return out, empty, cut, bad
+
+
+def _hull(xn) -> tuple:
+    """The interval hulls ``(lo, hi)`` of the successor's forms, shape (N, n) each."""
+    hulls = [v.interval() for v in xn]
+    return np.stack([iv.lo for iv in hulls], axis=1), np.stack([iv.hi for iv in hulls], axis=1)
 
 
 def _contract(problem, xn, lo, hi):
@@ -785,16 +790,11 @@ _WHOLE_WORTH = 0.8
 def _kept_share(problem, xn) -> np.ndarray:
     """Per box, the smallest share of a successor coordinate's hull that lies inside ``X``."""
     X = problem.state_box
-    share = np.ones(xn[0].c.shape[0] if isinstance(xn[0], Affine) else 1)
-    for j, v in enumerate(xn):
-        if not isinstance(v, Affine):
-            continue
-        iv = v.interval()
-        with np.errstate(all="ignore"):
-            inside = np.minimum(iv.hi, X[j, 1]) - np.maximum(iv.lo, X[j, 0])
-            part = np.where(iv.hi > iv.lo, np.maximum(inside, 0.0) / (iv.hi - iv.lo), 1.0)
-        share = np.minimum(share, np.where(np.isfinite(part), part, 1.0))
-    return share
+    lo, hi = _hull(xn)
+    with np.errstate(all="ignore"):
+        inside = np.minimum(hi, X[:, 1]) - np.maximum(lo, X[:, 0])
+        part = np.where(hi > lo, np.maximum(inside, 0.0) / (hi - lo), 1.0)
+    return np.min(np.where(np.isfinite(part), part, 1.0), axis=1)
 
 
 def _forms_at_state(problem, lo, hi):
