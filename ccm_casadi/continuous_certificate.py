@@ -13,10 +13,15 @@ for the robust domain of Proposition 1 (``r̂`` independent of ``r``):
 Both figures and the gap between them are returned. A falsified point below
 the verified bound would mean a bug in the verifier; it is reported as
 ``consistent = False`` and never hidden.
+
+:class:`VerifierCounterexamples` puts the same verifier into training
+(Algorithm 1's refinement): where the design rate is not yet proved, the
+frontier's lowest boxes become training points.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import asdict, dataclass
 
 import casadi as ca
@@ -25,9 +30,10 @@ import numpy as np
 from .errors import ConfigError
 from .falsify import Falsifier
 from .model import Model
-from .verify import rate_problem, verify
+from .verify import centre_rates, rate_problem, verify
 
-__all__ = ["VerificationSettings", "certify_continuous", "falsifier_starts"]
+__all__ = ["VerificationSettings", "VerifierCounterexamples", "certify_continuous",
+           "falsifier_starts"]
 
 
 @dataclass(frozen=True)
@@ -208,3 +214,143 @@ def certify_continuous(model: Model, metric: ca.Function, *, network=None, weigh
     out["seconds"] = float(sum(b["seconds"] + b["falsifier"]["seconds"] for b in blocks))
     out["consistent"] = all(b["consistent"] for b in blocks)
     return out
+
+
+class VerifierCounterexamples:
+    """Training points where the verifier cannot yet prove the design rate ``β``.
+
+    The ``verifier`` callable of :func:`ccm_casadi.training.train`, which asks
+    it only of a pair that has converged on its training and check points.
+    Each call bounds the pair's nominal rate over the continuous domain
+    (:func:`ccm_casadi.verify.verify` with ``target=β``) and
+
+    * returns no point when ``β`` is proved (training stops there), otherwise
+    * returns the centres of the frontier's ``points`` lowest boxes (those
+      whose successor stays in ``X``) and the worst point seen, each with the
+      rate it must reach. A box with bound ``ℓ < β`` and centre rate ``c``
+      lacks ``β − ℓ``: at the same slack ``c − ℓ`` it is proved once its
+      centre contracts at ``c + (β − ℓ)``. That is asked, with the step
+      ``β − ℓ`` kept within ``[margin, 4 margin]`` (the upper end also where
+      nothing was proved, ``ℓ = −∞``), and never less than ``β + margin``.
+      So every point asks more than the pair gives there: a point the pair
+      already satisfies would leave the next solve nothing to do (measured:
+      points asked at ``β + margin`` were all met, and the verifier gave the
+      same answer again).
+
+    The points only steer training; the certificate is the verifier's own run
+    on the final pair. Every call is logged in ``log``.
+
+    Parameters
+    ----------
+    model : Model
+        The plant.
+    network : MetricNetwork
+        The architecture being trained.
+    beta : float
+        The design rate to prove.
+    max_boxes : int
+        Box budget of each call.
+    margin : float
+        ``beta_margin`` of the training.
+    points : int
+        Lowest boxes whose centres are returned.
+    settings : VerificationSettings, optional
+        Gives ``batch`` and ``chunk`` (its budgets are not used).
+    client : dask.distributed.Client, optional
+        Cluster for the boxes (this process when None).
+    progress : callable, optional
+        Receives a line per call.
+    """
+
+    def __init__(self, model: Model, network, beta: float, *, max_boxes: int = 1_000_000,
+                 margin: float = 0.005, points: int = 256,
+                 settings: VerificationSettings | None = None, client=None, progress=None):
+        self.model, self.network, self.beta = model, network, float(beta)
+        self.max_boxes, self.margin, self.points = int(max_boxes), float(margin), int(points)
+        self.settings = settings or VerificationSettings()
+        self.client, self.say = client, progress or (lambda line: None)
+        self.log = []
+
+    @classmethod
+    def for_training(cls, model: Model, network, settings, client=None,
+                     progress=None) -> "VerifierCounterexamples | None":
+        """The verifier a training with ``settings`` asks (None when ``verifier_boxes`` is 0).
+
+        Parameters
+        ----------
+        model : Model
+            The plant.
+        network : MetricNetwork
+            The architecture being trained.
+        settings : TrainingSettings
+            Gives ``beta``, ``beta_margin`` and ``verifier_boxes``.
+        client : dask.distributed.Client, optional
+            Cluster for the boxes.
+        progress : callable, optional
+            Receives a line per call.
+
+        Returns
+        -------
+        VerifierCounterexamples or None
+        """
+        s = settings.resolved(model)
+        if s.verifier_boxes == 0:
+            return None
+        return cls(model, network, s.beta, max_boxes=s.verifier_boxes, margin=s.beta_margin,
+                   client=client, progress=progress)
+
+    def __call__(self, weights, round_index: int) -> np.ndarray:
+        """Points ``(x, u, r, r, rate)`` where ``β`` is not proved; none once it is.
+
+        Parameters
+        ----------
+        weights : ndarray
+            The pair's current weights.
+        round_index : int
+            The training round just solved.
+
+        Returns
+        -------
+        ndarray, shape (k, n + m + 2 l + 1)
+        """
+        n, m, l = self.model.n, self.model.m, self.model.l
+        t0 = time.perf_counter()
+        metric = self.network.casadi_function(weights)
+        problem = rate_problem(self.model, metric, network=self.network, weights=weights)
+        res = verify(problem, target=self.beta, max_boxes=self.max_boxes,
+                     batch=self.settings.batch, chunk=self.settings.chunk, client=self.client,
+                     keep_lowest=self.points)
+        rows = np.zeros((0, n + m + 2 * l + 1))
+        if not res.proved:
+            rows = self._rows(problem, res)
+        self.log.append({"round": int(round_index), "proved": bool(res.proved),
+                         "verified_beta": res.verified_beta,
+                         "falsified_worst": res.falsified_worst, "boxes": res.boxes,
+                         "stopped": res.stopped, "added": int(rows.shape[0]),
+                         "seconds": time.perf_counter() - t0})
+        self.say(f"  verifier after round {round_index}: β = {self.beta} "
+                 + (f"proved in {res.boxes} boxes" if res.proved else
+                    f"not proved (bound {res.verified_beta:.4f}, worst point "
+                    f"{res.falsified_worst:.4f}, {res.boxes} boxes, {res.stopped}); "
+                    f"{rows.shape[0]} points added")
+                 + f" ({time.perf_counter() - t0:.0f} s)")
+        return rows
+
+    def _rows(self, problem, res) -> np.ndarray:
+        """The lowest boxes' centres and the worst point, with the rates they must reach."""
+        low = res.lowest
+        Z = 0.5 * (low["lo"] + low["hi"]) if low else np.zeros((0, problem.domain_box.shape[0]))
+        lower = low["lower"] if low else np.zeros(0)
+        if res.worst_point:
+            Z = np.vstack([_as_z(res.worst_point, False)[None], Z])
+            lower = np.concatenate([[res.falsified_worst], lower])
+        rates = centre_rates(problem, Z)
+        keep = np.isfinite(rates)             # NaN: the successor leaves X
+        Z, rates, lower = Z[keep], rates[keep], lower[keep]
+        step = np.clip(self.beta - lower, self.margin, 4 * self.margin)   # ℓ = −∞: 4 margin
+        need = np.minimum(np.maximum(rates + step, self.beta + self.margin), 0.999)
+        _, first = np.unique(np.round(Z, 12), axis=0, return_index=True)
+        first = np.sort(first)
+        n, m, l = problem.n, problem.m, problem.l
+        Z, need = Z[first], need[first]
+        return np.hstack([Z, Z[:, n + m:n + m + l], need[:, None]])

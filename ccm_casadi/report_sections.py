@@ -177,7 +177,25 @@ def training(ctx: ReportContext) -> list:
                  f"{r['status']} |")
     end = "ended with a clean check" if tlog["converged"] else "ran out of its round budget"
     L.append(f"\nTotal training time {tlog['seconds']:.1f} s; the refinement {end}.\n")
-    return L + _candidates(tlog)
+    return L + _verifier_rounds(tlog, st.get("beta")) + _candidates(tlog)
+
+
+def _verifier_rounds(tlog: dict, beta: float) -> list:
+    """The verifier's answers during training (none in a log written before it was asked)."""
+    asked = tlog.get("verifier") or []
+    if not asked:
+        return []
+    L = [f"Each time the refinement ended clean, training asked the verifier whether β = {beta} "
+         "is proved over the continuous nominal domain (branch and bound with that target); "
+         "where it was not, the centres of the lowest unproved boxes joined the training set "
+         "at the rate their boxes lack, and the rounds went on.\n",
+         "| after round | proved | verified bound | worst rate seen | boxes | points added | "
+         "seconds |", "|---|---|---|---|---|---|---|"]
+    for a in asked:
+        L.append(f"| {a['round']} | {'yes' if a['proved'] else 'no'} | "
+                 f"{a['verified_beta']:.4f} | {a['falsified_worst']:.4f} | {a['boxes']} | "
+                 f"{a['added']} | {a['seconds']:.0f} |")
+    return L + [""]
 
 
 def _candidates(tlog: dict) -> list:

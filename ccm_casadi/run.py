@@ -64,7 +64,9 @@ from .verify import VERIFIER_VERSION
 __all__ = ["main", "resolve_scenario", "design_key", "training_settings", "run_scenario"]
 
 #: Part of the cache key: bump when the training code changes what a design produces.
-TRAINING_FORMAT = 2
+#: 3: every BLAS on one thread, CasADi's OpenBLAS included (in-process trainings had run
+#: MUMPS on the machine's cores), and the verifier asked before training stops.
+TRAINING_FORMAT = 3
 # Online solvers of the closed loops: compiled Newton kernels with IPOPT as their fallback.
 ONLINE_SOLVER = "newton"
 
@@ -529,6 +531,8 @@ def _resume_state(run: _Run, ck: Path):
 
 def _train_pair(run: _Run):
     """Train the pair (from a checkpoint if one is saved): ``(weights, training log)``."""
+    from .continuous_certificate import VerifierCounterexamples
+    from .engine import dask_client
     from .falsify import FalsifierCounterexamples
 
     if run.scenario.seeds:
@@ -552,20 +556,28 @@ def _train_pair(run: _Run):
     # besides the grid check: the falsifier's worst points of the current pair,
     # nominal and robust, where the grid never looks (next to the face x+ ∈ ∂X)
     falsifier = FalsifierCounterexamples.for_training(model, network, tset, run.scenario.seed)
-    result = train(model, network, tset, progress=run.progress, checkpoint=save_checkpoint,
-                   counterexamples=falsifier, **_train_kwargs(state))
+    # and once the pair passes those, the verifier: is β proved over the continuous domain?
+    boxes = tset.resolved(model).verifier_boxes
+    local = boxes == 0 or (run.scheduler is None and (boxes < 50_000 or run.workers == 0))
+    with contextlib.nullcontext() if local else dask_client(run.scheduler, run.workers) as client:
+        verifier = VerifierCounterexamples.for_training(model, network, tset, client=client,
+                                                        progress=run.progress)
+        result = train(model, network, tset, progress=run.progress, checkpoint=save_checkpoint,
+                       counterexamples=falsifier, verifier=verifier, **_train_kwargs(state))
     _raise_if_signalled()
     weights = np.asarray(result.weights, dtype=float)
     if not np.all(np.isfinite(weights)):
         raise SolverError("training produced non-finite weights; nothing written")
     return weights, dict(result.log(), falsifier=falsifier.log,
+                         verifier=[] if verifier is None else verifier.log,
                          resumed_from_checkpoint=state is not None, reused=False)
 
 
 def _train_seeds(run: _Run):
     """Train every candidate seed (Dask tasks) and keep the falsifier's best pair.
 
-    No checkpoint: an interrupted run trains all its seeds again.
+    No checkpoint: an interrupted run trains all its seeds again. Each task asks
+    its verifier in its own process (a task does not start a cluster).
     """
     from .engine import dask_client
     from .seeds import choose, train_candidate
@@ -683,6 +695,22 @@ def _verify_and_save(run: _Run, pair: dict, grid: dict, common, options: dict):
     return verification
 
 
+def _warn_if_trained_unasked(run: _Run, training_log: dict, verification) -> None:
+    """Warn when a converged pair saved before training asked the verifier is not proved.
+
+    Such a pair is what this design trains to only if the verifier proves its β
+    (training stops there either way); otherwise training would have gone on.
+    """
+    if (verification is None or "verifier" in training_log or not training_log.get("converged")
+            or run.tset.resolved(run.scenario.model).verifier_boxes == 0):
+        return
+    vb = verification["pair"]["verified_beta"]
+    if not vb >= run.scenario.beta:
+        run.warn(f"the saved pair was trained before training asked the verifier, which proves "
+                 f"{vb:.4f} < β = {run.scenario.beta}; --retrain trains the design with the "
+                 "verifier's points")
+
+
 def _closed_loop_stage(run: _Run, metric, common) -> dict:
     """The closed loops (learned metric with and without the estimator, common metric)."""
     scenario, model = run.scenario, run.scenario.model
@@ -795,6 +823,7 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
         run.timings["common_metric_s"] = time.perf_counter() - t0
         verification = _verify_and_save(run, pair, grid, common, {
             "verify": verify, "scheduler": scheduler, "workers": workers})
+        _warn_if_trained_unasked(run, training_log, verification)
         beta_certified, beta_run = _certified_rates(scenario, verification)
         loops = _closed_loop_stage(run, metric, common)
         c_export = None

@@ -195,7 +195,8 @@ _SCHEMA = {
                  "robust_check_x_count": (int, False),
                  "check_points": (int, False), "add_per_round": (int, False),
                  "certify_factor": (int, False), "beta_margin": (float, False),
-                 "diagonal_floor": (float, False), "diagonal_weight": (float, False)},
+                 "diagonal_floor": (float, False), "diagonal_weight": (float, False),
+                 "verifier_boxes": (int, False)},
     "verification": {"tol": (float, False), "max_boxes": (int, False),
                      "robust_max_boxes": (int, False), "falsifier_starts": (int, False),
                      "robust": (bool, False)},
@@ -203,7 +204,7 @@ _SCHEMA = {
 }
 _OPTIONAL_SECTIONS = {"reference", "noise", "training", "verification", "report"}
 #: ``[training]`` keys for which 0 is allowed (0 switches the term off).
-_MAY_BE_ZERO = {"diagonal_floor", "beta_margin"}
+_MAY_BE_ZERO = {"diagonal_floor", "beta_margin", "verifier_boxes"}
 
 
 def _fail(path, key, expected, got=None):

@@ -7,9 +7,12 @@ grid samples. Rather than trusting one seed, the run trains every seed of
 ``[design] seeds`` (one Dask task each, :mod:`ccm_casadi.engine`), judges each
 pair by the worst rate the falsifier (:mod:`ccm_casadi.falsify`) finds on the
 continuous nominal domain (an upper bound of its true minimum, hence of
-anything a verifier can prove for it), and keeps the best; the verifier then
-runs on that pair only. Ties go to the better robust rate, then to the lower
-seed, so the choice is deterministic.
+anything a verifier can prove for it), and keeps the best; the run's verifier
+then runs on that pair only. Ties go to the better robust rate, then to the
+lower seed, so the choice is deterministic. Each candidate's training asks the
+verifier whether its design rate is proved before it stops
+(:class:`ccm_casadi.continuous_certificate.VerifierCounterexamples`, in the
+task's own process: a task does not start a cluster).
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ def train_candidate(model_path: str, network, settings, seed: int, starts: int =
         ``seed``, ``weights`` (list), ``log`` (the training log as the run
         writes it), ``falsified_nominal``, ``falsified_robust`` and ``seconds``.
     """
+    from .continuous_certificate import VerifierCounterexamples
     from .falsify import FalsifierCounterexamples
     from .model import load_model
     from .training import train
@@ -52,10 +56,12 @@ def train_candidate(model_path: str, network, settings, seed: int, starts: int =
     model = load_model(model_path)
     tset = replace(settings, seed=int(seed))
     counter = FalsifierCounterexamples.for_training(model, network, tset, seed)
-    result = train(model, network, tset, counterexamples=counter)
+    verifier = VerifierCounterexamples.for_training(model, network, tset)   # in this process
+    result = train(model, network, tset, counterexamples=counter, verifier=verifier)
     weights = np.asarray(result.weights, dtype=float)
     out = {"seed": int(seed), "weights": weights.tolist(),
-           "log": dict(result.log(), falsifier=counter.log)}
+           "log": dict(result.log(), falsifier=counter.log,
+                       verifier=[] if verifier is None else verifier.log)}
     worst = (falsified_rates(model, network, weights, seed, starts)
              if np.all(np.isfinite(weights)) else {})
     out["falsified_nominal"] = worst.get("nominal", -np.inf)

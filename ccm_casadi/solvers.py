@@ -4,13 +4,67 @@ Every module that calls IPOPT builds its options with :func:`ipopt_options`
 and reports what the solver did with :class:`SolverStats` (the cvxpy idea of
 one statistics type for all solvers), so a user reads ``success``,
 ``status``, ``iterations`` and ``seconds`` the same way everywhere.
+:func:`one_blas_thread` limits every BLAS the solvers use to one thread.
 """
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 from dataclasses import dataclass
 
-__all__ = ["ipopt_options", "SolverStats"]
+from threadpoolctl import LibController, register, threadpool_limits
+
+__all__ = ["ipopt_options", "SolverStats", "one_blas_thread"]
+
+
+class _CasadiOpenBLAS(LibController):
+    """threadpoolctl's handle on the OpenBLAS that CasADi bundles for IPOPT's MUMPS.
+
+    CasADi's wheels ship it renamed (``libcasadi-tp-openblas``), so threadpoolctl
+    does not recognise it by itself.
+    """
+
+    user_api = "blas"
+    internal_api = "openblas"
+    filename_prefixes = ("libcasadi-tp-openblas",)
+
+    def get_num_threads(self):
+        return self.dynlib.openblas_get_num_threads()
+
+    def set_num_threads(self, num_threads):
+        self.dynlib.openblas_set_num_threads(num_threads)
+
+    def get_version(self):
+        config = getattr(self.dynlib, "openblas_get_config", None)
+        if config is None:
+            return None
+        config.restype = ctypes.c_char_p
+        words = (config() or b"").decode().split()
+        return words[1] if len(words) > 1 else None
+
+
+register(_CasadiOpenBLAS)
+
+
+@contextlib.contextmanager
+def one_blas_thread():
+    """Run the block with one thread in every BLAS, NumPy's and CasADi's own.
+
+    A product's summation order, hence its last bits, depends on the thread
+    count. IPOPT's plugin (which loads CasADi's OpenBLAS) is loaded first, so
+    that threadpoolctl finds that library too. Measured: the paper example's
+    seed 0 trained in a process whose CasADi OpenBLAS ran two threads (MUMPS's
+    factorisations) ended 1.1e-10 away from the same seed trained on a Dask
+    worker (where Dask sets ``OPENBLAS_NUM_THREADS=1``); with this limit both
+    give the same weights to the bit.
+    """
+    import casadi as ca
+
+    x = ca.MX.sym("x")   # made once, so the plugin is loaded (load_nlpsol warns if it was)
+    ca.nlpsol("load_ipopt", "ipopt", {"x": x, "f": x * x}, {"print_time": False})
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
 
 # IPOPT return statuses that mean "solved" (CasADi's ``return_status``).
 _SOLVED = frozenset({"Solve_Succeeded", "Solved_To_Acceptable_Level"})

@@ -66,11 +66,16 @@ Refinement
     face points of that lattice, all linearised once) looks for violations;
     the worst are added to the training set and IPOPT starts again from the
     current weights (counterexample-guided refinement). An optional
-    ``counterexamples`` callable (e.g. a verifier) adds its own points. The
+    ``counterexamples`` callable (e.g. the falsifier) adds its own points. The
     training has converged when no check point and no training point has a
-    rate below ``β + beta_margin/2`` and the callable has nothing to add; it
-    stops then or when the round budget ends (a warning then goes to
-    ``progress``).
+    rate below ``β + beta_margin/2`` and the callable has nothing to add.
+    Then an optional ``verifier`` callable (the branch and bound of
+    :mod:`ccm_casadi.verify`, see
+    :class:`ccm_casadi.continuous_certificate.VerifierCounterexamples`) is
+    asked whether the design rate is proved over the continuous domain; where
+    it is not, its points join the training set and the rounds go on. Training
+    stops when nothing is left to add, or when the round budget ends (a
+    warning then goes to ``progress``).
 
 Insensitivity to rounding
     A result must not depend on the last bits of a floating-point sum (the same
@@ -128,7 +133,7 @@ from .errors import ConfigError
 from .model import Model
 from .network import MetricNetwork
 from .rates import point_rates
-from .solvers import SolverStats, ipopt_options
+from .solvers import SolverStats, ipopt_options, one_blas_thread
 
 __all__ = ["TrainingSettings", "TrainingData", "points_data", "grid_data", "face_data",
            "RoundLog", "TrainingResult", "train"]
@@ -140,6 +145,10 @@ _STALL_WINDOW = 25
 
 
 _HESSIANS = ("gauss-newton", "limited-memory", "proximal")
+#: The verifier's box budget when ``verifier_boxes`` is None: the committed pairs of the
+#: paper example, the chemostat and the defaults scenario prove their design rate in
+#: 141 000, 319 000 and 488 000 boxes (measured with the target β).
+VERIFIER_BOXES = 1_000_000
 
 
 def _is_integer(v) -> bool:
@@ -218,6 +227,12 @@ class TrainingSettings:
         point).
     diagonal_weight : float
         ``w > 0`` of that hinge.
+    verifier_boxes : int or None
+        Box budget of the branch and bound asked, each time training has
+        converged on its points, whether the design rate ``β`` is proved over
+        the continuous nominal domain (the run's ``verifier`` callable; see
+        :func:`train`). 0: training does not ask the verifier. ``None``:
+        1 000 000.
     seed : int
         Seed of the weight initialisation and of the random check points.
     jit : bool
@@ -244,6 +259,7 @@ class TrainingSettings:
     hessian: str = "gauss-newton"
     diagonal_floor: float = 0.1
     diagonal_weight: float = 1.0
+    verifier_boxes: int | None = None
     seed: int = 0
     jit: bool = True
 
@@ -265,6 +281,10 @@ class TrainingSettings:
             value = getattr(self, name)
             if value is not None and not (_is_integer(value) and value >= least):
                 raise ConfigError(f"{name} must be an integer ≥ {least} or None, got {value!r}")
+        if self.verifier_boxes is not None and not (
+                _is_integer(self.verifier_boxes) and self.verifier_boxes >= 0):
+            raise ConfigError("verifier_boxes must be an integer ≥ 0 or None, got "
+                              f"{self.verifier_boxes!r}")
         if not (_is_integer(self.inner_iter) and self.inner_iter >= 1):
             raise ConfigError(f"inner_iter must be an integer ≥ 1, got {self.inner_iter!r}")
         if not (_is_number(self.diagonal_floor) and self.diagonal_floor >= 0):
@@ -316,6 +336,8 @@ class TrainingSettings:
             self, x_count=x, u_count=u, r_count=r, robust_r_count=rr, robust_x_count=rx,
             rounds=self.rounds or 12, max_iter=self.max_iter or 400,
             check_points=self.check_points or 20_000,
+            verifier_boxes=(VERIFIER_BOXES if self.verifier_boxes is None
+                            else self.verifier_boxes),
             add_per_round=self.add_per_round or int(np.clip(grid // 4, 300, 1500)))
 
 
@@ -1053,6 +1075,9 @@ class RoundLog:
         Part of it spent in the batch forward and backward passes.
     external_added : int
         Points added from the ``counterexamples`` callable.
+    verifier_added : int
+        Points added from the ``verifier`` callable (called only when the round
+        had converged on everything else).
     """
 
     round: int
@@ -1069,6 +1094,7 @@ class RoundLog:
     solve_seconds: float = 0.0
     evaluation_seconds: float = 0.0
     external_added: int = 0
+    verifier_added: int = 0
 
 
 @dataclass
@@ -1089,8 +1115,8 @@ class TrainingResult:
         Initial grid points dropped because ``x+`` leaves the state box.
     converged : bool
         Whether the last round left no check or training point below
-        ``β + beta_margin/2`` (and the ``counterexamples`` callable had nothing
-        to add).
+        ``β + beta_margin/2``, the ``counterexamples`` callable had nothing
+        to add, and neither had the ``verifier`` (if given).
     settings : dict
         The resolved settings.
     state : dict
@@ -1331,7 +1357,10 @@ def _from_state(state: dict, model: Model) -> tuple:
     data = TrainingData(*[np.array(state["data_" + f], dtype=float)
                           for f in TrainingData.FIELDS])
     rounds = []
-    logs = {f.name: np.atleast_1d(np.asarray(state["log_" + f.name])) for f in fields(RoundLog)}
+    n_rounds = np.atleast_1d(np.asarray(state["log_round"])).size
+    # a field added to RoundLog since the state was saved reads as 0
+    logs = {f.name: np.atleast_1d(np.asarray(state.get("log_" + f.name, np.zeros(n_rounds))))
+            for f in fields(RoundLog)}
     for i in range(len(logs["round"])):
         kw = {}
         for f in fields(RoundLog):
@@ -1355,20 +1384,31 @@ def _positional_arity(fn) -> int:
 
 
 def _external_points(model: Model, rows, s: TrainingSettings) -> TrainingData:
-    """Training points from rows ``(x, u, r_plant, r_metric)`` of a counterexample callable."""
+    """Training points from rows ``(x, u, r_plant, r_metric[, rate])`` of a callable.
+
+    Without the last column a row is required to contract at ``β`` (``r_metric
+    == r_plant``) or ``β_ℓ`` (otherwise), plus ``beta_margin``; with it, at the
+    rate it gives.
+    """
     n, m, l = model.n, model.m, model.l
     rows = np.asarray(rows, dtype=float)
     if rows.size == 0:
         return _empty_data(model)
     rows = np.atleast_2d(rows)
-    if rows.shape[1] != n + m + 2 * l:
-        raise ValueError(f"counterexamples must have {n + m + 2 * l} columns "
-                         f"(x, u, r_plant, r_metric), got {rows.shape[1]}")
+    width = n + m + 2 * l
+    if rows.shape[1] not in (width, width + 1):
+        raise ValueError(f"counterexamples must have {width} columns (x, u, r_plant, "
+                         f"r_metric) or {width + 1} (and a rate), got {rows.shape[1]}")
     X, U = rows[:, :n], rows[:, n:n + m]
-    Rp, Rm = rows[:, n + m:n + m + l], rows[:, n + m + l:]
-    nominal = np.all(Rm == Rp, axis=1)
-    relaxed = s.beta if s.beta_relaxed is None else s.beta_relaxed
-    beta = np.where(nominal, s.beta, relaxed) + s.beta_margin
+    Rp, Rm = rows[:, n + m:n + m + l], rows[:, n + m + l:width]
+    if rows.shape[1] == width + 1:
+        beta = rows[:, width]
+        if not np.all(np.isfinite(beta) & (beta < 1)):
+            raise ValueError("a counterexample's rate must be a finite number below 1")
+    else:
+        nominal = np.all(Rm == Rp, axis=1)
+        relaxed = s.beta if s.beta_relaxed is None else s.beta_relaxed
+        beta = np.where(nominal, s.beta, relaxed) + s.beta_margin
     return points_data(model, X, U, Rp, Rm, beta)[0]
 
 
@@ -1420,10 +1460,12 @@ def _solve_round(oracle, theta, s: TrainingSettings, monitor) -> tuple:
 class _Trainer:
     """The state of one :func:`train` call and its rounds (Algorithm 1)."""
 
-    def __init__(self, model, network, s, progress, checkpoint, counterexamples):
+    def __init__(self, model, network, s, progress, checkpoint, counterexamples,
+                 verifier=None):
         self.model, self.network, self.s = model, network, s
         self.say = progress or (lambda line: None)
         self.checkpoint, self.counterexamples = checkpoint, counterexamples
+        self.verifier = verifier
         self.old_style = checkpoint is not None and _positional_arity(checkpoint) >= 2
         self.t_start = time.perf_counter()
         self.interrupt_saved = False
@@ -1531,30 +1573,37 @@ class _Trainer:
         # counterexample search on points training never saw
         self.data, added, violations, n_checked, worst, per_set = _refine(
             self.network.batch(self.theta), self.check_sets, self.data, s)
-        external = 0
-        if self.counterexamples is not None:
-            more = _external_points(self.model,
-                                    self.counterexamples(np.array(self.theta), k + 1), s)
-            self.data = self.data.concat(more)
-            external = len(more)
+        external = self._add_from(self.counterexamples, k)
+        # training points count like check points: rate above β + beta_margin/2
+        slack = _rates(self.network.batch(self.theta), oracle_data) - oracle_data.beta
+        train_bad = int(np.sum(slack <= -0.5 * s.beta_margin))
+        self.converged = violations == 0 and external == 0 and train_bad == 0
+        # the verifier is dear (branch and bound): asked only of a pair that passes all else
+        proved_short = self._add_from(self.verifier, k) if self.converged else 0
+        self.converged = self.converged and proved_short == 0
         log = RoundLog(round=k + 1, points=oracle.N, iterations=iterations,
                        seconds=time.perf_counter() - t_round, loss=loss,
                        fraction_satisfied=frac, status=status, check_points=n_checked,
                        violations=violations, worst_check_rate=worst, added=added,
                        solve_seconds=solve_s, evaluation_seconds=oracle.seconds,
-                       external_added=external)
+                       external_added=external, verifier_added=proved_short)
         self.rounds.append(log)
-        # training points count like check points: rate above β + beta_margin/2
-        slack = _rates(self.network.batch(self.theta), oracle_data) - oracle_data.beta
-        train_bad = int(np.sum(slack <= -0.5 * s.beta_margin))
-        self.converged = violations == 0 and external == 0 and train_bad == 0
         self.k = k + 1
         self.say(f"round {self.k}: {log.points} points, {log.iterations} iterations, loss "
                  f"{loss:.2e}, {100 * frac:.2f}% satisfied, check {violations}/{n_checked} "
-                 f"violations (worst margin {worst:+.4f}), {external} external points, "
-                 f"{log.seconds:.1f} s (solve {solve_s:.1f} s, {calls}) [{log.status}]; "
+                 f"violations (worst margin {worst:+.4f}), {external} external points"
+                 + (f", {proved_short} verifier points" if proved_short else "")
+                 + f", {log.seconds:.1f} s (solve {solve_s:.1f} s, {calls}) [{log.status}]; "
                  f"by check set: {', '.join(per_set)}")
         self.save(self.k, self.converged)
+
+    def _add_from(self, source, k) -> int:
+        """Add the points of a counterexample callable (none: 0); how many were added."""
+        if source is None:
+            return 0
+        more = _external_points(self.model, source(np.array(self.theta), k + 1), self.s)
+        self.data = self.data.concat(more)
+        return len(more)
 
     def result(self) -> "TrainingResult":
         """The :class:`TrainingResult` of the rounds run."""
@@ -1571,7 +1620,8 @@ class _Trainer:
 def train(model: Model, network: MetricNetwork, settings: TrainingSettings,
           initial_weights=None, progress: Callable[[str], None] | None = None,
           checkpoint: Callable | None = None, counterexamples: Callable | None = None,
-          initial_state: dict | None = None) -> TrainingResult:
+          initial_state: dict | None = None, verifier: Callable | None = None
+          ) -> TrainingResult:
     """Learn ``(M, K)`` by IPOPT with counterexample-guided refinement.
 
     Parameters
@@ -1602,11 +1652,19 @@ def train(model: Model, network: MetricNetwork, settings: TrainingSettings,
         ``counterexamples(weights, round) -> ndarray`` of shape ``(k, n+m+2l)``,
         called after each round's solve; rows ``(x, u, r_plant, r_metric)``
         are added to the training set (rows with ``r_metric == r_plant`` at
-        ``β``, the others at ``β_ℓ``, both plus ``beta_margin``). Training
-        stops only when it returns an empty array and the check passes.
+        ``β``, the others at ``β_ℓ``, both plus ``beta_margin``; a row with one
+        more column is required to contract at the rate that column gives).
+        Training stops only when it returns an empty array and the check passes.
     initial_state : dict, optional
         A state given to ``checkpoint``; training continues from it and gives
         the same weights, bit for bit, as the uninterrupted run.
+    verifier : callable, optional
+        Like ``counterexamples``, but called only after a round that has
+        converged on everything else (check, training points and
+        ``counterexamples``): its rows are the points where the design rate is
+        not yet proved (e.g.
+        :class:`ccm_casadi.continuous_certificate.VerifierCounterexamples`).
+        Training stops when it returns an empty array.
 
     Returns
     -------
@@ -1617,15 +1675,14 @@ def train(model: Model, network: MetricNetwork, settings: TrainingSettings,
     KeyboardInterrupt
         After a Ctrl-C, once the checkpoint of the current state is written.
     """
-    from threadpoolctl import threadpool_limits
-
     s = settings.resolved(model)
-    # one BLAS thread: a product's summation order, hence its last bits, depends on the
-    # thread count, and the counterexample searches amplify 1e-10 into another pair
-    # (measured: 21 vs 22 counterexamples in round 1, weights 0.13 apart); one thread
-    # gives the same pair on every machine, in this process or on a Dask worker
-    with threadpool_limits(limits=1, user_api="blas"):
-        run = _Trainer(model, network, s, progress, checkpoint, counterexamples)
+    # one BLAS thread, NumPy's and CasADi's (IPOPT's MUMPS): a product's summation order,
+    # hence its last bits, depends on the thread count, and the counterexample searches
+    # amplify 1e-10 into another pair (measured: 21 vs 22 counterexamples in round 1,
+    # weights 0.13 apart); one thread gives the same pair on every machine, in this
+    # process or on a Dask worker
+    with one_blas_thread():
+        run = _Trainer(model, network, s, progress, checkpoint, counterexamples, verifier)
         run.start(initial_weights, initial_state)
         run.run()
         return run.result()

@@ -1104,6 +1104,10 @@ class VerificationResult:
         Robust domain (Proposition 1) or nominal.
     history : list of dict
         Per round: boxes so far, verified β, sampled worst.
+    lowest : dict
+        The frontier's lowest boxes at the end (``keep_lowest`` of :func:`verify`):
+        arrays ``lo``, ``hi`` (rows of domain coordinates, as bounded) and
+        ``lower`` (their bounds), lowest first; empty by default.
     """
 
     verified_beta: float
@@ -1120,6 +1124,7 @@ class VerificationResult:
     stopped: str
     robust: bool
     history: list = field(default_factory=list)
+    lowest: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         """Plain-data form for ``summary.json``."""
@@ -1149,7 +1154,8 @@ def _bisect(lo, hi, dims):
 
 def verify(problem: RateProblem, *, target: float | None = None, tol: float = 2e-3,
            max_boxes: int = 2_000_000, batch: int = 4096, chunk: int = 1024, client=None,
-           initial_split: int = 4, progress=None, upper=None) -> VerificationResult:
+           initial_split: int = 4, progress=None, upper=None,
+           keep_lowest: int = 0) -> VerificationResult:
     """Branch and bound for a sound lower bound of the contraction rate over the domain.
 
     Parameters
@@ -1176,6 +1182,10 @@ def verify(problem: RateProblem, *, target: float | None = None, tol: float = 2e
     upper : tuple of (float, ndarray), optional
         A rate already found at a domain point and that point ``z`` (e.g. the
         falsifier's), so that the search aims at the right level from the start.
+    keep_lowest : int
+        Return this many of the frontier's lowest boxes below the goal
+        (``VerificationResult.lowest``), e.g. for training where a rate is not
+        yet proved.
 
     Returns
     -------
@@ -1223,6 +1233,11 @@ def verify(problem: RateProblem, *, target: float | None = None, tol: float = 2e
             progress(f"    {state.boxes} boxes, {time.perf_counter() - t0:.0f} s: proved ≥ "
                      f"{state.lower():.4f}, worst seen {state.upper:.4f}")
     vb = state.lower()
+    lowest = {}
+    if keep_lowest > 0:
+        pick = state.pick(state.goal(target, tol), int(keep_lowest))
+        lowest = {"lo": state.lo[pick].copy(), "hi": state.hi[pick].copy(),
+                  "lower": state.frontier_lb[pick].copy()}
     return VerificationResult(
         verified_beta=vb, falsified_worst=state.upper,
         worst_point=_point_dict(problem, state.worst) if state.worst is not None else {},
@@ -1230,7 +1245,7 @@ def verify(problem: RateProblem, *, target: float | None = None, tol: float = 2e
         proved=None if target is None else bool(vb >= target), boxes=state.boxes,
         frontier=int(state.frontier_lb.size), discharged=state.discharged, rounds=rounds,
         seconds=time.perf_counter() - t0, stopped=stopped, robust=problem.robust,
-        history=state.history)
+        history=state.history, lowest=lowest)
 
 
 class _State:

@@ -1,14 +1,23 @@
-"""The continuous certificate: verified ≤ falsified, robust shortcut, settings, counterexamples."""
+"""The continuous certificate: verified ≤ falsified, robust shortcut, settings, counterexamples.
+
+Also the verifier's training points (:class:`VerifierCounterexamples`).
+"""
 
 import casadi as ca
 import numpy as np
 import pytest
 
-from ccm_casadi.continuous_certificate import VerificationSettings, certify_continuous
+from ccm_casadi.continuous_certificate import (
+    VerificationSettings,
+    VerifierCounterexamples,
+    certify_continuous,
+)
 from ccm_casadi.errors import ConfigError
 from ccm_casadi.falsify import FalsifierCounterexamples
 from ccm_casadi.model import Model, load_model
 from ccm_casadi.network import MetricNetwork
+from ccm_casadi.training import TrainingSettings
+from ccm_casadi.verify import centre_rates, rate_problem
 
 
 def _face():
@@ -69,3 +78,36 @@ def test_counterexamples_are_domain_points_below_the_design_rate():
     again = source(w, 2)        # the previous minima are searched again: never lost
     assert source.log[1]["nominal"]["worst"] <= source.log[0]["nominal"]["worst"] + 1e-9
     assert again.shape[0] >= 1
+
+
+def test_verifier_points_where_the_design_rate_is_not_proved():
+    model = load_model("problems/cstr.py")
+    net = MetricNetwork.for_model(model, hidden_layers=(5,))
+    w = net.initial_weights(0)
+    n, m, l = model.n, model.m, model.l
+    source = VerifierCounterexamples(model, net, 0.26, max_boxes=2_000, margin=0.005, points=16)
+    rows = source(w, 3)
+    assert rows.shape[1] == n + m + 2 * l + 1 and 1 <= rows.shape[0] <= 17
+    X, U, R = rows[:, :n], rows[:, n:n + m], rows[:, n + m:n + m + l]
+    assert np.array_equal(rows[:, n + m + l:n + m + 2 * l], R)          # nominal: r̂ = r
+    xn = np.array(model.step.map(rows.shape[0])(X.T, U.T, R.T)).T
+    box = model.state_box
+    assert np.all((xn >= box[:, 0]) & (xn <= box[:, 1]))                # domain points
+    assert np.all(rows[:, -1] >= 0.26 + 0.005)
+    here = centre_rates(rate_problem(model, net.casadi_function(w), network=net, weights=w),
+                        rows[:, :n + m + l])
+    step = rows[:, -1] - here                  # each point asks more than the pair gives
+    assert np.all((step >= 0.005 - 1e-12) & (step <= 0.02 + 1e-12) | (rows[:, -1] == 0.265))
+    assert source.log == [dict(source.log[0], round=3, proved=False, added=rows.shape[0])]
+    # a rate it proves: nothing to add
+    low = VerifierCounterexamples(model, net, -50.0, max_boxes=2_000)
+    assert low(w, 1).shape == (0, n + m + 2 * l + 1) and low.log[0]["proved"] is True
+
+
+def test_training_without_the_verifier_when_its_budget_is_zero():
+    model = load_model("problems/cstr.py")
+    net = MetricNetwork.for_model(model, hidden_layers=(5,))
+    s = TrainingSettings(beta=0.2, verifier_boxes=0)
+    assert VerifierCounterexamples.for_training(model, net, s) is None
+    made = VerifierCounterexamples.for_training(model, net, TrainingSettings(beta=0.2))
+    assert made.max_boxes == 1_000_000 and made.beta == 0.2

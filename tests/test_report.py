@@ -78,6 +78,27 @@ def test_training_paragraph_follows_the_settings(hessian, words):
     assert ("proximal" in text) == (hessian == "proximal")
 
 
+def test_training_lists_the_verifiers_answers_only_when_it_was_asked():
+    settings = {"hessian": "gauss-newton", "epsilon": 1e-3, "beta_margin": 0.005, "beta": 0.26,
+                "beta_relaxed": None, "x_count": 4, "u_count": 2, "r_count": 3}
+    log = {"settings": settings, "dropped": 0, "rounds": [], "seconds": 1.0, "converged": True}
+    ctx = SimpleNamespace(scenario=SimpleNamespace(model=SimpleNamespace(n=2, m=1, l=2)),
+                          training_log=log,
+                          network=SimpleNamespace(hidden_layers=[4], n_weights=10, m_floor=0.1))
+    before = "\n".join(sections.training(ctx))
+    assert "verifier" not in before                # a log of a pair trained before it was asked
+    log["verifier"] = [
+        {"round": 9, "proved": False, "verified_beta": 0.229, "falsified_worst": 0.2776,
+         "boxes": 300000, "added": 254, "seconds": 88.0, "stopped": "budget"},
+        {"round": 10, "proved": True, "verified_beta": 0.26000076, "falsified_worst": 0.2776,
+         "boxes": 215820, "added": 0, "seconds": 52.0, "stopped": "target proved"}]
+    text = "\n".join(sections.training(ctx))
+    assert text.startswith(before.rstrip("\n"))
+    assert "whether β = 0.26 is proved" in text
+    assert "| 9 | no | 0.2290 | 0.2776 | 300000 | 254 | 88 |" in text
+    assert "| 10 | yes | 0.2600 | 0.2776 | 215820 | 0 | 52 |" in text
+
+
 def test_robust_shortfall_names_the_designed_rate():
     model = SimpleNamespace(n=2, m=1, l=2, state_names=["a", "b"], input_names=["u"],
                             parameter_names=["p", "q"])

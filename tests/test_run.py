@@ -51,6 +51,7 @@ robust_x_count = 3
 rounds = 2
 max_iter = 40
 check_points = 2000
+verifier_boxes = 3000
 [verification]
 max_boxes = 3000
 robust_max_boxes = 3000
@@ -410,7 +411,7 @@ def test_checkpoint_holds_the_whole_training_state(trained, tmp_path, monkeypatc
     seen = []
 
     def fake_train(model, net, settings, progress=None, checkpoint=None, initial_state=None,
-                   counterexamples=None):
+                   counterexamples=None, verifier=None):
         seen.append(initial_state)
         if initial_state is None:
             checkpoint(state)
@@ -614,3 +615,26 @@ def test_resumed_training_gives_the_uninterrupted_weights(tmp_path):
     assert len(got["rounds"]) == len(ref["rounds"]) and got["points"] == ref["points"]
     np.testing.assert_array_equal(np.load(out / "weights.npz")["weights"],
                                   np.load(tmp_path / "ref" / "weights.npz")["weights"])
+
+
+def test_a_saved_pair_trained_before_the_verifier_was_asked_is_flagged(tmp_path):
+    from ccm_casadi.run import _warn_if_trained_unasked, training_settings
+
+    scenario = load_scenario(_scenario(tmp_path, beta=0.1))
+    said = []
+
+    class Run:
+        tset = training_settings(scenario)
+        warn = staticmethod(said.append)
+
+    Run.scenario = scenario
+    unproved = {"pair": {"verified_beta": 0.05}}
+    old = {"converged": True}
+    _warn_if_trained_unasked(Run, old, unproved)
+    assert len(said) == 1 and "--retrain" in said[0] and "0.0500 < β = 0.1" in said[0]
+    for log, verification in ((old, {"pair": {"verified_beta": 0.1}}),          # proved
+                              (dict(old, verifier=[]), unproved),               # asked
+                              ({"converged": False}, unproved),                 # budget ended
+                              (old, None)):                                     # no verify
+        _warn_if_trained_unasked(Run, log, verification)
+    assert len(said) == 1

@@ -159,6 +159,9 @@ CASES = {
     "zero diagonal weight": (
         "hidden_layers = [15, 15, 15]\n", "hidden_layers = [15, 15, 15]\n[training]\n"
         "diagonal_weight = 0.0\n", "training.diagonal_weight"),
+    "negative verifier budget": (
+        "hidden_layers = [15, 15, 15]\n", "hidden_layers = [15, 15, 15]\n[training]\n"
+        "verifier_boxes = -1\n", "training.verifier_boxes"),
     "noise realisations without noise": (
         "hidden_layers = [15, 15, 15]\n", "hidden_layers = [15, 15, 15]\n[noise]\n"
         "measurement_std = [0.0, 0.0]\nrealisations = 3\n", "noise.realisations"),
@@ -169,6 +172,12 @@ def test_a_zero_diagonal_floor_switches_the_hinge_off(folder):
     path = write(folder, edited("hidden_layers = [15, 15, 15]\n",
                                 "hidden_layers = [15, 15, 15]\n[training]\ndiagonal_floor = 0.0\n"))
     assert load_scenario(path).training == {"diagonal_floor": 0.0}
+
+
+def test_a_zero_verifier_budget_switches_the_verifier_off(folder):
+    path = write(folder, edited("hidden_layers = [15, 15, 15]\n",
+                                "hidden_layers = [15, 15, 15]\n[training]\nverifier_boxes = 0\n"))
+    assert load_scenario(path).training == {"verifier_boxes": 0}
 
 
 @pytest.mark.parametrize("old, new, key", CASES.values(), ids=list(CASES))

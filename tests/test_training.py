@@ -457,10 +457,44 @@ def test_training_runs_on_one_blas_thread(cstr, network):
     seen = []
 
     def counterexamples(weights, round_):
-        seen.append([p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"])
+        seen.append({p["filepath"]: p["num_threads"] for p in threadpool_info()
+                     if p["user_api"] == "blas"})
         return np.zeros((0, cstr.n + cstr.m + 2 * cstr.l))
 
     s = TrainingSettings(beta=0.15, x_count=3, u_count=2, r_count=2, rounds=1, max_iter=5)
     with threadpool_limits(limits=2, user_api="blas"):
         train(cstr, network, s, counterexamples=counterexamples)
-    assert seen and all(t == 1 for threads in seen for t in threads)
+        after = {p["filepath"]: p["num_threads"] for p in threadpool_info()
+                 if p["user_api"] == "blas"}
+    assert seen and all(t == 1 for threads in seen for t in threads.values())
+    # CasADi's own OpenBLAS (IPOPT's MUMPS) is limited too, and given back afterwards
+    assert any("libcasadi-tp-openblas" in f for f in seen[0])
+    assert set(after) == set(seen[0]) and all(n == 2 for n in after.values())
+
+
+def test_verifier_is_asked_only_after_convergence_and_sets_the_rates(cstr, network):
+    """The verifier's rows carry their own rate; training goes on until it has none."""
+    calls = []
+    extra = np.array([[0.55, 0.35, 0.1, 1.25, 1.375, 1.25, 1.375, 0.4]])
+
+    def verifier(weights, k):
+        calls.append(k)
+        return extra if len(calls) == 1 else np.zeros((0, 8))
+
+    result = train(cstr, network, SETTINGS, verifier=verifier)
+    assert result.converged and len(calls) == 2
+    by_round = {r.round: r for r in result.rounds}
+    for k in calls:              # asked only where everything else had passed
+        assert by_round[k].violations == 0 and by_round[k].external_added == 0
+    assert by_round[calls[0]].verifier_added == 1 and by_round[calls[1]].verifier_added == 0
+    assert calls[1] > calls[0] and result.rounds[-1].round == calls[1]
+    x = result.state["data_x"]
+    i = int(np.flatnonzero(np.all(x == extra[0, :2], axis=1))[0])
+    assert result.state["data_beta"][i] == 0.4
+
+
+def test_counterexample_rates_must_be_below_one(cstr, network):
+    bad = np.array([[0.55, 0.35, 0.1, 1.25, 1.375, 1.25, 1.375, 1.0]])
+    with pytest.raises(ValueError, match="below 1"):
+        train(cstr, network, replace(SETTINGS, rounds=1, max_iter=2),
+              counterexamples=lambda w, k: bad)

@@ -295,3 +295,14 @@ def test_share_of_the_successor_hull_inside_the_state_box():
     # is tried (here the lifted one is exact): both are sound, the larger is kept
     out = box_bounds(prob, np.array([[0.0, 0.5, 0.0]]), np.array([[1.0, 1.0, 1.0]]))
     assert out["lower"][0] <= 0.5 + 1e-12
+
+
+def test_lowest_boxes_are_the_frontier_below_the_goal_lowest_first():
+    model, metric = face_problem()
+    res = verify(rate_problem(model, metric), target=0.52, max_boxes=3_000, keep_lowest=20)
+    low = res.lowest
+    assert res.proved is False and 1 <= low["lower"].size <= 20
+    assert low["lower"][0] == res.verified_beta               # the lowest box first
+    assert np.all(np.diff(low["lower"]) >= 0) and np.all(low["lower"] < 0.52)
+    assert np.all(low["lo"] <= low["hi"])
+    assert verify(rate_problem(model, metric), target=0.3, max_boxes=3_000).lowest == {}
