@@ -695,22 +695,6 @@ def _verify_and_save(run: _Run, pair: dict, grid: dict, common, options: dict):
     return verification
 
 
-def _warn_if_trained_unasked(run: _Run, training_log: dict, verification) -> None:
-    """Warn when a converged pair saved before training asked the verifier is not proved.
-
-    Such a pair is what this design trains to only if the verifier proves its β
-    (training stops there either way); otherwise training would have gone on.
-    """
-    if (verification is None or "verifier" in training_log or not training_log.get("converged")
-            or run.tset.resolved(run.scenario.model).verifier_boxes == 0):
-        return
-    vb = verification["pair"]["verified_beta"]
-    if not vb >= run.scenario.beta:
-        run.warn(f"the saved pair was trained before training asked the verifier, which proves "
-                 f"{vb:.4f} < β = {run.scenario.beta}; --retrain trains the design with the "
-                 "verifier's points")
-
-
 def _closed_loop_stage(run: _Run, metric, common) -> dict:
     """The closed loops (learned metric with and without the estimator, common metric)."""
     scenario, model = run.scenario, run.scenario.model
@@ -823,7 +807,6 @@ def run_scenario(scenario: Scenario, out: Path, retrain: bool = False, export_c:
         run.timings["common_metric_s"] = time.perf_counter() - t0
         verification = _verify_and_save(run, pair, grid, common, {
             "verify": verify, "scheduler": scheduler, "workers": workers})
-        _warn_if_trained_unasked(run, training_log, verification)
         beta_certified, beta_run = _certified_rates(scenario, verification)
         loops = _closed_loop_stage(run, metric, common)
         c_export = None

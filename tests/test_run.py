@@ -615,26 +615,3 @@ def test_resumed_training_gives_the_uninterrupted_weights(tmp_path):
     assert len(got["rounds"]) == len(ref["rounds"]) and got["points"] == ref["points"]
     np.testing.assert_array_equal(np.load(out / "weights.npz")["weights"],
                                   np.load(tmp_path / "ref" / "weights.npz")["weights"])
-
-
-def test_a_saved_pair_trained_before_the_verifier_was_asked_is_flagged(tmp_path):
-    from ccm_casadi.run import _warn_if_trained_unasked, training_settings
-
-    scenario = load_scenario(_scenario(tmp_path, beta=0.1))
-    said = []
-
-    class Run:
-        tset = training_settings(scenario)
-        warn = staticmethod(said.append)
-
-    Run.scenario = scenario
-    unproved = {"pair": {"verified_beta": 0.05}}
-    old = {"converged": True}
-    _warn_if_trained_unasked(Run, old, unproved)
-    assert len(said) == 1 and "--retrain" in said[0] and "0.0500 < β = 0.1" in said[0]
-    for log, verification in ((old, {"pair": {"verified_beta": 0.1}}),          # proved
-                              (dict(old, verifier=[]), unproved),               # asked
-                              ({"converged": False}, unproved),                 # budget ended
-                              (old, None)):                                     # no verify
-        _warn_if_trained_unasked(Run, log, verification)
-    assert len(said) == 1
