@@ -112,6 +112,7 @@ Interruption and resumption
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import signal
 import threading
@@ -540,7 +541,9 @@ class _InterruptFlag:
     code can be lost; so while training runs in the main thread the first
     SIGINT only sets this flag (the callbacks then stop IPOPT and ``train``
     raises ``KeyboardInterrupt`` after its checkpoint). A second SIGINT raises
-    at once. The ``KeyboardInterrupt`` that ``train`` raises carries the
+    at once, and so does the first one inside :meth:`raising` (Python code
+    outside IPOPT, such as the verifier's branch and bound, which may run for
+    minutes). The ``KeyboardInterrupt`` that ``train`` raises carries the
     signal's number as ``signum`` (the command line exits 128 + signum).
     """
 
@@ -550,11 +553,24 @@ class _InterruptFlag:
         self.set = False
         self.signum = None
         self._previous = {}
+        self._raise_now = False
 
     def _handler(self, signum, frame):
-        if self.set:
+        if self.set or self._raise_now:
+            self.set, self.signum = True, self.signum or signum
             raise self.interrupt()
         self.set, self.signum = True, signum
+
+    @contextlib.contextmanager
+    def raising(self):
+        """A block in which the first signal raises ``KeyboardInterrupt`` at once."""
+        self._raise_now = True
+        try:
+            if self.set:
+                raise self.interrupt()
+            yield
+        finally:
+            self._raise_now = False
 
     def interrupt(self) -> KeyboardInterrupt:
         """The exception to raise, with ``signum`` set."""
@@ -1578,8 +1594,12 @@ class _Trainer:
         slack = _rates(self.network.batch(self.theta), oracle_data) - oracle_data.beta
         train_bad = int(np.sum(slack <= -0.5 * s.beta_margin))
         self.converged = violations == 0 and external == 0 and train_bad == 0
-        # the verifier is dear (branch and bound): asked only of a pair that passes all else
-        proved_short = self._add_from(self.verifier, k) if self.converged else 0
+        # the verifier is dear (branch and bound): asked only of a pair that passes all else,
+        # and a Ctrl-C stops it at once (the checkpoint then holds this round's start)
+        proved_short = 0
+        if self.converged and self.verifier is not None:
+            with self.flag.raising():
+                proved_short = self._add_from(self.verifier, k)
         self.converged = self.converged and proved_short == 0
         log = RoundLog(round=k + 1, points=oracle.N, iterations=iterations,
                        seconds=time.perf_counter() - t_round, loss=loss,

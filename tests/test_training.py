@@ -3,6 +3,7 @@
 import os
 import signal
 import threading
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -462,14 +463,19 @@ def test_training_runs_on_one_blas_thread(cstr, network):
         return np.zeros((0, cstr.n + cstr.m + 2 * cstr.l))
 
     s = TrainingSettings(beta=0.15, x_count=3, u_count=2, r_count=2, rounds=1, max_iter=5)
+    def blas_threads():
+        return {p["filepath"]: p["num_threads"] for p in threadpool_info()
+                if p["user_api"] == "blas"}
+
     with threadpool_limits(limits=2, user_api="blas"):
         train(cstr, network, s, counterexamples=counterexamples)
-        after = {p["filepath"]: p["num_threads"] for p in threadpool_info()
-                 if p["user_api"] == "blas"}
+        after = blas_threads()
+        with threadpool_limits(limits=2, user_api="blas"):
+            expected = blas_threads()        # every library, CasADi's loaded now, at 2 or its most
     assert seen and all(t == 1 for threads in seen for t in threads.values())
     # CasADi's own OpenBLAS (IPOPT's MUMPS) is limited too, and given back afterwards
     assert any("libcasadi-tp-openblas" in f for f in seen[0])
-    assert set(after) == set(seen[0]) and all(n == 2 for n in after.values())
+    assert set(after) == set(seen[0]) and after == expected
 
 
 def test_verifier_is_asked_only_after_convergence_and_sets_the_rates(cstr, network):
@@ -498,3 +504,20 @@ def test_counterexample_rates_must_be_below_one(cstr, network):
     with pytest.raises(ValueError, match="below 1"):
         train(cstr, network, replace(SETTINGS, rounds=1, max_iter=2),
               counterexamples=lambda w, k: bad)
+
+
+def test_ctrl_c_during_the_verifier_stops_it_at_once(cstr, network):
+    """The branch and bound may run for minutes: a Ctrl-C there is not held until it ends."""
+    states, progress = [], []
+
+    def verifier(weights, k):
+        os.kill(os.getpid(), signal.SIGINT)
+        for _ in range(200):              # a long search, 10 s, that the signal cuts short
+            time.sleep(0.05)
+            progress.append(1)
+        return np.zeros((0, 8))
+
+    with pytest.raises(KeyboardInterrupt):
+        train(cstr, network, SETTINGS, checkpoint=states.append, verifier=verifier)
+    assert len(progress) < 200
+    assert states and int(states[-1]["interrupted"]) == 1
