@@ -202,16 +202,21 @@ def _candidates(tlog: dict) -> list:
     """The candidate seeds' table, when the run trained several (``[design] seeds``)."""
     if not tlog.get("candidates"):
         return []
+    asked = any("proved" in c for c in tlog["candidates"])     # logs since the verifier was
     L = [f"The run trained {len(tlog['candidates'])} candidate pairs, one per seed of "
          "`[design] seeds`, and kept the one whose worst rate found by the falsifier on the "
          "continuous nominal domain is highest (that rate bounds what any verifier can "
-         f"prove): seed **{tlog['seed']}**, whose rounds are the table above. Falsified rates "
+         + ("prove), among those whose design rate the verifier proved when their training "
+            "stopped" if asked else "prove")
+         + f": seed **{tlog['seed']}**, whose rounds are the table above. Falsified rates "
          "are sampled (upper bounds of the true minima).\n",
-         "| seed | rounds | converged | worst nominal rate found | worst robust rate found | "
-         "seconds (training and search) |", "|---|---|---|---|---|---|"]
+         "| seed | rounds | converged | " + ("β proved in training | " if asked else "")
+         + "worst nominal rate found | worst robust rate found | seconds (training and search) |",
+         "|---|---|---|" + ("---|" if asked else "") + "---|---|---|"]
     for c in tlog["candidates"]:
+        proved = (f"{'yes' if c.get('proved') else 'no'} | " if asked else "")
         L.append(f"| {c['seed']} | {c['rounds']} | {'yes' if c['converged'] else 'no'} | "
-                 f"{c['falsified_nominal']:.4f} | {c['falsified_robust']:.4f} | "
+                 f"{proved}{c['falsified_nominal']:.4f} | {c['falsified_robust']:.4f} | "
                  f"{c['seconds']:.0f} |")
     return L + [""]
 

@@ -580,7 +580,7 @@ def _train_seeds(run: _Run):
     its verifier in its own process (a task does not start a cluster).
     """
     from .engine import dask_client
-    from .seeds import choose, train_candidate
+    from .seeds import choose, proved_in_training, train_candidate
 
     seeds, s = run.scenario.seeds, run.scenario
     local = run.scheduler is None and run.workers == 0
@@ -607,7 +607,8 @@ def _train_seeds(run: _Run):
         raise SolverError("training produced non-finite weights for every seed; nothing written")
     run.say(f"  kept seed {best['seed']}")
     table = [{k: c[k] for k in ("seed", "falsified_nominal", "falsified_robust", "seconds")}
-             | {"converged": c["log"]["converged"], "rounds": len(c["log"]["rounds"])}
+             | {"converged": c["log"]["converged"], "rounds": len(c["log"]["rounds"]),
+                "proved": proved_in_training(c)}
              for c in found]
     return weights, dict(best["log"], seed=best["seed"], candidates=table,
                          resumed_from_checkpoint=False, reused=False)

@@ -7,7 +7,9 @@ grid samples. Rather than trusting one seed, the run trains every seed of
 ``[design] seeds`` (one Dask task each, :mod:`ccm_casadi.engine`), judges each
 pair by the worst rate the falsifier (:mod:`ccm_casadi.falsify`) finds on the
 continuous nominal domain (an upper bound of its true minimum, hence of
-anything a verifier can prove for it), and keeps the best; the run's verifier
+anything a verifier can prove for it), and keeps the best of those whose
+design rate the verifier proved when their training stopped (all of them
+when none was proved); the run's verifier
 then runs on that pair only. Ties go to the better robust rate, then to the
 lower seed, so the choice is deterministic. Each candidate's training asks the
 verifier whether its design rate is proved before it stops
@@ -22,7 +24,7 @@ from dataclasses import replace
 
 import numpy as np
 
-__all__ = ["train_candidate", "choose", "falsified_rates"]
+__all__ = ["train_candidate", "choose", "falsified_rates", "proved_in_training"]
 
 
 def train_candidate(model_path: str, network, settings, seed: int, starts: int = 48) -> dict:
@@ -107,8 +109,30 @@ def falsified_rates(model, network, weights, seed: int = 0, starts: int = 48) ->
     return worst
 
 
+def proved_in_training(candidate: dict) -> bool:
+    """Whether the verifier proved the design rate when the candidate's training stopped.
+
+    Parameters
+    ----------
+    candidate : dict
+        A result of :func:`train_candidate`.
+
+    Returns
+    -------
+    bool
+        The last answer of its training's verifier (False when it was never asked).
+    """
+    asked = (candidate.get("log") or {}).get("verifier") or []
+    return bool(asked) and bool(asked[-1].get("proved"))
+
+
 def choose(candidates: list) -> dict:
-    """The candidate with the largest falsified nominal rate (then robust, then lowest seed).
+    """The candidate to keep: proved first, then the largest falsified rates, then the seed.
+
+    A candidate whose design rate the verifier proved when its training stopped
+    (:func:`proved_in_training`, a sound fact) ranks before any that it did not;
+    among equals, the largest falsified nominal rate, then robust, then the
+    lowest seed.
 
     Parameters
     ----------
@@ -123,5 +147,5 @@ def choose(candidates: list) -> dict:
     def rank(c):
         nominal = c["falsified_nominal"] if np.isfinite(c["falsified_nominal"]) else -np.inf
         robust = c["falsified_robust"] if np.isfinite(c["falsified_robust"]) else -np.inf
-        return (-nominal, -robust, c["seed"])
+        return (not proved_in_training(c), -nominal, -robust, c["seed"])
     return min(candidates, key=rank)

@@ -34,6 +34,17 @@ def test_choice_is_the_best_falsified_rate_then_robust_then_seed():
     assert choose(c[:1] + c[2:3])["seed"] == 2
 
 
+
+def test_a_candidate_the_verifier_proved_is_kept_before_a_better_falsified_one():
+    def cand(seed, nominal, proved=None):
+        log = {} if proved is None else {"verifier": [{"proved": False}, {"proved": proved}]}
+        return {"seed": seed, "falsified_nominal": nominal, "falsified_robust": 0.1, "log": log}
+
+    assert choose([cand(0, 0.30, proved=False), cand(1, 0.27, proved=True)])["seed"] == 1
+    assert choose([cand(0, 0.30), cand(1, 0.27, proved=False)])["seed"] == 0   # none proved
+    assert choose([cand(0, 0.27, proved=True), cand(1, 0.30, proved=True)])["seed"] == 1
+
+
 def test_seeds_are_validated(tmp_path):
     with pytest.raises(ScenarioError, match="distinct non-negative"):
         load_scenario(_scenario(tmp_path, "seeds = [1, 1]"))
