@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from ccm_casadi import storage
-from ccm_casadi.continuous_certificate import VerifierCounterexamples
+from ccm_casadi.continuous_certificate import VerificationSettings, VerifierCounterexamples
 from ccm_casadi.engine import dask_client
 from ccm_casadi.falsify import FalsifierCounterexamples
 from ccm_casadi.model import load_model
@@ -58,7 +58,8 @@ def _bound(model, network, weights, tol, boxes, client) -> dict:
     """The pair's verified nominal rate to the tolerance (or the budget)."""
     problem = rate_problem(model, network.casadi_function(weights), network=network,
                            weights=weights)
-    res = verify(problem, tol=tol, max_boxes=boxes, batch=16384, chunk=2048, client=client)
+    s = VerificationSettings()          # the run's batch and chunk
+    res = verify(problem, tol=tol, max_boxes=boxes, batch=s.batch, chunk=s.chunk, client=client)
     return {"verified_beta": res.verified_beta, "falsified_worst": res.falsified_worst,
             "boxes": res.boxes, "stopped": res.stopped, "seconds": res.seconds}
 

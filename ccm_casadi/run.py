@@ -529,6 +529,17 @@ def _resume_state(run: _Run, ck: Path):
     return state
 
 
+#: Branch and bound budgets below this many boxes run in this process: a local cluster costs
+#: seconds to start (about 20 000 boxes' worth); the result is the same either way (the
+#: chunks are fixed, see verify.py).
+_LOCAL_BOXES = 50_000
+
+
+def _in_process(scheduler, workers, boxes: int) -> bool:
+    """Whether a branch and bound of at most ``boxes`` boxes runs here rather than on Dask."""
+    return boxes == 0 or (scheduler is None and (boxes < _LOCAL_BOXES or workers == 0))
+
+
 def _train_pair(run: _Run):
     """Train the pair (from a checkpoint if one is saved): ``(weights, training log)``."""
     from .continuous_certificate import VerifierCounterexamples
@@ -557,8 +568,7 @@ def _train_pair(run: _Run):
     # nominal and robust, where the grid never looks (next to the face x+ ∈ ∂X)
     falsifier = FalsifierCounterexamples.for_training(model, network, tset, run.scenario.seed)
     # and once the pair passes those, the verifier: is β proved over the continuous domain?
-    boxes = tset.resolved(model).verifier_boxes
-    local = boxes == 0 or (run.scheduler is None and (boxes < 50_000 or run.workers == 0))
+    local = _in_process(run.scheduler, run.workers, tset.resolved(model).verifier_boxes)
     with contextlib.nullcontext() if local else dask_client(run.scheduler, run.workers) as client:
         verifier = VerifierCounterexamples.for_training(model, network, tset, client=client,
                                                         progress=run.progress)
@@ -948,10 +958,7 @@ def _verification_stage(scenario, metric, network, weights, cert, robust, common
     model = scenario.model
     starts, robust_starts = grid_starts(cert, robust)
     out = {}
-    # a local cluster costs seconds to start (about 20 000 boxes' worth): small budgets run
-    # here; the result is the same either way (the chunks are fixed, see verify.py)
-    small = max(settings.max_boxes, settings.robust_max_boxes) < 50_000
-    local = scheduler is None and (small or workers == 0)
+    local = _in_process(scheduler, workers, max(settings.max_boxes, settings.robust_max_boxes))
     where = ("this process" if local else f"the Dask scheduler at {scheduler}" if scheduler
              else "a local Dask cluster")
     _say(progress, "verified certificate over the continuous domain")
