@@ -41,7 +41,16 @@ from ccm_casadi.network import MetricNetwork
 from ccm_casadi.run import resolve_scenario, training_settings
 from ccm_casadi.scenario import load_scenario
 from ccm_casadi.seeds import falsified_rates
-from ccm_casadi.training import _BatchLoss, _check_sets, _refine, face_data, grid_data, train
+from ccm_casadi.training import (
+    _BatchLoss,
+    _check_distinct,
+    _check_sets,
+    _distinct_rows,
+    _refine,
+    face_data,
+    grid_data,
+    train,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 #: The package's training, by the Hessian IPOPT uses (``TrainingSettings.hessian``).
@@ -78,7 +87,11 @@ def torch_loss_factory(network: MetricNetwork, epsilon: float, diagonal_floor: f
     def make(data):
         N = len(data)
         Z = np.vstack([np.hstack([data.x, data.r_metric]), np.hstack([data.x_next, data.r_metric])])
-        Z = torch.tensor((Z - lo) * (2.0 / (hi - lo)) - 1.0, dtype=torch.float64)
+        # as the package does: one evaluation per distinct (x, r̂), a hinge weighted by √(uses)
+        Z, inverse, uses = _distinct_rows((Z - lo) * (2.0 / (hi - lo)) - 1.0)
+        Z = torch.tensor(Z, dtype=torch.float64)
+        at_x, at_next = torch.tensor(inverse[:N]), torch.tensor(inverse[N:])
+        floor_scale = torch.tensor(diagonal_weight * np.sqrt(uses))[:, None]
         A = torch.tensor(data.A)
         B = torch.tensor(data.B)
         omb = torch.tensor(1.0 - data.beta)[:, None, None]
@@ -98,12 +111,12 @@ def torch_loss_factory(network: MetricNetwork, epsilon: float, diagonal_floor: f
 
         def lam_min(theta, h=None):
             h = outputs(theta) if h is None else h
-            L = torch.zeros(2 * N, n, n, dtype=torch.float64)
+            L = torch.zeros(h.shape[0], n, n, dtype=torch.float64)
             L[:, rows, cols] = h[:, :rows.size]
             M = L @ L.transpose(1, 2) + network.m_floor * torch.eye(n, dtype=torch.float64)
-            K = h[:N, rows.size:rows.size + m * n].reshape(N, m, n)
+            K = h[at_x, rows.size:rows.size + m * n].reshape(N, m, n)
             Phi = A + B @ K
-            Om = omb * M[:N] - Phi.transpose(1, 2) @ M[N:] @ Phi
+            Om = omb * M[at_x] - Phi.transpose(1, 2) @ M[at_next] @ Phi
             if n == 2:
                 a, b, c = Om[:, 0, 0], Om[:, 0, 1], Om[:, 1, 1]
                 return 0.5 * (a + c) - torch.sqrt(0.25 * (a - c) ** 2 + b ** 2 + 1e-12)
@@ -112,7 +125,7 @@ def torch_loss_factory(network: MetricNetwork, epsilon: float, diagonal_floor: f
         def loss(theta):
             h = outputs(theta)
             r = torch.clamp(2 * epsilon - lam_min(theta, h), min=0.0)
-            q = diagonal_weight * torch.clamp(diagonal_floor - h[:, diag], min=0.0)
+            q = floor_scale * torch.clamp(diagonal_floor - h[:, diag], min=0.0)
             return 0.5 * (r * r).sum() + (0.5 * (q * q).sum() if diagonal_floor > 0 else 0.0)
 
         def satisfied(theta):
@@ -164,6 +177,7 @@ def torch_train(model, network, settings, method: str, progress=print, max_steps
     if s.face_points:
         data = data.concat(face_data(model, data.x, data.r_plant, data.r_metric, data.beta))
     check_sets = _check_sets(model, s)
+    distinct = _check_distinct(check_sets)
     theta = torch.tensor(network.initial_weights(s.seed), dtype=torch.float64,
                          requires_grad=True)
     make = torch_loss_factory(network, s.epsilon, s.diagonal_floor, s.diagonal_weight)
@@ -204,7 +218,7 @@ def torch_train(model, network, settings, method: str, progress=print, max_steps
         w = theta.detach().numpy().copy()
         last_data, last_w = data, w
         data, added, violations, checked, worst, _ = _refine(network.batch(w), check_sets,
-                                                             data, s)
+                                                             data, s, distinct)
         progress(f"  {method} round {k}: {steps} steps, satisfied={satisfied(theta)}, "
                  f"check {violations}/{checked} (worst {worst:+.4f}), "
                  f"{time.perf_counter() - t0:.1f} s")

@@ -66,7 +66,9 @@ __all__ = ["main", "resolve_scenario", "design_key", "training_settings", "run_s
 #: Part of the cache key: bump when the training code changes what a design produces.
 #: 3: every BLAS on one thread, CasADi's OpenBLAS included (in-process trainings had run
 #: MUMPS on the machine's cores), and the verifier asked before training stops.
-TRAINING_FORMAT = 3
+#: 4: a solve stops once every training point is satisfied (λ_min(Ω) ≥ ε, was 1.9 ε), each
+#: distinct (x, r̂) is evaluated once, and MUMPS factorises without pivoting.
+TRAINING_FORMAT = 4
 # Online solvers of the closed loops: compiled Newton kernels with IPOPT as their fallback.
 ONLINE_SOLVER = "newton"
 

@@ -32,7 +32,10 @@ Loss
 Evaluation
     Residuals, the Jacobian of the active residuals and the gradient come from
     one vectorised NumPy forward and backward pass of the ``tanh`` MLP over
-    all points at once (both Siamese evaluations stacked), written straight
+    all points at once (both Siamese evaluations stacked, each distinct
+    ``(x, r̂)`` once: the paper's 5 751 points need 3 951 of the 11 502
+    evaluations, since grid points that differ only in ``u`` or in the plant's
+    ``r`` share their state's), written straight
     into preallocated arrays (no CasADi-to-NumPy copies); the last two weight
     vectors evaluated are cached, so IPOPT's repeated requests at the same
     ``θ`` cost nothing. Measured on the paper example (2 shared cores): a
@@ -41,7 +44,14 @@ Evaluation
     call (plus 9 s of matrix copies per round) for the per-point CasADi
     ``Function.map`` this replaces; round 1 went from 62–65 s (2 592 points,
     71 IPOPT iterations) to 8.5 s of solve (5 751 points with the face points,
-    34 iterations), at a load average of about 6 on the 2 cores.
+    34 iterations), at a load average of about 6 on the 2 cores. Measured
+    again on an idle machine before ``run.TRAINING_FORMAT`` 4 (seed 0, the
+    same 105 + 155 + 23 iterations): the distinct evaluations (forward
+    17 → 6 ms), the Jacobian's blocks as one small product per row instead of
+    two broadcasts (51 → 15 ms at 5 751 active rows), the check's network
+    evaluated once per distinct ``(x, r̂)`` (26 580 of its 620 307 robust
+    lattice points) and the MUMPS options took the training from 34–38 s to
+    20 s.
 
 Solver
     One IPOPT solve per round (``hessian="gauss-newton"``, the default)
@@ -51,11 +61,20 @@ Solver
     upper-triangular sparsity with one copy). ``μ`` is a Levenberg–Marquardt
     damping updated inside the Hessian callback from the ratio of actual to
     predicted decrease of the last step, so that IPOPT's steps stay short while
-    few residuals are active. An iteration callback stops the solve as soon as
-    every training point has ``λ_min(Ω) ≥ 1.9 ε``, or when the loss fell by
+    few residuals are active. IPOPT factorises that positive definite matrix
+    with MUMPS without pivoting, scaling or reordering (``_DEFINITE_MUMPS``).
+    An iteration callback stops the solve as soon as
+    every training point is satisfied (``λ_min(Ω) ≥ ε``), or when the loss fell by
     less than 10 % over the last 25 iterations (a few points the network cannot
     satisfy yet: the refinement goes on instead of spending the budget on
-    them), and keeps the best iterate.
+    them), and keeps the best iterate. (Until ``run.TRAINING_FORMAT`` 4 the
+    test was ``λ_min(Ω) ≥ 1.9 ε``; the last points then crept from ``ε`` to
+    ``1.9 ε`` for a long tail of short steps: on the paper example's seed 0,
+    round 2 took 66 iterations to satisfy every point and 155 to reach 1.9 ε.
+    With ``ε`` the training took 15 s instead of 20 s, in 4 rounds instead
+    of 3, and its pair was as good: held-out worst 0.2709 against 0.2703,
+    falsified worst rates 0.2674 / 0.2193 against 0.2665 / 0.2148, β = 0.26
+    proved in 146 k boxes against 143 k.)
     ``hessian="limited-memory"`` uses IPOPT's L-BFGS instead and
     ``hessian="proximal"`` the older outer loop of short proximal IPOPT solves;
     both were measured slower on the paper example.
@@ -81,7 +100,7 @@ Insensitivity to rounding
     A result must not depend on the last bits of a floating-point sum (the same
     seed elsewhere once differed by 1e-28 in the loss after round 1 and gave a
     much worse pair after round 2). So every decision is taken against a
-    tolerance far above rounding: a solve stops at ``λ_min(Ω) ≥ 1.9 ε`` on
+    tolerance far above rounding: a solve stops at ``λ_min(Ω) ≥ ε`` on
     every point (hinge target ``2ε``), never at a loss of 1e-28; the check passes
     when every check point has a rate above ``β + beta_margin/2`` while the
     points added are those below ``β + beta_margin`` (hysteresis); the
@@ -143,6 +162,12 @@ __all__ = ["TrainingSettings", "TrainingData", "points_data", "grid_data", "face
 STATE_FORMAT = 1
 #: A solve stops when its loss fell by less than 10 % over this many IPOPT iterations.
 _STALL_WINDOW = 25
+#: MUMPS options for a positive definite KKT matrix (``σ (JᵀJ + μ I)``, ``μ > 0``): no
+#: pivoting, scaling or reordering is needed, and without them each factorisation of the
+#: paper's dense 635 × 635 system took 25 % less time (measured: 2.0 s → 1.5 s in a
+#: round of 105 iterations). IPOPT still reads the inertia from the factorisation.
+_DEFINITE_MUMPS = {"mumps_pivtol": 0.0, "mumps_permuting_scaling": 0, "mumps_scaling": 0,
+                   "mumps_pivot_order": 0}
 
 
 _HESSIANS = ("gauss-newton", "limited-memory", "proximal")
@@ -594,12 +619,35 @@ class _InterruptFlag:
         return False
 
 
+def _distinct_rows(Z) -> tuple:
+    """The distinct rows of ``Z`` in lexicographic order, where each row is, and counts.
+
+    Returns ``(distinct, inverse, counts)`` with ``distinct[inverse] == Z``
+    (``np.unique(Z, axis=0, ...)``'s answer, by one ``lexsort``: about 17×
+    faster on the check's 620 000 rows).
+    """
+    Z = np.asarray(Z, dtype=float)
+    if len(Z) == 0:
+        return Z, np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
+    order = np.lexsort(Z.T[::-1])
+    Zs = Z[order]
+    first = np.ones(len(Z), dtype=bool)
+    first[1:] = np.any(Zs[1:] != Zs[:-1], axis=1)
+    group = np.cumsum(first) - 1
+    inverse = np.empty(len(Z), dtype=np.intp)
+    inverse[order] = group
+    return Zs[first], inverse, np.bincount(group)
+
+
 class _BatchLoss:
     """Residuals, loss, gradient and Gauss–Newton Hessian over all points.
 
-    One NumPy forward pass evaluates the network at the ``N`` states and the
-    ``N`` successors at once; the backward pass computes the Jacobian rows of
-    the active residuals only. The last two ``θ`` are cached.
+    One NumPy forward pass evaluates the network at the distinct ``(x, r̂)``
+    among the ``N`` states and the ``N`` successors at once; the backward pass
+    computes the Jacobian rows of the active residuals only. A diagonal hinge
+    is one residual per distinct evaluation, weighted by the square root of
+    its number of uses, so that the loss, its gradient and ``JᵀJ`` are those
+    of one hinge per state and per successor. The last two ``θ`` are cached.
     """
 
     def __init__(self, network: MetricNetwork, data: TrainingData, epsilon: float,
@@ -618,7 +666,13 @@ class _BatchLoss:
         hi = np.concatenate([network.x_box[:, 1], network.r_box[:, 1]])
         Z = np.vstack([np.hstack([data.x, data.r_metric]),
                        np.hstack([data.x_next, data.r_metric])])
-        self.Z = (Z - lo) * (2.0 / (hi - lo)) - 1.0
+        Z = (Z - lo) * (2.0 / (hi - lo)) - 1.0
+        # the network is evaluated once per distinct (x, r̂): grid points that differ only
+        # in u or in the plant's r share their state's evaluation (a third of 2N on the
+        # paper's grid); a diagonal hinge counts once per use, by the weight √(uses)
+        self.Z, inverse, uses = _distinct_rows(Z)
+        self.at_x, self.at_next = inverse[:self.N], inverse[self.N:]
+        self.floor_scale = self.floor_weight * np.sqrt(uses)[:, None]
         self.A, self.B = data.A, data.B
         self.omb = (1.0 - data.beta)[:, None, None]
         self.tril = np.tril_indices(self.n)
@@ -665,14 +719,13 @@ class _BatchLoss:
                 h = np.tanh(h)
                 hs.append(h)
         rows, cols = self.tril
-        L = np.zeros((2 * N, n, n))
+        L = np.zeros((h.shape[0], n, n))
         L[:, rows, cols] = h[:, :rows.size]
         M = L @ np.swapaxes(L, 1, 2)
         M[:, range(n), range(n)] += self.net.m_floor
-        K = h[:N, rows.size:rows.size + m * n].reshape(N, m, n)
+        K = h[self.at_x, rows.size:rows.size + m * n].reshape(N, m, n)
         Phi = self.A + self.B @ K
-        Mn = M[N:]
-        Om = self.omb * M[:N] - np.swapaxes(Phi, 1, 2) @ Mn @ Phi
+        Om = self.omb * M[self.at_x] - np.swapaxes(Phi, 1, 2) @ M[self.at_next] @ Phi
         Om = 0.5 * (Om + np.swapaxes(Om, 1, 2))
         t = self.target
         if n == 1:
@@ -691,9 +744,9 @@ class _BatchLoss:
             dets = np.stack([np.linalg.det(D[:, :j, :j]) for j in range(1, n + 1)], axis=1)
             res = np.maximum(0.0, -dets)
             aux = D
-        # hinge on L's diagonal at x and x+ (rows 0..N-1 and N..2N-1): keeps L Lᵀ off 0
-        floor = (self.floor_weight * np.maximum(0.0, self.floor - h[:, self.diag])
-                 if self.floor > 0 else np.zeros((2 * N, 0)))
+        # hinge on L's diagonal at every distinct x and x+: keeps L Lᵀ off 0
+        floor = (self.floor_scale * np.maximum(0.0, self.floor - h[:, self.diag])
+                 if self.floor > 0 else np.zeros((h.shape[0], 0)))
         out = {"res": res, "lam": lam, "hs": hs, "L": L, "M": M, "Phi": Phi, "aux": aux,
                "Ws": Ws, "floor": floor}
         self._cache[key] = out
@@ -718,8 +771,8 @@ class _BatchLoss:
         return self._evaluate(theta)["lam"] >= self.epsilon
 
     def done(self, theta) -> bool:
-        """Whether every point has ``λ_min(Ω) ≥ 1.9 ε`` (the solve's stopping test)."""
-        return bool(np.all(self._evaluate(theta)["lam"] >= 0.95 * self.target))
+        """Whether every point has ``λ_min(Ω) ≥ ε`` (the solve's stopping test)."""
+        return bool(np.all(self.satisfied(theta)))
 
     # ---- backward ----
     def _output_gradients(self, ev):
@@ -727,10 +780,10 @@ class _BatchLoss:
 
         Returns ``((rx, rn), r_a, delta)``: residual ``k`` depends on the network
         rows ``rx[k]`` (its state) and ``rn[k]`` (its successor, zero ``delta``
-        for a diagonal hinge) of the stacked ``2N`` evaluations, ``delta`` is
+        for a diagonal hinge) of the distinct evaluations, ``delta`` is
         ``(2R, outputs)`` (the ``rx`` half, then the ``rn`` half).
         """
-        n, N = self.n, self.N
+        n = self.n
         res = ev["res"]
         pi, ri = np.nonzero(res > 0)  # row-major: point by point, residual by residual
         R = pi.size
@@ -750,8 +803,9 @@ class _BatchLoss:
                     if sel.any():
                         G[sel, :j, :j] = -_cofactors(D[sel, :j, :j])
         M, L, Phi = ev["M"], ev["L"], ev["Phi"]
-        Mn = M[N + pi]
-        Lx, Ln = L[pi], L[N + pi]
+        rx, rn = self.at_x[pi], self.at_next[pi]
+        Mn = M[rn]
+        Lx, Ln = L[rx], L[rn]
         Ph = Phi[pi]
         G_M = self.omb[pi] * G
         G_Mn = -(Ph @ G @ np.swapaxes(Ph, 1, 2))
@@ -761,7 +815,7 @@ class _BatchLoss:
         delta[:R, :rows.size] = (2.0 * (G_M @ Lx))[:, rows, cols]
         delta[:R, rows.size:] = G_K.reshape(R, self.m * n)  # R = 0: no active residual
         delta[R:, :rows.size] = (2.0 * (G_Mn @ Ln))[:, rows, cols]
-        return self._with_floor(ev, (pi, N + pi), res[pi, ri], delta)
+        return self._with_floor(ev, (rx, rn), res[pi, ri], delta)
 
     def _with_floor(self, ev, rows, r_a, delta):
         """Append the active diagonal hinges ``w·max(0, c − L_kk)`` to the residual rows."""
@@ -770,7 +824,7 @@ class _BatchLoss:
             return rows, r_a, delta
         R = rows[0].size
         dq = np.zeros((qi.size, delta.shape[1]))
-        dq[np.arange(qi.size), self.diag[di]] = -self.floor_weight
+        dq[np.arange(qi.size), self.diag[di]] = -self.floor_scale[qi, 0]
         delta = np.vstack([delta[:R], dq, delta[R:], np.zeros_like(dq)])
         rows = (np.concatenate([rows[0], qi]), np.concatenate([rows[1], qi]))
         return rows, np.concatenate([r_a, ev["floor"][qi, di]]), delta
@@ -789,9 +843,10 @@ class _BatchLoss:
         for k in range(len(Ws) - 1, -1, -1):
             w, b, a, o = self.layout[k]
             hx, hn = hs[k][rx], hs[k][rn]
-            Jw = J[:, w:b].reshape(R, a, o)  # a view: W is stored column-major (o, a)
-            np.multiply(hx[:, :, None], delta[:R, None, :], out=Jw)
-            Jw += hn[:, :, None] * delta[R:, None, :]
+            # ∂r/∂W = hx δxᵀ + hn δnᵀ, one (a, 2) @ (2, o) product per row, written into
+            # J's view (W is stored column-major (o, a))
+            np.matmul(np.stack([hx, hn], axis=2), np.stack([delta[:R], delta[R:]], axis=1),
+                      out=J[:, w:b].reshape(R, a, o))
             J[:, b:b + o] = delta[:R] + delta[R:]
             if k > 0:
                 hcat = np.concatenate([hx, hn])
@@ -1229,18 +1284,35 @@ def _check_sets(model: Model, s: TrainingSettings) -> list:
     return sets
 
 
+def _check_distinct(check_sets: list) -> list:
+    """:func:`_distinct_rows` of each check set's ``[x, r̂]`` (what :func:`_rates` needs)."""
+    return [_distinct_rows(np.hstack([part.x, part.r_metric])) for part in check_sets]
+
+
 def _concat_all(parts: list) -> TrainingData:
     """All the point sets of ``parts`` in order (one copy per field)."""
     return TrainingData(*[np.concatenate([getattr(d, f) for d in parts])
                           for f in TrainingData.FIELDS])
 
 
-def _rates(batch, data: TrainingData, chunk: int = 200_000) -> np.ndarray:
-    """Contraction rate at linearised points (see :mod:`ccm_casadi.rates`)."""
+def _rates(batch, data: TrainingData, chunk: int = 200_000, distinct=None) -> np.ndarray:
+    """Contraction rate at linearised points (see :mod:`ccm_casadi.rates`).
+
+    The network is evaluated once per distinct ``(x, r̂)`` (on the check's
+    robust lattice, 26 580 for 620 307 points), then at every successor.
+    ``distinct`` is ``_distinct_rows`` of ``[x, r̂]`` when already known.
+    """
+    n = data.x.shape[1]
+    distinct, at_x, _ = (_distinct_rows(np.hstack([data.x, data.r_metric]))
+                         if distinct is None else distinct)
+    parts = [batch(distinct[s:s + chunk, :n], distinct[s:s + chunk, n:])
+             for s in range(0, len(distinct), chunk)]
+    M_all = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, n, n))
+    K_all = np.concatenate([p[1] for p in parts]) if parts else None
     out = np.empty(len(data))
     for s in range(0, len(data), chunk):
         sl = slice(s, s + chunk)
-        M, K = batch(data.x[sl], data.r_metric[sl])
+        M, K = M_all[at_x[sl]], K_all[at_x[sl]]
         Mn, _ = batch(data.x_next[sl], data.r_metric[sl])
         out[sl] = (_rates_2x2(M, Mn, data.A[sl], data.B[sl], K) if M.shape[1] == 2
                    else point_rates(M, Mn, data.A[sl], data.B[sl], K))
@@ -1269,7 +1341,8 @@ def _take(data: TrainingData, idx) -> TrainingData:
     return TrainingData(*[getattr(data, f)[idx] for f in TrainingData.FIELDS])
 
 
-def _refine(batch, check_sets, data: TrainingData, s: TrainingSettings) -> tuple:
+def _refine(batch, check_sets, data: TrainingData, s: TrainingSettings,
+            distinct=None) -> tuple:
     """The check after a solve and the counterexamples it adds.
 
     A check point *violates* when its rate is below ``β + beta_margin/2``;
@@ -1277,16 +1350,20 @@ def _refine(batch, check_sets, data: TrainingData, s: TrainingSettings) -> tuple
     are added, at most ``add_per_round`` in all, split evenly over the check
     sets, each set's worst first (margins rounded to 1e-9, ties by index).
 
+    ``distinct`` holds each check set's :func:`_check_distinct` (they are
+    fixed for a training, so it is computed once).
+
     Returns
     -------
     tuple
         ``(data, added, violations, checked, worst margin, per-set summary)``.
     """
     found, n_checked, worst, violations, per_set = [], 0, np.inf, 0, []
-    for part in check_sets:
+    distinct = distinct or [None] * len(check_sets)
+    for part, known in zip(check_sets, distinct, strict=True):
         if not len(part):
             continue
-        margin = _rates(batch, part) - part.beta
+        margin = _rates(batch, part, distinct=known) - part.beta
         n_checked += margin.size
         worst = min(worst, float(margin.min()))
         v = int(np.sum(margin <= -0.5 * s.beta_margin))
@@ -1312,7 +1389,7 @@ def _proximal_solve(oracle, theta, s: TrainingSettings, iter_cb) -> tuple:
     Each step solves ``min ½‖r(θ)‖² + μ/2 ‖θ − θ_k‖²`` with ``inner_iter`` IPOPT
     iterations (Gauss–Newton Hessian); the step is kept when it lowers the
     loss (then ``μ /= 3``), else ``μ *= 4``. Stops when every point has
-    ``λ_min(Ω) ≥ 1.9 ε``, after ``max_iter`` IPOPT iterations in all, or when
+    ``λ_min(Ω) ≥ ε``, after ``max_iter`` IPOPT iterations in all, or when
     ``μ`` exceeds 1e8.
     """
     P = oracle.P
@@ -1321,7 +1398,8 @@ def _proximal_solve(oracle, theta, s: TrainingSettings, iter_cb) -> tuple:
     prox = loss_cb(x) + 0.5 * p[P] * ca.sumsqr(x - p[:P])
     keep = (_ProxGradient(oracle, P), _ProxHessian(oracle, P))  # alive while IPOPT runs
     solver = ca.nlpsol("training", "ipopt", {"x": x, "p": p, "f": prox}, ipopt_options(
-        tol=1e-14, max_iter=s.inner_iter, extra={"acceptable_iter": 0}, grad_f=keep[0],
+        tol=1e-14, max_iter=s.inner_iter, extra={"acceptable_iter": 0, **_DEFINITE_MUMPS},
+        grad_f=keep[0],
         hess_lag=keep[1], eval_errors_fatal=True, error_on_fail=False))
     loss = oracle.loss(theta)
     mu, iterations, steps, status = s.damping, 0, 0, "Solve_Succeeded"
@@ -1457,6 +1535,7 @@ def _solve_round(oracle, theta, s: TrainingSettings, monitor) -> tuple:
             extra["hessian_approximation"] = "limited-memory"
         else:
             casadi["hess_lag"] = _Hessian(oracle, P, s.damping)
+            extra.update(_DEFINITE_MUMPS)
         solver = ca.nlpsol("training", "ipopt", {"x": x, "f": loss_cb(x)},
                            ipopt_options(tol=1e-12, max_iter=s.max_iter, extra=extra, **casadi))
         sol = solver(x0=theta)
@@ -1506,6 +1585,7 @@ class _Trainer:
         if self.theta.shape != (P,):
             raise ValueError(f"weights of shape {self.theta.shape}, the network has {P}")
         self.check_sets = _check_sets(model, s)
+        self.check_distinct = _check_distinct(self.check_sets)
         self.converged = bool(self.rounds) and bool(
             initial_state is not None and int(np.asarray(initial_state.get("converged", 0))))
 
@@ -1588,7 +1668,7 @@ class _Trainer:
                      f"{int((~sat).sum())} of {sat.size} training points below the margin ε")
         # counterexample search on points training never saw
         self.data, added, violations, n_checked, worst, per_set = _refine(
-            self.network.batch(self.theta), self.check_sets, self.data, s)
+            self.network.batch(self.theta), self.check_sets, self.data, s, self.check_distinct)
         external = self._add_from(self.counterexamples, k)
         # training points count like check points: rate above β + beta_margin/2
         slack = _rates(self.network.batch(self.theta), oracle_data) - oracle_data.beta

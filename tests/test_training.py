@@ -21,12 +21,15 @@ from ccm_casadi.certificate import (
 from ccm_casadi.errors import ConfigError
 from ccm_casadi.model import Model, load_model
 from ccm_casadi.network import MetricNetwork
+from ccm_casadi.rates import point_rates
 from ccm_casadi.training import (
     TrainingSettings,
     _BatchLoss,
+    _distinct_rows,
     _Gradient,
     _Hessian,
     _ProxHessian,
+    _rates,
     face_data,
     grid_data,
     points_data,
@@ -123,7 +126,9 @@ def test_diagonal_floor_residuals_and_jacobian_match_casadi(which, cstr, plant3)
     # the hinge on L's diagonal joins the loss, its gradient and its Gauss–Newton rows
     model = {"cstr": cstr, "plant3": plant3}[which]
     net = MetricNetwork.for_model(model, hidden_layers=(5, 4))
-    s = TrainingSettings(beta=0.2, x_count=2, u_count=2, r_count=2)
+    # the robust pairs share each (x, r̂) among several plant parameters
+    s = TrainingSettings(beta=0.2, beta_relaxed=0.1, x_count=2, u_count=2, r_count=2,
+                         robust_x_count=2)
     data, _ = grid_data(model, s)
     theta = net.initial_weights(1) + 0.5 * np.random.default_rng(2).normal(size=net.n_weights)
     plain = _BatchLoss(net, data, 1e-3)
@@ -133,11 +138,51 @@ def test_diagonal_floor_residuals_and_jacobian_match_casadi(which, cstr, plant3)
     assert oracle.loss(theta) == pytest.approx(plain.loss(theta) + 0.5 * q_ref @ q_ref,
                                                rel=1e-12)
     r_p, J_p = plain.jacobian(theta)
+    r_p, J_p = r_p.copy(), J_p.copy()
     r_a, J = oracle.jacobian(theta)
-    np.testing.assert_allclose(r_a, np.concatenate([r_p, q_ref[q_ref > 0]]), atol=1e-12)
-    np.testing.assert_allclose(J, np.vstack([J_p, Jq_ref[q_ref > 0]]), atol=1e-10)
+    # the contraction rows come first, one per active point
+    np.testing.assert_allclose(r_a[:r_p.size], r_p, atol=1e-12)
+    np.testing.assert_allclose(J[:r_p.size], J_p, atol=1e-10)
+    # a hinge is one row per distinct evaluation, weighted by √(uses): the loss, the
+    # gradient and Gauss–Newton's JᵀJ are those of one hinge per state and per successor
+    assert len(oracle.Z) < 2 * len(data)  # the grid shares states: some rows merged
+    assert r_a.size - r_p.size < (q_ref > 0).sum()
+    np.testing.assert_allclose(0.5 * r_a @ r_a, 0.5 * (r_p @ r_p + q_ref @ q_ref), rtol=1e-12)
+    np.testing.assert_allclose(J.T @ J, J_p.T @ J_p + Jq_ref.T @ Jq_ref, atol=1e-9)
+    g_ref = J_p.T @ r_p + Jq_ref.T @ q_ref
+    np.testing.assert_allclose(J.T @ r_a, g_ref, atol=1e-10)
     fresh = _BatchLoss(net, data, 1e-3, diagonal_floor=0.6, diagonal_weight=0.7)
-    np.testing.assert_allclose(fresh.gradient(theta), J.T @ r_a, atol=1e-10)
+    np.testing.assert_allclose(fresh.gradient(theta), g_ref, atol=1e-10)
+
+
+def test_distinct_rows_is_numpys_unique():
+    rng = np.random.default_rng(3)
+    Z = rng.integers(0, 3, size=(400, 3)).astype(float) * 0.5 - 0.25
+    distinct, inverse, counts = _distinct_rows(Z)
+    ref, ref_inverse, ref_counts = np.unique(Z, axis=0, return_inverse=True,
+                                             return_counts=True)
+    np.testing.assert_array_equal(distinct, ref)
+    np.testing.assert_array_equal(inverse, ref_inverse.ravel())
+    np.testing.assert_array_equal(counts, ref_counts)
+    np.testing.assert_array_equal(distinct[inverse], Z)
+    empty = _distinct_rows(np.zeros((0, 3)))
+    assert empty[0].shape == (0, 3) and empty[1].size == empty[2].size == 0
+
+
+def test_rates_evaluate_each_distinct_state_once(cstr):
+    # the check's rates with the network evaluated once per distinct (x, r̂) are the
+    # rates with it evaluated at every point
+    net = MetricNetwork.for_model(cstr, hidden_layers=(5, 4))
+    s = TrainingSettings(beta=0.2, beta_relaxed=0.1, x_count=2, u_count=2, r_count=2,
+                         robust_x_count=2)
+    data, _ = grid_data(cstr, s)
+    batch = net.batch(net.initial_weights(1))
+    M, K = batch(data.x, data.r_metric)
+    Mn, _ = batch(data.x_next, data.r_metric)
+    ref = point_rates(M, Mn, data.A, data.B, K)
+    assert len(_distinct_rows(np.hstack([data.x, data.r_metric]))[0]) < len(data)
+    np.testing.assert_allclose(_rates(batch, data), ref, atol=1e-12)
+    np.testing.assert_allclose(_rates(batch, data, chunk=7), ref, atol=1e-12)
 
 
 @pytest.mark.parametrize("which", ["cstr", "plant3"])
