@@ -161,7 +161,8 @@ def training(ctx: ReportContext) -> list:
     L = ["## Offline: training and certificate\n",
          f"Network: inputs normalised `(x, r)`, hidden layers {network.hidden_layers} (tanh), "
          f"{network.n_weights} weights, `M = {network.m_floor} I + L Lᵀ`. Trained by {solve} "
-         f"on the hinge `max(0, ε − λ_min(Ω))`, ε = {st['epsilon']}, at β + "
+         f"on the hinge `max(0, 2ε − λ_min(Ω))`, ε = {st['epsilon']} (a solve ends once "
+         f"every training point has `λ_min(Ω) ≥ ε`), at β + "
          f"{st['beta_margin']} on nominal points{relaxed}; initial grid "
          f"{st['x_count']}^{model.n} states × {st['u_count']}^{model.m} inputs × "
          f"{st['r_count']}^{model.l} parameters{reused}. Transitions whose successor leaves "
