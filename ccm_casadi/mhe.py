@@ -50,7 +50,7 @@ from .errors import ConfigError, ModelError
 from .model import Model
 from .newton import projected_newton
 from .protocols import old_verb
-from .solvers import SolverStats, ipopt_options
+from .solvers import BufferedCall, SolverStats, ipopt_options
 
 __all__ = ["MheSettings", "EstimateResult", "MovingHorizonEstimator", "HeldEstimate",
            "cramer_rao_bound"]
@@ -310,8 +310,9 @@ class MovingHorizonEstimator:
         self._newton = None
         if s.solver == "newton":
             # one packed output (f, ∇f, H): a CasADi call costs a conversion per argument
-            self._newton = ca.Function("mhe_newton", [decision, p],
-                                       [ca.densify(ca.vertcat(objective, grad, ca.vec(hess)))])
+            self._newton = BufferedCall(ca.Function(
+                "mhe_newton", [decision, p],
+                [ca.densify(ca.vertcat(objective, grad, ca.vec(hess)))]))
         wide = model.state_box + np.array([-1.0, 1.0]) * (model.state_box[:, 1:] -
                                                           model.state_box[:, :1])
         self._lbx = np.concatenate([np.zeros(l), wide[:, 0]]) if s.output_error else 0.0
@@ -324,8 +325,8 @@ class MovingHorizonEstimator:
         x_of = sx[:n] / scale
         s_next = ca.vertcat(scale * model.step(x_of, u_sym, ca.DM(self._lo) + ca.DM(self._width)
                                                * sx[n:]), sx[n:])
-        self._transition = ca.Function("augmented_step", [sx, u_sym],
-                                       [s_next, ca.jacobian(s_next, sx)])
+        self._transition = BufferedCall(ca.Function(
+            "augmented_step", [sx, u_sym], [s_next, ca.densify(ca.jacobian(s_next, sx))]))
         self._scale = np.asarray(scale, float).ravel()
         self.reset()
 
@@ -345,7 +346,7 @@ class MovingHorizonEstimator:
 
     def _advance_arrival(self, X, U, first, z_prev):
         """Move the arrival cost's summary forward to history index ``first``."""
-        n = self.model.n
+        n, l = self.model.n, self.model.l
         t = self._arrival_time
         seen_x, seen_u = self._processed
         if t > first or not (np.array_equal(X[:t], seen_x, equal_nan=True)
@@ -378,9 +379,9 @@ class MovingHorizonEstimator:
             if self._smoothed is not None and self._smoothed[0] == j:
                 lin = self._smoothed[1]
             lin = np.concatenate([lin[:n], np.clip(lin[n:], 0.0, 1.0)])
-            J = np.array(self._transition(lin, U[j])[1], float)
+            J = self._transition(lin, U[j])[1].reshape(n + l, n + l, order="F")
             clipped = np.concatenate([mean[:n], np.clip(mean[n:], 0.0, 1.0)])
-            mean = np.array(self._transition(clipped, U[j])[0], float).ravel()
+            mean = self._transition(clipped, U[j])[0]
             P = J @ P @ J.T
             P[:n, :n] += self.settings.arrival_state_noise * np.eye(n)
             P = 0.5 * (P + P.T)
@@ -505,7 +506,7 @@ class MovingHorizonEstimator:
             k = x0.size
 
             def fgh(v):
-                out = np.asarray(self._newton(v, p), float).ravel()
+                out = self._newton(v, p)
                 return out[0], out[1:k + 1], out[k + 1:].reshape(k, k)
 
             res = projected_newton(fgh, x0, lbx, ubx, max_iter=self.settings.newton_max_iter)

@@ -42,7 +42,7 @@ from .errors import ConfigError
 from .model import Model
 from .newton import kkt_newton
 from .protocols import old_verb
-from .solvers import SolverStats, ipopt_options
+from .solvers import BufferedCall, SolverStats, ipopt_options
 
 __all__ = ["ReferenceSettings", "ReferenceResult", "FeasibilityReport",
            "ReferenceGenerator", "check_feasible"]
@@ -262,8 +262,9 @@ class ReferenceGenerator:
             hess = ca.hessian(objective + ca.dot(lam, equation), z)[0]
             packed = ca.vertcat(objective, ca.gradient(objective, z), equation,
                                 ca.vec(ca.jacobian(equation, z)), ca.vec(hess))
-            self._kkt = ca.Function("reference_kkt", [ca.vertcat(z, lam, x_sp, r)],
-                                    [ca.densify(packed)])
+            self._kkt = BufferedCall(ca.Function("reference_kkt",
+                                                 [ca.vertcat(z, lam, x_sp, r)],
+                                                 [ca.densify(packed)]))
         self._lbz = np.concatenate([model.state_box[:, 0], model.input_box[:, 0]])
         self._ubz = np.concatenate([model.state_box[:, 1], model.input_box[:, 1]])
         self._zeros = np.zeros(n)
@@ -366,7 +367,7 @@ class ReferenceGenerator:
         last = {}
 
         def kkt(z, lam):
-            out = np.asarray(self._kkt(np.concatenate([z, lam, fixed])), float).ravel()
+            out = self._kkt(np.concatenate([z, lam, fixed]))
             f, grad, c, J, H = np.split(out, cuts)
             last["c"] = c
             return f[0], grad, c, J.reshape(q, k, order="F"), H.reshape(k, k, order="F")

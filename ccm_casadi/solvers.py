@@ -5,6 +5,8 @@ and reports what the solver did with :class:`SolverStats` (the cvxpy idea of
 one statistics type for all solvers), so a user reads ``success``,
 ``status``, ``iterations`` and ``seconds`` the same way everywhere.
 :func:`one_blas_thread` limits every BLAS the solvers use to one thread.
+:class:`BufferedCall` evaluates a CasADi Function on NumPy arrays without a
+``DM`` per call (the online solvers' inner loops).
 """
 
 from __future__ import annotations
@@ -13,9 +15,10 @@ import contextlib
 import ctypes
 from dataclasses import dataclass
 
+import numpy as np
 from threadpoolctl import LibController, register, threadpool_limits
 
-__all__ = ["ipopt_options", "SolverStats", "one_blas_thread"]
+__all__ = ["ipopt_options", "SolverStats", "one_blas_thread", "BufferedCall"]
 
 
 class _CasadiOpenBLAS(LibController):
@@ -153,3 +156,63 @@ class SolverStats:
             seconds = float(stats.get("t_wall_total", 0.0) or 0.0)
         return cls(solver=solver, success=success, status=status,
                    iterations=int(stats.get("iter_count", 0) or 0), seconds=float(seconds))
+
+
+class BufferedCall:
+    """A CasADi Function called on NumPy arrays through ``Function.buffer``.
+
+    ``f(a, b)`` from Python converts every argument to a ``DM`` and every
+    result back (about 60 µs a call, measured); the buffer reads the inputs
+    from, and writes the outputs into, NumPy arrays it holds (about 2 µs).
+    The function is evaluated by the same code, so the values are the same
+    to the bit (tested). Built lazily and not pickled: the buffer holds raw
+    pointers into this process's arrays.
+
+    Parameters
+    ----------
+    function : casadi.Function
+        A function whose inputs and outputs are all dense.
+
+    Raises
+    ------
+    ValueError
+        If an input or an output is sparse.
+    """
+
+    def __init__(self, function):
+        dense = ([function.sparsity_in(i).is_dense() for i in range(function.n_in())]
+                 + [function.sparsity_out(i).is_dense() for i in range(function.n_out())])
+        if not all(dense):
+            raise ValueError(f"{function.name()}: BufferedCall needs dense inputs and outputs")
+        self.function = function
+        self._buffer = None
+
+    def _build(self):
+        f = self.function
+        self._in = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
+        self._out = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]
+        self._buffer, self._eval = f.buffer()
+        for i, a in enumerate(self._in):
+            self._buffer.set_arg(i, memoryview(a))
+        for i, a in enumerate(self._out):
+            self._buffer.set_res(i, memoryview(a))
+
+    def __call__(self, *args):
+        """Evaluate at ``args`` (array_like, one per input, column-major for matrices).
+
+        Returns
+        -------
+        ndarray or tuple of ndarray
+            Each output's values, column-major, as new 1-D arrays (one array
+            for a function with one output).
+        """
+        if self._buffer is None:
+            self._build()
+        for dst, a in zip(self._in, args, strict=True):
+            dst[:] = np.asarray(a, dtype=float).ravel(order="F")
+        self._eval()
+        out = tuple(a.copy() for a in self._out)
+        return out[0] if len(out) == 1 else out
+
+    def __getstate__(self):
+        return {"function": self.function, "_buffer": None}
