@@ -1302,13 +1302,15 @@ def _rates(batch, data: TrainingData, chunk: int = 200_000, distinct=None) -> np
     robust lattice, 26 580 for 620 307 points), then at every successor.
     ``distinct`` is ``_distinct_rows`` of ``[x, r̂]`` when already known.
     """
+    if not len(data):
+        return np.empty(0)
     n = data.x.shape[1]
     distinct, at_x, _ = (_distinct_rows(np.hstack([data.x, data.r_metric]))
                          if distinct is None else distinct)
     parts = [batch(distinct[s:s + chunk, :n], distinct[s:s + chunk, n:])
              for s in range(0, len(distinct), chunk)]
-    M_all = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, n, n))
-    K_all = np.concatenate([p[1] for p in parts]) if parts else None
+    M_all = np.concatenate([p[0] for p in parts])
+    K_all = np.concatenate([p[1] for p in parts])
     out = np.empty(len(data))
     for s in range(0, len(data), chunk):
         sl = slice(s, s + chunk)
