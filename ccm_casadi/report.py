@@ -287,6 +287,21 @@ def _certificate_block(verification) -> dict | None:
     return block
 
 
+def _verified_ratio(block) -> float | None:
+    """The learned pair's proved nominal β over the constant common metric's, both > 0.
+
+    Both come from the same branch and bound over the continuous nominal
+    domain; ``None`` when either was not verified or is not positive (a ratio
+    of non-positive lower bounds says nothing).
+    """
+    if not block or not block.get("common_metric"):
+        return None
+    mine, theirs = block.get("verified_beta"), block["common_metric"].get("verified_beta")
+    if mine is None or theirs is None or not (mine > 0 and theirs > 0):
+        return None
+    return float(mine) / float(theirs)
+
+
 def _json_default(o):
     if isinstance(o, np.generic):
         return o.item()
@@ -448,7 +463,8 @@ def _common_block(common, cert_true, analysis: RunAnalysis) -> dict:
     block = {"beta_common": float(res.beta), "beta_sdp_range": None,
              "beta_common_heldout_worst": ccert.worst_rate if ccert else None,
              "beta_common_heldout_fraction": ccert.fraction if ccert else None,
-             "certified_rate_ratio": cert_true.worst_rate / float(res.beta)
+             # sampled: the learned pair's worst held-out rate, not a proved one
+             "sampled_rate_ratio": cert_true.worst_rate / float(res.beta)
              if res.feasible else None,
              "sdp": {"lmis": res.n_lmis, "variables": res.n_variables,
                      "constraints": res.n_constraints, "bisection_steps": res.bisection_steps,
@@ -594,6 +610,8 @@ def write_report(out: Path, *, scenario, cert, cert_true, robust, beta_certified
                        training_log, network, loop, loop_off, true_ref, timings, verification)
     if common is not None:
         summary["common_metric"] = _common_block(common, cert_true, analysis)
+        summary["common_metric"]["verified_rate_ratio"] = _verified_ratio(
+            summary.get("certificate"))
     if c_export is not None:
         summary["c_export"] = _c_export_block(c_export)
     if analysis.lemma_summary is not None:

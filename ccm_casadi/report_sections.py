@@ -392,10 +392,14 @@ def common_baseline(ctx: ReportContext) -> list:
         L.append(f"| β_common re-checked on the same held-out grid | {ccert.held}/{ccert.points}"
                  f" hold, worst rate {ccert.worst_rate:.4f} |")
     L += _sweep_rows(ctx.scenario, sweep)
-    L += [f"| learned pair: certified β at the true parameter / over the whole box | "
-          f"{ctx.cert_true.worst_rate:.4f} / {cert.worst_rate:.4f} |",
-          f"| **certified rate ratio** (learned, sampled at the true parameter / β_common) | "
-          f"{_fmt(cm['certified_rate_ratio'], '.3f')} |"]
+    L += [f"| learned pair: worst rate on the held-out grid (sampled) at the true parameter / "
+          f"over the whole box | {ctx.cert_true.worst_rate:.4f} / {cert.worst_rate:.4f} |",
+          f"| sampled rate ratio (the learned pair's worst held-out rate at the true parameter"
+          f" / β_common) | {_fmt(cm['sampled_rate_ratio'], '.3f')} |"]
+    if cm.get("verified_rate_ratio") is not None:
+        L.append(f"| **verified rate ratio** (the learned pair's proved β / the constant common "
+                 f"metric's proved β, the same verifier over the continuous nominal domain) | "
+                 f"{cm['verified_rate_ratio']:.3f} |")
     aff, acert = common.get("affine"), common.get("affine_certificate")
     if aff is not None and aff.feasible and acert is not None:
         L.append(f"| common W(x), Y(x) affine in the state (κ = {aff.kappa:g}): SDP β / held-out"
@@ -432,18 +436,23 @@ def common_comparison(ctx: ReportContext) -> list:
 def _comparison_remarks(ctx: ReportContext) -> list:
     """Plain sentences on the ratios, each only where its numbers say so."""
     s, cm = ctx.summary, ctx.summary["common_metric"]
-    orr, irr, crr = cm.get("observed_rate_ratio"), cm.get("iae_ratio"), cm[
-        "certified_rate_ratio"]
+    orr, irr = cm.get("observed_rate_ratio"), cm.get("iae_ratio")
+    vrr, srr = cm.get("verified_rate_ratio"), cm.get("sampled_rate_ratio")
     L = []
     if orr is not None and orr < 1.1:
         pace = "about as fast as" if orr > 0.9 else "faster than"
         text = (f"**Plainly:** on this scenario the common metric's closed loop converges "
                 f"{pace} the parameter-dependent one's (observed rate ratio {orr:.3f}).")
-        if crr is not None and crr > 1:
-            text += (" The parameter-dependent metric's advantage here is in what is certified "
-                     f"(certified rate ratio {crr:.3f}), not in the observed convergence.")
+        if vrr is not None and vrr > 1:
+            text += (" The parameter-dependent metric's advantage here is in what is proved "
+                     f"(verified rate ratio {vrr:.3f}), not in the observed convergence.")
+        elif srr is not None and srr > 1:
+            text += (" Its advantage is in the sampled rates only (sampled rate ratio "
+                     f"{srr:.3f}; no verified ratio: a rate is not proved), not in the "
+                     "observed convergence.")
         else:
-            text += f" Its certified rate ratio is {_fmt(crr, '.3f')}, no advantage either."
+            text += (f" Its sampled rate ratio is {_fmt(srr, '.3f')} and its verified one "
+                     f"{_fmt(vrr, '.3f')}: no advantage either.")
         L.append(text + "\n")
     if irr is not None and irr > 1:
         L.append(f"The learned controller's integral of absolute error is {irr:.2f}× the common "
@@ -454,15 +463,16 @@ def _comparison_remarks(ctx: ReportContext) -> list:
     if aff is not None and acert is not None and acert.worst_rate > ctx.cert.worst_rate:
         L.append(f"A common metric that depends on the *state* (affine W(x)) but not on the "
                  f"parameter reaches {acert.worst_rate:.4f} over the whole box on the held-out "
-                 f"grid, more than the learned pair's worst case {ctx.cert.worst_rate:.4f}.\n")
+                 f"grid, more than the learned pair's worst held-out rate "
+                 f"{ctx.cert.worst_rate:.4f}.\n")
     ps = s["plant_at_setpoint"]
     if ps["controllability"] < 0.05:
         L.append(f"At the last setpoint the plant's slowest open-loop pole is "
                  f"{ps['slowest']:.3f} per step and the plant is nearly uncontrollable there "
                  f"(smallest/largest singular value of [B, AB, …] = {ps['controllability']:.2g}),"
                  " so both closed loops settle at a pace the plant sets; the observed ratio "
-                 "answers how fast the loops actually converge, the certified ratio what each "
-                 "certificate guarantees over its box.\n")
+                 "answers how fast the loops actually converge, the verified ratio what each "
+                 "proved rate guarantees over the continuous domain.\n")
     return L
 
 

@@ -117,6 +117,8 @@ def design_key(scenario: Scenario, network: MetricNetwork, settings: TrainingSet
         # a setting left at None means "as before the setting existed": not in the key
         "training": {k: v for k, v in asdict(settings).items() if v is not None},
         "format": TRAINING_FORMAT,
+        # n > 2: the λ_min hinge that replaced the minors' (training.py); n ≤ 2 trains as before
+        **({"hinge": "lambda_min"} if m.n > 2 else {}),
         # candidate seeds (the run keeps the best of them): not in the key when there are none
         **({"seeds": list(scenario.seeds)} if scenario.seeds else {})}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()

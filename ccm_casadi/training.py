@@ -15,10 +15,16 @@ Data
 Loss
     For every point the Siamese evaluation of one network at ``x`` and at
     ``x+`` gives ``Ω = (1−β) M(x) − Φᵀ M(x+) Φ`` with ``Φ = A + B K(x)``.
-    The residual of a point is the hinge ``max(0, 2ε − λ_min(Ω))`` for
-    ``n ≤ 2`` (``λ_min`` in closed form) and, for larger ``n``, the paper's
-    hinges ``max(0, −|Ω_(1,j)|)`` on the leading principal minors of
-    ``Ω − 2ε I``. Beside them, the hinges ``w·max(0, c − L_kk)`` on the
+    The residual of a point is the hinge ``max(0, 2ε − λ_min(Ω))``
+    (``λ_min`` in closed form for ``n ≤ 2``, by LAPACK's symmetric eigensolver
+    with the derivative ``∂λ_min/∂Ω = v vᵀ`` of its unit eigenvector ``v``
+    above). The paper writes hinges on the leading principal minors instead;
+    until ``run.TRAINING_FORMAT`` 4 the package used them, on ``Ω − 2ε I``, for
+    ``n > 2``. They are badly scaled: a minor of order ``j`` is a product of
+    ``j`` eigenvalues, so on the fermenter (``n = 3``, eigenvalues of ``Ω``
+    between 0.003 and 0.08) the loss fell to 1e-13 while 4–23 % of the
+    training points (by round) still had ``λ_min(Ω) < ε``; with ``λ_min`` every
+    round's solve satisfies all of them. Beside them, the hinges ``w·max(0, c − L_kk)`` on the
     diagonal of ``L`` at every state and successor (``diagonal_floor`` c,
     ``diagonal_weight`` w) keep ``L Lᵀ`` away from 0: the gradient of
     ``L ↦ L Lᵀ`` vanishes there, so a metric that has collapsed onto its floor
@@ -676,7 +682,6 @@ class _BatchLoss:
         self.A, self.B = data.A, data.B
         self.omb = (1.0 - data.beta)[:, None, None]
         self.tril = np.tril_indices(self.n)
-        self.n_res = 1 if self.n <= 2 else self.n
         sizes = network.sizes
         self.layout, k = [], 0
         for a, o in zip(sizes[:-1], sizes[1:], strict=True):
@@ -739,11 +744,10 @@ class _BatchLoss:
             res = np.maximum(0.0, t - lam)[:, None]
             aux = (a, bb, c, s)
         else:
-            lam = np.linalg.eigvalsh(Om)[:, 0]
-            D = Om - t * np.eye(n)
-            dets = np.stack([np.linalg.det(D[:, :j, :j]) for j in range(1, n + 1)], axis=1)
-            res = np.maximum(0.0, -dets)
-            aux = D
+            w, V = np.linalg.eigh(Om)
+            lam = w[:, 0]
+            res = np.maximum(0.0, t - lam)[:, None]
+            aux = V[:, :, 0]  # unit eigenvector of λ_min: ∂λ_min/∂Ω = v vᵀ
         # hinge on L's diagonal at every distinct x and x+: keeps L Lᵀ off 0
         floor = (self.floor_scale * np.maximum(0.0, self.floor - h[:, self.diag])
                  if self.floor > 0 else np.zeros((h.shape[0], 0)))
@@ -797,11 +801,8 @@ class _BatchLoss:
                 G[:, 1, 1] = -(0.5 + 0.25 * (a - c) / s)
                 G[:, 0, 1] = G[:, 1, 0] = 0.5 * bb / s
             else:
-                D = ev["aux"][pi]
-                for j in range(1, n + 1):
-                    sel = ri == j - 1
-                    if sel.any():
-                        G[sel, :j, :j] = -_cofactors(D[sel, :j, :j])
+                v = ev["aux"][pi]
+                G = -(v[:, :, None] * v[:, None, :])
         M, L, Phi = ev["M"], ev["L"], ev["Phi"]
         rx, rn = self.at_x[pi], self.at_next[pi]
         Mn = M[rn]
@@ -877,20 +878,6 @@ class _BatchLoss:
         ev["g"] = g
         self.seconds += time.perf_counter() - t0
         return g
-
-
-def _cofactors(D):
-    """Cofactor matrices of a stack of square matrices (the gradient of ``det``)."""
-    j = D.shape[-1]
-    if j == 1:
-        return np.ones_like(D)
-    C = np.empty_like(D)
-    idx = np.arange(j)
-    for r in range(j):
-        for c in range(j):
-            sub = D[:, idx != r][:, :, idx != c]
-            C[:, r, c] = (-1.0) ** (r + c) * np.linalg.det(sub)
-    return C
 
 
 class _OracleCallback(ca.Callback):

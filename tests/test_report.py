@@ -116,3 +116,25 @@ def test_robust_shortfall_names_the_designed_rate():
     assert "falls short of the designed β_ℓ = 0.2" in text
     assert "(designed β_ℓ = 0.2)" in text
     assert "paper" not in text
+
+
+def test_rate_ratio_is_verified_only_from_two_proved_rates():
+    common = {"verified_beta": 0.2}
+    assert report._verified_ratio({"verified_beta": 0.26, "common_metric": common}) == \
+        pytest.approx(1.3)
+    for block in (None, {"verified_beta": 0.26}, {"verified_beta": -np.inf,
+                                                  "common_metric": common},
+                  {"verified_beta": 0.26, "common_metric": {"verified_beta": -0.1}}):
+        assert report._verified_ratio(block) is None
+
+
+@pytest.mark.parametrize("vrr, srr, words", [
+    (1.3, 1.4, "what is proved (verified rate ratio 1.300)"),
+    (None, 1.4, "sampled rates only (sampled rate ratio 1.400; no verified ratio"),
+    (None, 0.9, "sampled rate ratio is 0.900 and its verified one —: no advantage")])
+def test_comparison_remarks_call_a_ratio_verified_only_when_it_is(vrr, srr, words):
+    summary = {"common_metric": {"observed_rate_ratio": 1.0, "iae_ratio": None,
+                                 "verified_rate_ratio": vrr, "sampled_rate_ratio": srr}}
+    summary["plant_at_setpoint"] = {"controllability": 1.0}
+    text = " ".join(sections._comparison_remarks(SimpleNamespace(summary=summary, common={})))
+    assert words in text and "certified" not in text

@@ -615,3 +615,15 @@ def test_resumed_training_gives_the_uninterrupted_weights(tmp_path):
     assert len(got["rounds"]) == len(ref["rounds"]) and got["points"] == ref["points"]
     np.testing.assert_array_equal(np.load(out / "weights.npz")["weights"],
                                   np.load(tmp_path / "ref" / "weights.npz")["weights"])
+
+
+@pytest.mark.parametrize("name", sorted(p.parent.name for p in
+                                        (ROOT / "reports").glob("[!.]*/weights.npz")))
+def test_every_committed_pair_is_the_current_codes_design(name):
+    # a committed report's pair was trained under the key the code computes today: a
+    # change to what training produces (run.TRAINING_FORMAT, the n > 2 hinge) shows here
+    scenario = load_scenario(ROOT / "problems" / f"{name}.toml")
+    tset = run_module.training_settings(scenario)
+    network = run_module.MetricNetwork.for_model(scenario.model, scenario.hidden_layers)
+    key = str(np.load(ROOT / "reports" / name / "weights.npz")["key"])
+    assert key == run_module.design_key(scenario, network, tset)

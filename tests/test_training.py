@@ -92,8 +92,10 @@ def _per_point_reference(network, model, data, theta, target):
             lam = 0.5 * (a + c) - ca.sqrt(0.25 * (a - c) ** 2 + b ** 2 + 1e-12)
             rows.append(ca.fmax(0, target - lam))
         else:
-            D = Om - target * ca.SX.eye(n)
-            rows += [ca.fmax(0, -ca.det(D[:j, :j])) for j in range(1, n + 1)]
+            # λ_min through its unit eigenvector v at θ (computed apart): its value is
+            # vᵀ Ω v and its derivative vᵀ (∂Ω/∂θ) v, CasADi's exact one of Ω
+            v = ca.DM(np.linalg.eigh(np.array(ca.Function("om", [th], [Om])(theta)))[1][:, 0])
+            rows.append(ca.fmax(0, target - ca.mtimes([v.T, Om, v])))
     r = ca.vertcat(*rows)
     f = ca.Function("f", [th], [r, ca.jacobian(r, th)])
     res, J = f(theta)
@@ -364,13 +366,24 @@ def test_defaults_derive_from_the_model_and_budget_warns(cstr, plant3):
     assert any(line.startswith("warning:") and "budget" in line for line in lines)
 
 
-def test_three_state_plant_uses_the_minors(plant3):
+def test_three_state_plant_hinges_on_lambda_min(plant3):
+    # one hinge max(0, 2ε − λ_min(Ω)) per point, λ_min by LAPACK (the minors' hinges it
+    # replaced fell to 1e-13 on the fermenter with points still below ε)
     net = MetricNetwork.for_model(plant3, hidden_layers=(6,))
     s = TrainingSettings(beta=0.05, x_count=3, u_count=2, r_count=2, rounds=3, max_iter=100,
                          check_points=2000, add_per_round=200, seed=1)
     data, _ = grid_data(plant3, s)
     oracle = _BatchLoss(net, data, s.epsilon)
-    assert oracle.residuals(net.initial_weights(1)).shape == (len(data), 3)
+    theta = net.initial_weights(1)
+    batch = net.batch(theta)
+    M, K = batch(data.x, data.r_metric)
+    Mn, _ = batch(data.x_next, data.r_metric)
+    Phi = data.A + data.B @ K
+    Om = (1 - data.beta)[:, None, None] * M - np.swapaxes(Phi, 1, 2) @ Mn @ Phi
+    lam = np.linalg.eigvalsh(Om)[:, 0]
+    res = oracle.residuals(theta)
+    assert res.shape == (len(data), 1) and (res > 0).any() and (res == 0).any()
+    np.testing.assert_allclose(res[:, 0], np.maximum(0, 2 * s.epsilon - lam), atol=1e-12)
     result = train(plant3, net, s)
     assert result.rounds[0].fraction_satisfied == 1.0
     assert result.rounds[0].iterations > 0
