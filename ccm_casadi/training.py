@@ -744,8 +744,11 @@ class _BatchLoss:
             res = np.maximum(0.0, t - lam)[:, None]
             aux = (a, bb, c, s)
         else:
-            w, V = np.linalg.eigh(Om)
-            lam = w[:, 0]
+            # a non-finite Ω (weights that overflow) gives NaN, as the closed forms do,
+            # for IPOPT to cut its step back (LAPACK would raise)
+            finite = np.all(np.isfinite(Om), axis=(1, 2))
+            w, V = np.linalg.eigh(np.where(finite[:, None, None], Om, 0.0))
+            lam = np.where(finite, w[:, 0], np.nan)
             res = np.maximum(0.0, t - lam)[:, None]
             aux = V[:, :, 0]  # unit eigenvector of λ_min: ∂λ_min/∂Ω = v vᵀ
         # hinge on L's diagonal at every distinct x and x+: keeps L Lᵀ off 0

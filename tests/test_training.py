@@ -384,6 +384,9 @@ def test_three_state_plant_hinges_on_lambda_min(plant3):
     res = oracle.residuals(theta)
     assert res.shape == (len(data), 1) and (res > 0).any() and (res == 0).any()
     np.testing.assert_allclose(res[:, 0], np.maximum(0, 2 * s.epsilon - lam), atol=1e-12)
+    # weights that overflow give NaN, as the closed forms do for n ≤ 2, not an exception
+    with np.errstate(all="ignore"):
+        assert np.isnan(_BatchLoss(net, data, s.epsilon).loss(theta * 1e200))
     result = train(plant3, net, s)
     assert result.rounds[0].fraction_satisfied == 1.0
     assert result.rounds[0].iterations > 0
