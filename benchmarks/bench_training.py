@@ -351,7 +351,8 @@ def _bench_method(method, model, network, settings, resolved, scenario, args, ou
                     progress=lambda line: print("  " + line))
         run = {"weights": res.weights, "seconds": time.perf_counter() - t0,
                "rounds": len(res.rounds), "converged": res.converged,
-               "points": res.points, "fraction_satisfied": res.rounds[-1].fraction_satisfied}
+               "points": res.points, "fraction_satisfied": res.rounds[-1].fraction_satisfied,
+               "split": _time_split(res)}
     else:
         kind = method.split("-", 1)[1]
         run = torch_train(model, network, settings, kind,
@@ -361,7 +362,8 @@ def _bench_method(method, model, network, settings, resolved, scenario, args, ou
                     client)
     row = {"method": method, "seconds": run["seconds"], "rounds": run["rounds"],
            "converged": run["converged"], "points": run["points"],
-           "fraction_satisfied": run["fraction_satisfied"], **verdict}
+           "fraction_satisfied": run["fraction_satisfied"], "split": run.get("split"),
+           **verdict}
     # training and then verifying the design rate, the time a user waits for a proved pair
     row["to_verified_design"] = (run["seconds"] + verdict["verified_seconds"]
                                  if verdict["design_proved"] else None)
@@ -369,6 +371,43 @@ def _bench_method(method, model, network, settings, resolved, scenario, args, ou
         np.save(out / f".bench_weights_{method}.npy", run["weights"])
     print("  ", {k: v for k, v in row.items()}, flush=True)
     return row
+
+
+def _time_split(res) -> dict:
+    """Where an IPOPT training's wall time went, from its round logs (seconds).
+
+    ``checks``: each round's time outside its solve (the check of the held-out
+    sets, the counterexamples, the verifier when asked); ``passes``: the
+    oracle's forward and backward passes; ``product``: forming ``JᵀJ``;
+    ``ipopt``: the rest of the solves (IPOPT's linear solves and line search);
+    ``setup``: the rest (grid, face points, check sets).
+    """
+    rounds = res.rounds
+    split = {"iterations": sum(r.iterations for r in rounds),
+             "checks": sum(r.seconds - r.solve_seconds for r in rounds),
+             "passes": sum(r.evaluation_seconds for r in rounds),
+             "product": sum(r.product_seconds for r in rounds),
+             "ipopt": sum(r.solve_seconds - r.evaluation_seconds - r.product_seconds
+                          for r in rounds)}
+    split["setup"] = res.seconds - sum(r.seconds for r in rounds)
+    return split
+
+
+def _split_text(rows) -> str:
+    """The time split of each IPOPT method against half the fastest peer's time."""
+    peers = [r["seconds"] for r in rows if r["method"].startswith("torch-")]
+    lines = []
+    for r in rows:
+        sp = r.get("split")
+        if not sp:
+            continue
+        outside = sp["setup"] + sp["checks"] + sp["ipopt"]
+        line = (f"| {r['method']} | {r['seconds']:.1f} | {sp['iterations']} | "
+                f"{sp['setup']:.1f} | {sp['checks']:.1f} | {sp['passes']:.1f} | "
+                f"{sp['product']:.1f} | {sp['ipopt']:.1f} | {outside:.1f} | "
+                + (f"{0.5 * min(peers):.1f} |" if peers else "— |"))
+        lines.append(line)
+    return "\n".join(lines) if lines else "| — | | | | | | | | | |"
 
 
 def _write(rows, out, path, scenario, network, seed, args, argv) -> int:
@@ -400,7 +439,7 @@ def _write(rows, out, path, scenario, network, seed, args, argv) -> int:
         name=path.stem, beta=scenario.beta, beta_relaxed=scenario.beta_relaxed,
         weights=network.n_weights, boxes=args.verify_boxes, workers=args.workers, seed=seed,
         command=info["command"], budget=f"{args.time_budget:.0f}", threads=args.peer_threads,
-        load=f"{os.getloadavg()[0]:.1f}", table="\n".join(table))
+        load=f"{os.getloadavg()[0]:.1f}", table="\n".join(table), split=_split_text(rows))
     storage.write_text(out / "bench_training.md", text)
     print(text)
     return 0

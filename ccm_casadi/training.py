@@ -693,6 +693,7 @@ class _BatchLoss:
         self.evaluations = 0
         self.jacobians = 0
         self.seconds = 0.0
+        self.product_seconds = 0.0  # forming JᵀJ for the Gauss–Newton Hessian
 
     @property
     def interrupted(self) -> bool:
@@ -973,14 +974,20 @@ class _Gradient(_OracleCallback):
         return [self.oracle.loss(args[0]), self.oracle.gradient(args[0])]
 
 
-def _gauss_newton_upper(J, index, diagonal, mu, sigma):
-    """Nonzeros of ``σ (Jᵀ J + μ I)``'s upper triangle, column by column."""
+def _gauss_newton_upper(J, index, diagonal, mu, sigma, oracle=None):
+    """Nonzeros of ``σ (Jᵀ J + μ I)``'s upper triangle, column by column.
+
+    With ``oracle``, the wall time is added to its ``product_seconds``.
+    """
+    t0 = time.perf_counter()
     if J.shape[0]:
         v = blas.dsyrk(1.0, J.T, trans=0, lower=0).ravel(order="F")[index]
     else:
         v = np.zeros(index.size)
     v[diagonal] += mu
     v *= sigma
+    if oracle is not None:
+        oracle.product_seconds += time.perf_counter() - t0
     return v
 
 
@@ -1016,7 +1023,7 @@ class _Hessian(_OracleCallback):
             elif trials <= 1 and rho > 0.75:  # the full step was good: damp less
                 self.mu = max(self.mu / 3.0, 1e-10)
         self.last = (theta, f, J.T @ r, J)
-        return [_gauss_newton_upper(J, self.index, self.diagonal, self.mu, sigma)]
+        return [_gauss_newton_upper(J, self.index, self.diagonal, self.mu, sigma, self.oracle)]
 
 
 class _ProxGradient(_OracleCallback):
@@ -1049,7 +1056,7 @@ class _ProxHessian(_OracleCallback):
     def _eval(self, args):
         _, J = self.oracle.jacobian(args[0])
         return [_gauss_newton_upper(J, self.index, self.diagonal, float(args[1][-1]),
-                                    float(args[2][0]))]
+                                    float(args[2][0]), self.oracle)]
 
 
 class _Iteration(ca.Callback):
@@ -1134,6 +1141,10 @@ class RoundLog:
         Wall time of the IPOPT solve.
     evaluation_seconds : float
         Part of it spent in the batch forward and backward passes.
+    product_seconds : float
+        Part of it spent forming the Gauss–Newton matrix ``JᵀJ`` (BLAS
+        ``dsyrk``); the rest is IPOPT's own work (its linear solves with
+        MUMPS, the line search) and the callbacks' overhead.
     external_added : int
         Points added from the ``counterexamples`` callable.
     verifier_added : int
@@ -1154,6 +1165,7 @@ class RoundLog:
     added: int
     solve_seconds: float = 0.0
     evaluation_seconds: float = 0.0
+    product_seconds: float = 0.0
     external_added: int = 0
     verifier_added: int = 0
 
@@ -1678,6 +1690,7 @@ class _Trainer:
                        fraction_satisfied=frac, status=status, check_points=n_checked,
                        violations=violations, worst_check_rate=worst, added=added,
                        solve_seconds=solve_s, evaluation_seconds=oracle.seconds,
+                       product_seconds=oracle.product_seconds,
                        external_added=external, verifier_added=proved_short)
         self.rounds.append(log)
         self.k = k + 1

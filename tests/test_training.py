@@ -232,6 +232,11 @@ def test_small_training_reaches_zero_loss(cstr, trained):
     assert result.converged, [(r.loss, r.violations) for r in result.rounds]
     assert len(result.rounds) <= SETTINGS.rounds
     assert last.fraction_satisfied == 1.0 and last.violations == 0
+    # the solve's time splits into the oracle's passes, JᵀJ and IPOPT's own work
+    solved = [r for r in result.rounds if r.iterations > 0]
+    assert solved and all(0 < r.product_seconds and 0 < r.evaluation_seconds and
+                          r.product_seconds + r.evaluation_seconds <= r.solve_seconds
+                          for r in solved)
     assert last.worst_check_rate > -0.5 * SETTINGS.beta_margin
     assert result.points == last.points >= len(grid_data(cstr, SETTINGS)[0])
     # every point of the initial grid satisfies the condition at the training rate
