@@ -447,12 +447,13 @@ def _comparison_remarks(ctx: ReportContext) -> list:
             text += (" The parameter-dependent metric's advantage here is in what is proved "
                      f"(verified rate ratio {vrr:.3f}), not in the observed convergence.")
         elif srr is not None and srr > 1:
-            text += (" Its advantage is in the sampled rates only (sampled rate ratio "
-                     f"{srr:.3f}; no verified ratio: a rate is not proved), not in the "
-                     "observed convergence.")
+            text += (" The parameter-dependent metric's advantage here is in the sampled "
+                     f"rates only (sampled rate ratio {srr:.3f}; no verified ratio: a rate "
+                     "is not proved), not in the observed convergence.")
         else:
-            text += (f" Its sampled rate ratio is {_fmt(srr, '.3f')} and its verified one "
-                     f"{_fmt(vrr, '.3f')}: no advantage either.")
+            text += (" The parameter-dependent metric's sampled rate ratio is "
+                     f"{_fmt(srr, '.3f')} and its verified one {_fmt(vrr, '.3f')}: no "
+                     "advantage either.")
         L.append(text + "\n")
     if irr is not None and irr > 1:
         L.append(f"The learned controller's integral of absolute error is {irr:.2f}× the common "

@@ -18,13 +18,14 @@ Loss
     The residual of a point is the hinge ``max(0, 2ε − λ_min(Ω))``
     (``λ_min`` in closed form for ``n ≤ 2``, by LAPACK's symmetric eigensolver
     with the derivative ``∂λ_min/∂Ω = v vᵀ`` of its unit eigenvector ``v``
-    above). The paper writes hinges on the leading principal minors instead;
-    until ``run.TRAINING_FORMAT`` 4 the package used them, on ``Ω − 2ε I``, for
-    ``n > 2``. They are badly scaled: a minor of order ``j`` is a product of
-    ``j`` eigenvalues, so on the fermenter (``n = 3``, eigenvalues of ``Ω``
-    between 0.003 and 0.08) the loss fell to 1e-13 while 4–23 % of the
-    training points (by round) still had ``λ_min(Ω) < ε``; with ``λ_min`` every
-    round's solve satisfies all of them. Beside them, the hinges ``w·max(0, c − L_kk)`` on the
+    above). The paper writes hinges on the leading principal minors instead,
+    and so did the package for ``n > 2`` (on ``Ω − 2ε I``) until the design key
+    of such a plant carried ``"hinge": "lambda_min"`` (``run.design_key``).
+    They are badly scaled: a minor of order ``j`` is a product of ``j``
+    eigenvalues, so on the fermenter (``n = 3``, eigenvalues of ``Ω`` between
+    0.003 and 0.08) the loss fell to 1e-13 while 4–23 % of the training points
+    (by round) still had ``λ_min(Ω) < ε``; with ``λ_min`` every round's solve
+    satisfies all of them. Beside them, the hinges ``w·max(0, c − L_kk)`` on the
     diagonal of ``L`` at every state and successor (``diagonal_floor`` c,
     ``diagonal_weight`` w) keep ``L Lᵀ`` away from 0: the gradient of
     ``L ↦ L Lᵀ`` vanishes there, so a metric that has collapsed onto its floor

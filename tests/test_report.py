@@ -130,7 +130,7 @@ def test_rate_ratio_is_verified_only_from_two_proved_rates():
 
 @pytest.mark.parametrize("vrr, srr, words", [
     (1.3, 1.4, "what is proved (verified rate ratio 1.300)"),
-    (None, 1.4, "sampled rates only (sampled rate ratio 1.400; no verified ratio"),
+    (None, 1.4, "in the sampled rates only (sampled rate ratio 1.400; no verified ratio"),
     (None, 0.9, "sampled rate ratio is 0.900 and its verified one —: no advantage")])
 def test_comparison_remarks_call_a_ratio_verified_only_when_it_is(vrr, srr, words):
     summary = {"common_metric": {"observed_rate_ratio": 1.0, "iae_ratio": None,
