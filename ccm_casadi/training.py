@@ -737,13 +737,11 @@ class _BatchLoss:
         t = self.target
         if n == 1:
             lam = Om[:, 0, 0]
-            res = np.maximum(0.0, t - lam)[:, None]
             aux = None
         elif n == 2:
             a, bb, c = Om[:, 0, 0], Om[:, 0, 1], Om[:, 1, 1]
             s = np.sqrt(0.25 * (a - c) ** 2 + bb ** 2 + 1e-12)
             lam = 0.5 * (a + c) - s
-            res = np.maximum(0.0, t - lam)[:, None]
             aux = (a, bb, c, s)
         else:
             # a non-finite Ω (weights that overflow) gives NaN, as the closed forms do,
@@ -751,8 +749,8 @@ class _BatchLoss:
             finite = np.all(np.isfinite(Om), axis=(1, 2))
             w, V = np.linalg.eigh(np.where(finite[:, None, None], Om, 0.0))
             lam = np.where(finite, w[:, 0], np.nan)
-            res = np.maximum(0.0, t - lam)[:, None]
             aux = V[:, :, 0]  # unit eigenvector of λ_min: ∂λ_min/∂Ω = v vᵀ
+        res = np.maximum(0.0, t - lam)[:, None]  # one hinge per point
         # hinge on L's diagonal at every distinct x and x+: keeps L Lᵀ off 0
         floor = (self.floor_scale * np.maximum(0.0, self.floor - h[:, self.diag])
                  if self.floor > 0 else np.zeros((h.shape[0], 0)))
@@ -794,7 +792,7 @@ class _BatchLoss:
         """
         n = self.n
         res = ev["res"]
-        pi, ri = np.nonzero(res > 0)  # row-major: point by point, residual by residual
+        pi = np.flatnonzero(res[:, 0] > 0)
         R = pi.size
         G = np.zeros((R, n, n))  # d residual / d Ω (symmetric)
         if R:
@@ -821,7 +819,7 @@ class _BatchLoss:
         delta[:R, :rows.size] = (2.0 * (G_M @ Lx))[:, rows, cols]
         delta[:R, rows.size:] = G_K.reshape(R, self.m * n)  # R = 0: no active residual
         delta[R:, :rows.size] = (2.0 * (G_Mn @ Ln))[:, rows, cols]
-        return self._with_floor(ev, (rx, rn), res[pi, ri], delta)
+        return self._with_floor(ev, (rx, rn), res[pi, 0], delta)
 
     def _with_floor(self, ev, rows, r_a, delta):
         """Append the active diagonal hinges ``w·max(0, c − L_kk)`` to the residual rows."""
@@ -975,37 +973,45 @@ class _Gradient(_OracleCallback):
         return [self.oracle.loss(args[0]), self.oracle.gradient(args[0])]
 
 
-def _gauss_newton_upper(J, index, diagonal, mu, sigma, oracle=None):
-    """Nonzeros of ``σ (Jᵀ J + μ I)``'s upper triangle, column by column.
-
-    With ``oracle``, the wall time is added to its ``product_seconds``.
-    """
-    t0 = time.perf_counter()
+def _gauss_newton_upper(J, index, diagonal, mu, sigma):
+    """Nonzeros of ``σ (Jᵀ J + μ I)``'s upper triangle, column by column."""
     if J.shape[0]:
         v = blas.dsyrk(1.0, J.T, trans=0, lower=0).ravel(order="F")[index]
     else:
         v = np.zeros(index.size)
     v[diagonal] += mu
     v *= sigma
-    if oracle is not None:
-        oracle.product_seconds += time.perf_counter() - t0
     return v
 
 
-class _Hessian(_OracleCallback):
-    """Gauss–Newton Hessian ``σ (J_aᵀ J_a + μ I)`` with a Levenberg–Marquardt ``μ``."""
+class _GaussNewtonHessian(_OracleCallback):
+    """``hess_lag`` as ``σ (J_aᵀ J_a + μ I)``'s upper triangle; ``n_p`` parameters."""
 
-    def __init__(self, oracle, P, damping):
+    def __init__(self, oracle, P, n_p):
         super().__init__("hess_lag", oracle, P,
-                         [ca.Sparsity.dense(P, 1), ca.Sparsity.dense(0, 1),
+                         [ca.Sparsity.dense(P, 1), ca.Sparsity.dense(n_p, 1),
                           ca.Sparsity.dense(1, 1), ca.Sparsity.dense(0, 1)],
                          [ca.Sparsity.upper(P)])
-        self.mu = float(damping)
-        self.last = None
-        self.evaluations = oracle.evaluations
         r, c = np.tril_indices(P)
         self.index = c + r * P  # upper triangle, column by column, of a Fortran array
         self.diagonal = np.flatnonzero(r == c)
+
+    def _upper(self, J, mu, sigma):
+        """:func:`_gauss_newton_upper`, its time added to the oracle's ``product_seconds``."""
+        t0 = time.perf_counter()
+        v = _gauss_newton_upper(J, self.index, self.diagonal, mu, sigma)
+        self.oracle.product_seconds += time.perf_counter() - t0
+        return v
+
+
+class _Hessian(_GaussNewtonHessian):
+    """Gauss–Newton Hessian ``σ (J_aᵀ J_a + μ I)`` with a Levenberg–Marquardt ``μ``."""
+
+    def __init__(self, oracle, P, damping):
+        super().__init__(oracle, P, 0)
+        self.mu = float(damping)
+        self.last = None
+        self.evaluations = oracle.evaluations
 
     def _eval(self, args):
         theta, sigma = args[0], float(args[2][0])
@@ -1024,7 +1030,7 @@ class _Hessian(_OracleCallback):
             elif trials <= 1 and rho > 0.75:  # the full step was good: damp less
                 self.mu = max(self.mu / 3.0, 1e-10)
         self.last = (theta, f, J.T @ r, J)
-        return [_gauss_newton_upper(J, self.index, self.diagonal, self.mu, sigma, self.oracle)]
+        return [self._upper(J, self.mu, sigma)]
 
 
 class _ProxGradient(_OracleCallback):
@@ -1042,22 +1048,15 @@ class _ProxGradient(_OracleCallback):
                 self.oracle.gradient(theta) + p[-1] * step]
 
 
-class _ProxHessian(_OracleCallback):
+class _ProxHessian(_GaussNewtonHessian):
     """Gauss–Newton Hessian ``σ (J_aᵀ J_a + μ I)`` of the proximal loss."""
 
     def __init__(self, oracle, P):
-        super().__init__("hess_lag", oracle, P,
-                         [ca.Sparsity.dense(P, 1), ca.Sparsity.dense(P + 1, 1),
-                          ca.Sparsity.dense(1, 1), ca.Sparsity.dense(0, 1)],
-                         [ca.Sparsity.upper(P)])
-        r, c = np.tril_indices(P)
-        self.index = c + r * P
-        self.diagonal = np.flatnonzero(r == c)
+        super().__init__(oracle, P, P + 1)
 
     def _eval(self, args):
         _, J = self.oracle.jacobian(args[0])
-        return [_gauss_newton_upper(J, self.index, self.diagonal, float(args[1][-1]),
-                                    float(args[2][0]), self.oracle)]
+        return [self._upper(J, float(args[1][-1]), float(args[2][0]))]
 
 
 class _Iteration(ca.Callback):
@@ -1287,9 +1286,14 @@ def _check_sets(model: Model, s: TrainingSettings) -> list:
     return sets
 
 
+def _distinct_states(data: TrainingData) -> tuple:
+    """:func:`_distinct_rows` of the points' ``[x, r̂]`` (what :func:`_rates` needs)."""
+    return _distinct_rows(np.hstack([data.x, data.r_metric]))
+
+
 def _check_distinct(check_sets: list) -> list:
-    """:func:`_distinct_rows` of each check set's ``[x, r̂]`` (what :func:`_rates` needs)."""
-    return [_distinct_rows(np.hstack([part.x, part.r_metric])) for part in check_sets]
+    """:func:`_distinct_states` of each check set (fixed for a training: computed once)."""
+    return [_distinct_states(part) for part in check_sets]
 
 
 def _concat_all(parts: list) -> TrainingData:
@@ -1308,8 +1312,7 @@ def _rates(batch, data: TrainingData, chunk: int = 200_000, distinct=None) -> np
     if not len(data):
         return np.empty(0)
     n = data.x.shape[1]
-    distinct, at_x, _ = (_distinct_rows(np.hstack([data.x, data.r_metric]))
-                         if distinct is None else distinct)
+    distinct, at_x, _ = _distinct_states(data) if distinct is None else distinct
     parts = [batch(distinct[s:s + chunk, :n], distinct[s:s + chunk, n:])
              for s in range(0, len(distinct), chunk)]
     M_all = np.concatenate([p[0] for p in parts])
