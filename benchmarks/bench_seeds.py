@@ -63,6 +63,7 @@ from ccm_casadi.certificate import certify, robust_rate
 from ccm_casadi.continuous_certificate import VerificationSettings
 from ccm_casadi.engine import dask_client
 from ccm_casadi.falsify import Falsifier
+from ccm_casadi.interval import lower_text
 from ccm_casadi.network import MetricNetwork
 from ccm_casadi.rates import point_rates
 from ccm_casadi.run import design_key, heldout_counts, resolve_scenario, training_settings
@@ -556,7 +557,7 @@ def markdown(doc: dict) -> str:
                f"{_fmt(f['nominal']['worst'])} | {_fmt(f['robust']['worst'])} |")
         if verified:
             v = r.get("verified")
-            row += (f" {_fmt(v['verified_beta'])} ({v['boxes']}, {v['stopped']}) |" if v
+            row += (f" {lower_text(v['verified_beta'])} ({v['boxes']}, {v['stopped']}) |" if v
                     else " – |")
         row += f" {'yes' if f['nominal']['worst'] >= ceiling else 'no'} |"
         lines.append(row)
@@ -574,7 +575,9 @@ def markdown(doc: dict) -> str:
               "|---|---|---|---|---|---|---|"]
     for name, s in doc["spread"].items():
         if s:
-            lines.append(f"| {name} | {s['n']} | {s['min']:.4f} | {s['max']:.4f} | "
+            # verified figures are lower bounds: written rounded down
+            low = lower_text if name.startswith("verified") else (lambda v: f"{v:.4f}")
+            lines.append(f"| {name} | {s['n']} | {low(s['min'])} | {low(s['max'])} | "
                          f"{s['mean']:.4f} | {s['std']:.4f} | {s['range']:.4f} |")
     lines += ["", "## Findings", ""] + [f"- {t}" for t in doc["findings"]]
     lines += ["", "## Where the falsified minima are", "",

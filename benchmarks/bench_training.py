@@ -37,6 +37,7 @@ import numpy as np
 from ccm_casadi import storage
 from ccm_casadi.certificate import certify, heldout_axis, robust_rate
 from ccm_casadi.engine import dask_client
+from ccm_casadi.interval import lower_text
 from ccm_casadi.network import MetricNetwork
 from ccm_casadi.run import resolve_scenario, training_settings
 from ccm_casadi.scenario import load_scenario
@@ -428,12 +429,13 @@ def _write(rows, out, path, scenario, network, seed, args, argv) -> int:
     table = []
     for r in rows:
         ratio = r["seconds"] / min(peers) if peers else None
+        vb = "—" if r["verified_beta"] is None else lower_text(r["verified_beta"])
         table.append(f"| {r['method']} | {r['seconds']:.1f} | {fmt(ratio, '.2f')} | "
                      f"{r['rounds']} | {r['converged']} | "
                      f"{r['fraction_satisfied']:.4f} | {r['heldout_fraction']:.5f} | "
                      f"{r['heldout_worst']:.4f} | {r['robust_beta']:.4f} | "
                      f"{r['falsified_nominal']:.4f} | {r['falsified_robust']:.4f} | "
-                     f"{fmt(r['verified_beta'], '.4f')} | {fmt(r['verified_seconds'], '.1f')} | "
+                     f"{vb} | {fmt(r['verified_seconds'], '.1f')} | "
                      f"{fmt(r['to_verified_design'], '.1f')} |")
     text = template.format(
         name=path.stem, beta=scenario.beta, beta_relaxed=scenario.beta_relaxed,

@@ -34,6 +34,7 @@ from ccm_casadi import storage
 from ccm_casadi.continuous_certificate import VerificationSettings, VerifierCounterexamples
 from ccm_casadi.engine import dask_client
 from ccm_casadi.falsify import FalsifierCounterexamples
+from ccm_casadi.interval import lower_text
 from ccm_casadi.model import load_model
 from ccm_casadi.network import MetricNetwork
 from ccm_casadi.training import TrainingSettings, train
@@ -106,7 +107,8 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     storage.write_json(args.out / "verifier_feedback.json", info)
     table = [f"| {r['round']} | {'yes' if r['proved'] else 'no'} | {r['boxes']} | "
-             f"{r['verified_beta']:.4f} | {r['added']} | {r['bound_verified_beta']:.4f} | "
+             f"{lower_text(r['verified_beta'])} | {r['added']} | "
+             f"{lower_text(r['bound_verified_beta'])} | "
              f"{r['bound_falsified_worst']:.4f} | {r['bound_boxes']} | {r['bound_stopped']} | "
              f"{r['bound_seconds']:.0f} |" for r in rows]
     template = (Path(__file__).parent / "bench_verifier_feedback.md.in").read_text()

@@ -38,6 +38,7 @@ from ccm_casadi.certificate import certify, robust_rate
 from ccm_casadi.continuous_certificate import VerificationSettings, falsifier_starts
 from ccm_casadi.engine import dask_client
 from ccm_casadi.falsify import Falsifier
+from ccm_casadi.interval import lower_text
 from ccm_casadi.network import MetricNetwork
 from ccm_casadi.run import grid_starts, heldout_counts, training_settings
 from ccm_casadi.scenario import load_scenario, resolve_scenario
@@ -173,7 +174,7 @@ def main(argv=None) -> int:
     for dom in dict.fromkeys(r["domain"] for r in rows):
         r = next(v for v in rows if v["domain"] == dom)
         lines.append(f"\n{dom}: {r['run_boxes']} boxes in {r['run_seconds']:.0f} s, proved "
-                     f"β ≥ {r['run_verified_beta']:.4f} (stopped: {r['stopped']}); the "
+                     f"β ≥ {lower_text(r['run_verified_beta'])} (stopped: {r['stopped']}); the "
                      f"falsifier's worst rate {r['falsifier_worst']:.4f}.")
     # beside, not inside, the run's report folder (that one holds only what the run writes)
     out = Path(__file__).resolve().parents[1] / "reports" / "benchmarks" / args.folder.name

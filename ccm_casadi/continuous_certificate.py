@@ -29,6 +29,7 @@ import numpy as np
 
 from .errors import ConfigError
 from .falsify import Falsifier
+from .interval import lower_text
 from .model import Model
 from .verify import centre_rates, rate_problem, verify
 
@@ -182,7 +183,7 @@ def certify_continuous(model: Model, metric: ca.Function, *, network=None, weigh
     say = progress or (lambda line: None)
     say("  verifying the nominal rate over the continuous domain (branch and bound)")
     nominal = _domain(model, metric, False, s, network, weights, starts, client, progress)
-    say(f"    verified β ≥ {nominal['verified_beta']:.4f}; worst point found "
+    say(f"    verified β ≥ {lower_text(nominal['verified_beta'])}; worst point found "
         f"{nominal['falsified_worst']:.4f} ({nominal['boxes']} boxes, "
         f"{nominal['seconds']:.0f} s, {nominal['stopped']})")
     out = {"verified_beta": nominal["verified_beta"],
@@ -202,7 +203,7 @@ def certify_continuous(model: Model, metric: ca.Function, *, network=None, weigh
         say("  verifying the robust rate β_ℓ (Proposition 1: r̂ and r independent)")
         robust = _domain(model, metric, True, s, network, weights, robust_starts, client,
                          progress)
-        say(f"    verified β_ℓ ≥ {robust['verified_beta']:.4f}; worst point found "
+        say(f"    verified β_ℓ ≥ {lower_text(robust['verified_beta'])}; worst point found "
             f"{robust['falsified_worst']:.4f} ({robust['boxes']} boxes, "
             f"{robust['seconds']:.0f} s, {robust['stopped']})")
         out.update({"verified_beta_relaxed": robust["verified_beta"],
@@ -330,7 +331,7 @@ class VerifierCounterexamples:
                          "seconds": time.perf_counter() - t0})
         self.say(f"  verifier after round {round_index}: β = {self.beta} "
                  + (f"proved in {res.boxes} boxes" if res.proved else
-                    f"not proved (bound {res.verified_beta:.4f}, worst point "
+                    f"not proved (bound {lower_text(res.verified_beta)}, worst point "
                     f"{res.falsified_worst:.4f}, {res.boxes} boxes, {res.stopped}); "
                     f"{rows.shape[0]} points added")
                  + f" ({time.perf_counter() - t0:.0f} s)")

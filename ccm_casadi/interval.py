@@ -37,13 +37,14 @@ The same operations exist for affine forms in :mod:`ccm_casadi.affine`, and
 from __future__ import annotations
 
 from dataclasses import dataclass
+from decimal import ROUND_FLOOR, Decimal, localcontext
 
 import numpy as np
 
 from .errors import VerificationError
 
 __all__ = ["Interval", "point_matmul", "interval_matmul", "TRANSCENDENTAL_ULPS", "gamma",
-           "round_down", "round_up", "up_sum"]
+           "round_down", "round_up", "up_sum", "lower_text"]
 
 TRANSCENDENTAL_ULPS = 16
 _EPS = np.finfo(float).eps          # 2⁻⁵², one ulp at 1
@@ -67,6 +68,33 @@ def gamma(k: int) -> float:
 
 
 _MAX = np.finfo(float).max
+
+
+def lower_text(value, digits: int = 4) -> str:
+    """A lower bound written with ``digits`` decimals, rounded down (never above it).
+
+    Rounding a proved bound to the nearest decimal can print a figure the proof
+    does not reach (0.05099 as 0.0510); the decimal is taken from the float's
+    exact value (:class:`decimal.Decimal`), so the text is at most the bound.
+
+    Parameters
+    ----------
+    value : float
+        The bound (``±inf`` and NaN are written as they are).
+    digits : int
+        Decimals.
+
+    Returns
+    -------
+    str
+        E.g. ``lower_text(0.050986) == "0.0509"``, ``lower_text(-0.99152) == "-0.9916"``.
+    """
+    value = float(value) + 0.0      # -0.0 is written as 0
+    if not np.isfinite(value):
+        return format(value, f".{digits}f")
+    with localcontext() as ctx:
+        ctx.prec = 400          # every float's exact value fits: quantize never signals
+        return str(Decimal(value).quantize(Decimal(1).scaleb(-digits), rounding=ROUND_FLOOR))
 
 
 def _step(v):

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .interval import lower_text
+
 __all__ = ["ReportContext", "render", "header", "training", "verified_certificate",
            "sampled_check", "common_baseline", "common_comparison", "online", "noise",
            "lemma", "loop_table", "c_export"]
@@ -194,7 +196,7 @@ def _verifier_rounds(tlog: dict, beta: float) -> list:
          "seconds |", "|---|---|---|---|---|---|---|"]
     for a in asked:
         L.append(f"| {a['round']} | {'yes' if a['proved'] else 'no'} | "
-                 f"{a['verified_beta']:.4f} | {a['falsified_worst']:.4f} | {a['boxes']} | "
+                 f"{lower_text(a['verified_beta'])} | {a['falsified_worst']:.4f} | {a['boxes']} | "
                  f"{a['added']} | {a['seconds']:.0f} |")
     return L + [""]
 
@@ -232,9 +234,9 @@ def _verdict(verified: float, worst: float, target: float, what: str) -> str:
         return f"{what} = {target} is **proved** over the whole continuous domain."
     if worst < target:
         return (f"{what} = {target} does **not** hold: a domain point has rate {worst:.4f}; "
-                f"the largest rate proved is {verified:.4f}.")
+                f"the largest rate proved is {lower_text(verified)}.")
     return (f"{what} = {target} is neither proved nor refuted within the budget: proved "
-            f"{verified:.4f}, worst point found {worst:.4f}.")
+            f"{lower_text(verified)}, worst point found {worst:.4f}.")
 
 
 @_section
@@ -265,7 +267,8 @@ def verified_certificate(ctx: ReportContext) -> list:
         if d is None:
             continue
         point = c.get("falsified_point" if name == "nominal" else "falsified_point_relaxed", {})
-        lines.append(f"| {label} | **{d['verified_beta']:.4f}** | {d['falsified_worst']:.4f} at "
+        lines.append(f"| {label} | **{lower_text(d['verified_beta'])}** | "
+                     f"{d['falsified_worst']:.4f} at "
                      f"{_point_text(point)} | {d['gap']:.4f} | {d['boxes']} | "
                      f"{_fmt(d.get('boxes_per_second'), '.0f')} | {d['seconds']:.0f} | "
                      f"{d['stopped']} |")
@@ -282,18 +285,30 @@ def verified_certificate(ctx: ReportContext) -> list:
                         ("affine_metric", "common metric affine in the state")):
         cm = c.get(name)
         if cm is not None:
-            text = (f"The {label}, verified by the same verifier: proved "
-                    f"{cm['verified_beta']:.4f}, worst point found "
-                    f"{cm['falsified_worst']:.4f} ({cm['boxes']} boxes).")
-            if cm["verified_beta"] > c["verified_beta"]:
-                text += (f" Its proved rate is **higher** than the learned pair's "
-                         f"({c['verified_beta']:.4f}).")
-            elif c["verified_beta"] > cm["falsified_worst"]:
-                text += (" The learned pair's proved rate is above this metric's worst "
-                         "point: the pair provably beats it.")
-            lines += ["", text]
+            lines += ["", _common_verified(label, cm, c["verified_beta"])]
     lines.append("\n")
     return lines
+
+
+def _common_verified(label: str, cm: dict, pair_beta: float) -> str:
+    """One common metric's verified rate, compared with the pair's only where one proves.
+
+    A bound ``≤ 0`` proves no contraction, so two of them are not compared.
+    """
+    vb = cm["verified_beta"]
+    text = (f"The {label}, verified by the same verifier: proved {lower_text(vb)}, worst point "
+            f"found {cm['falsified_worst']:.4f} ({cm['boxes']} boxes).")
+    if not max(vb, pair_beta) > 0:
+        return text + (" Neither this bound nor the learned pair's "
+                       f"({lower_text(pair_beta)}) is positive: neither proves contraction, so "
+                       "they are not compared.")
+    if vb > pair_beta:
+        return text + (f" Its proved rate is **higher** than the learned pair's "
+                       f"({lower_text(pair_beta)}).")
+    if pair_beta > cm["falsified_worst"]:
+        return text + (" The learned pair's proved rate is above this metric's worst "
+                       "point: the pair provably beats it.")
+    return text
 
 
 

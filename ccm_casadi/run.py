@@ -49,6 +49,7 @@ from .certificate import box_grid, certify, grid_product, heldout_axis, robust_r
 from .closed_loop import estimator_settings, simulate_scenario
 from .errors import CacheError, CcmError, ModelError, SolverError
 from .geodesic import GeodesicController, GeodesicSettings
+from .interval import lower_text
 from .network import MetricNetwork
 from .reference import ReferenceGenerator, ReferenceSettings
 from .scenario import (  # noqa: F401 (resolve_scenario: old import path)
@@ -106,8 +107,8 @@ def design_key(scenario: Scenario, network: MetricNetwork, settings: TrainingSet
     Returns
     -------
     str
-        Hex SHA-256 of the model source, the boxes, the architecture and the
-        training settings.
+        Hex SHA-256 of the model source, the boxes, the architecture, the
+        training settings and, when training asks the verifier, its version.
     """
     m = scenario.model
     blob = json.dumps({
@@ -119,6 +120,8 @@ def design_key(scenario: Scenario, network: MetricNetwork, settings: TrainingSet
         "format": TRAINING_FORMAT,
         # n > 2: the λ_min hinge that replaced the minors' (training.py); n ≤ 2 trains as before
         **({"hinge": "lambda_min"} if m.n > 2 else {}),
+        # the verifier in the loop adds counterexamples: a new verifier may train another pair
+        **({"verifier": VERIFIER_VERSION} if settings.resolved(m).verifier_boxes else {}),
         # candidate seeds (the run keeps the best of them): not in the key when there are none
         **({"seeds": list(scenario.seeds)} if scenario.seeds else {})}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
@@ -885,7 +888,8 @@ def _certified_rates(scenario, verification) -> tuple:
     if verification is None:
         return float("nan"), 0.0
     vb = verification["pair"]["verified_beta"]
-    certified = float(np.floor(vb * 1e4) / 1e4) if np.isfinite(vb) else float(vb)
+    # the nearest float to a decimal at most vb is itself at most vb (vb is a float)
+    certified = float(lower_text(vb)) if np.isfinite(vb) else float(vb)
     return certified, float(min(scenario.beta, max(certified, 0.0)))
 
 
@@ -1147,8 +1151,10 @@ def main(argv=None) -> int:
             signal.signal(s, handler)
         _SIGNALLED.clear()
     if not args.quiet:
-        print(f"wrote {out}/ in {time.perf_counter() - t0:.0f} s "
-              f"(β certified {summary['beta_certified']}, final error "
+        vb = (summary.get("certificate") or {}).get("verified_beta")
+        proved = ("not verified" if vb is None else f"verified β ≥ {lower_text(vb)}" + (
+            "" if vb > 0 else ": no contraction proved"))
+        print(f"wrote {out}/ in {time.perf_counter() - t0:.0f} s ({proved}, final error "
               f"{summary['closed_loop']['final_error_to_true_setpoint']:.2e})")
     return 0
 

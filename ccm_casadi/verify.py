@@ -79,7 +79,10 @@ Why the bound is sound, step by step
    verifier's near-diagonal families. The smallest such ``t`` is found by
    bisection (16 steps), started from a Gershgorin/Weyl bound (plus a
    relative margin of 10⁻⁹) or, where that is not finite, from a bracket
-   above the centre's eigenvalue. The largest
+   above the centre's eigenvalue. Where the test does not confirm that top
+   (it loses at second order, so a true top can fail and a larger one pass),
+   up to three wider tops are tried (:func:`_confirmed_top`); any ``t`` the
+   test confirms is a bound, so the choice of tries is one of cost. The largest
    eigenvalue's direction comes last in the factorisation, so the spread of
    the off-diagonal entries enters its pivot only at second order. The box's
    bound is ``1 − t`` (rounded down). For the learned metric the families
@@ -95,11 +98,12 @@ Why the bound is sound, step by step
    (:func:`_remainder_costs`) so that little of it lands where the pencil is
    most sensitive. ``M_low`` is the tangent of the matrix
    convex ``L ↦ L Lᵀ`` at ``θ L_c``, with ``θ = 1`` first and smaller ``θ``
-   (down to ``M ⪰ m I``) where that proves nothing.
+   (down to ``M ⪰ m I``) where that proves nothing or proves only with a
+   widened top; the largest of these sound bounds is kept.
 6. **Not proved is never proved.** A NaN or infinite value anywhere, a
-   metric that is not proved positive definite on the box, or a bracket that
-   LDLᵀ does not confirm gives the box the bound ``−inf``; it can only be
-   split, never counted as proved. Libm's ``exp``, ``tanh``, ``log`` are
+   metric that is not proved positive definite on the box, or a bracket top
+   that LDLᵀ confirms neither as it is nor widened gives the box the bound
+   ``−inf``; it can only be split, never counted as proved. Libm's ``exp``, ``tanh``, ``log`` are
    assumed accurate to 16 ulps (:data:`ccm_casadi.interval.TRANSCENDENTAL_ULPS`),
    a stated margin well above their documented error.
 
@@ -135,16 +139,17 @@ import numpy as np
 from .affine import Affine
 from .engine import map_chunks, share
 from .graph import GraphProgram
-from .interval import Interval, gamma, round_down, round_up, up_sum
+from .interval import Interval, gamma, lower_text, round_down, round_up, up_sum
 from .model import Model
 from .rates import point_rates
 
 _U_ = np.finfo(float).eps / 2
 _TINY_ = np.finfo(float).smallest_subnormal
 
-# Part of every cached verification's key: bump it whenever a change here (or in
-# the arithmetic it uses) can change a bound, so no report reuses an older verdict.
-VERIFIER_VERSION = 11
+# Part of every cached verification's key, and of a pair's design key when training asks
+# the verifier (run.design_key): bump it whenever a change here (or in the arithmetic it
+# uses) can change a bound, so no report reuses an older verdict or pair.
+VERIFIER_VERSION = 12
 
 __all__ = ["VERIFIER_VERSION", "RateProblem", "box_bounds", "VerificationResult", "verify",
            "rate_problem"]
@@ -666,7 +671,8 @@ def _rate_bound(M0, S, M1, N, k, structural: bool = False, steps: int = 16):
     only claimed where both metrics are positive definite; with ``structural``
     (``M = m I + L Lᵀ``, ``m > 0``) both are positive definite everywhere and
     ``M0`` may be any lower bound of ``M(x)`` in Loewner order: for ``t ≥ 0``,
-    ``t M(x) − S ⪰ t M0 − S``.
+    ``t M(x) − S ⪰ t M0 − S``. A top the test refuses is widened
+    (:func:`_confirmed_top`); the boxes where that was needed are returned too.
     """
     Mc, MG, ME = _stack(M0, N, k)
     Sc, SG, SE = _stack(S, N, k)
@@ -691,8 +697,9 @@ def _rate_bound(M0, S, M1, N, k, structural: bool = False, steps: int = 16):
     metrics_pd = (np.ones(N, dtype=bool) if structural
                   else _ldl_positive(N2, NG, NE) & _positive_definite(M1, N, k))
     finite &= metrics_pd
-    positive = _positivity_test(N2, NG, NE, C2, CG, CE)
-    t_hi = np.where(positive(t_hi) & finite, t_hi, np.inf)
+    forms = (N2, NG, NE, C2, CG, CE)
+    positive = _positivity_test(*forms)
+    t_hi, widened = _confirmed_top(t_lo, t_hi, finite, positive, forms)
     finite &= np.isfinite(t_hi)
     for _ in range(steps):
         t = np.where(finite, 0.5 * (t_lo + t_hi), 0.0)
@@ -709,7 +716,55 @@ def _rate_bound(M0, S, M1, N, k, structural: bool = False, steps: int = 16):
     with np.errstate(all="ignore"):
         rest = np.sqrt(np.sum(CE * CE, axis=(1, 2))) + np.abs(t_w) * np.sqrt(
             np.sum(NE * NE, axis=(1, 2)))
-    return lb, np.concatenate([weight, np.where(np.isfinite(rest), rest, 1.0)[:, None]], axis=1)
+    weight = np.concatenate([weight, np.where(np.isfinite(rest), rest, 1.0)[:, None]], axis=1)
+    return lb, weight, widened
+
+
+def _confirmed_top(t_lo, t_hi, finite, positive, forms, widenings: int = 3):
+    """The bracket's top, confirmed by the positivity test; ``∞`` where no try is.
+
+    The top (Gershgorin/Weyl's bound of ``λ_max`` over the families, or the
+    fallback ``4 t_lo + 4``) may be refused by the test, which loses at second
+    order in the box's width (the LDLᵀ in affine arithmetic, or the 2×2
+    closed form), while a larger top passes. Where it is refused, the top is
+    widened to ``t_lo + 4^j (t_hi − t_lo)``, ``j = 1 … widenings``, and only
+    those boxes are tested again. Sound whatever the tries: a top is kept
+    only where the test confirms it, and ``t ≥ t_lo ≥ 0`` (which the
+    structural case needs). ``positive`` is ``_positivity_test(*forms)``,
+    passed in so that the bisection reuses it.
+
+    Parameters
+    ----------
+    t_lo, t_hi : ndarray
+        The bracket ``(B,)``.
+    finite : ndarray
+        Boxes whose forms are finite and whose metrics are positive definite.
+    positive : callable
+        The test of :func:`_positivity_test` for all the boxes.
+    forms : tuple
+        ``(N2, NG, NE, C2, CG, CE)``, for the test on a subset of the boxes.
+    widenings : int
+        Number of wider tops tried.
+
+    Returns
+    -------
+    top : ndarray
+        The confirmed top, or ``∞``.
+    widened : ndarray of bool
+        Boxes whose top was confirmed only after widening (a bound that may
+        be loose: :func:`_bound` tries its other lower bounds of ``M`` there).
+    """
+    top = np.where(finite & positive(t_hi), t_hi, np.inf)
+    widened = np.zeros(top.shape, dtype=bool)
+    for j in range(1, widenings + 1):
+        idx = np.flatnonzero(finite & np.isinf(top))
+        if idx.size == 0:
+            break
+        t = t_lo[idx] + 4.0 ** j * (t_hi[idx] - t_lo[idx])   # any t: the test decides
+        ok = _positivity_test(*(f[idx] for f in forms))(t)
+        top[idx[ok]] = t[ok]
+        widened[idx[ok]] = True
+    return top, widened
 
 
 def _symbol_weights(CG, NG, t):
@@ -853,17 +908,18 @@ def _bound(problem, at_x, xl, skip):
     structural = _structurally_positive(problem)
     # M(x+) ≻ 0 needs a proof only when the metric is not positive by construction
     M1 = None if structural else _as_matrix(M1s[0], (n, n), N, k)
-    lower, weight = _rate_bound(_both_sides(P, _symmetric_part(at_x["M0"])), S, M1, N, k,
-                                structural)
-    # further lower bounds of M(x), only where the tangent at the centre proves nothing
-    # (the weights stay those of the tangent at the centre: they say what makes it fail)
-    idx = np.flatnonzero(~np.isfinite(lower) & ~skip)
+    lower, weight, widened = _rate_bound(_both_sides(P, _symmetric_part(at_x["M0"])), S, M1,
+                                         N, k, structural)
+    # further lower bounds of M(x), only where the tangent at the centre proves nothing or
+    # only with a widened top (the weights stay those of the tangent at the centre: they
+    # say what makes it fail); the largest bound is kept, each being sound
+    idx = np.flatnonzero((~np.isfinite(lower) | widened) & ~skip)
     if idx.size and structural and len(at_x["lows"]) > 1:
         lows, S_idx = _take_lows(at_x["lows"], idx), _take(S, idx)
         for t in range(1, len(lows)):
             low = _symmetric_part(_as_matrix(lows[t], (n, n), idx.size, k))
             low = _both_sides(P[idx], low)
-            lb, _ = _rate_bound(low, S_idx, None, idx.size, k, structural)
+            lb, _, _ = _rate_bound(low, S_idx, None, idx.size, k, structural)
             lower[idx] = np.maximum(lower[idx], lb)
     return lower, weight
 
@@ -1231,7 +1287,7 @@ def verify(problem: RateProblem, *, target: float | None = None, tol: float = 2e
         if progress is not None and time.perf_counter() - last_said > 10.0:
             last_said = time.perf_counter()
             progress(f"    {state.boxes} boxes, {time.perf_counter() - t0:.0f} s: proved ≥ "
-                     f"{state.lower():.4f}, worst seen {state.upper:.4f}")
+                     f"{lower_text(state.lower())}, worst seen {state.upper:.4f}")
     vb = state.lower()
     lowest = {}
     if keep_lowest > 0:

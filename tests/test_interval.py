@@ -121,3 +121,19 @@ def test_directed_rounding_moves_at_least_one_ulp_and_at_most_three():
         assert not np.any(np.isfinite(round_up(odd))) and not np.any(np.isfinite(round_down(odd)))
         assert np.isnan(round_up(odd)[2]) and np.isnan(round_down(odd)[2])
     assert round_up(np.float64(1.0)) > 1.0 and round_down(0.0) < 0.0     # scalars too
+
+
+def test_lower_text_never_writes_a_figure_above_the_bound():
+    from decimal import Decimal
+
+    from ccm_casadi.interval import lower_text
+    assert lower_text(0.050986) == "0.0509"          # to nearest it would be 0.0510
+    assert lower_text(-0.99152) == "-0.9916"
+    assert lower_text(0.26) == "0.2600" and lower_text(-127.00732) == "-127.0074"
+    assert lower_text(0.19749999999999998) == "0.1974"   # just below 0.1975 as a float
+    assert lower_text(float("-inf")) == "-inf" and lower_text(float("nan")) == "nan"
+    assert lower_text(-0.0) == "0.0000" and lower_text(-1e30).startswith("-1000000000000000")
+    rng = np.random.default_rng(0)
+    for v in np.concatenate([rng.normal(size=2000), rng.normal(size=200) * 1e-5]):
+        text = lower_text(v)
+        assert Decimal(text) <= Decimal(float(v)) < Decimal(text) + Decimal("0.0001")

@@ -11,6 +11,7 @@ import ccm_casadi.report as report
 import ccm_casadi.report_figures as report_figures
 import ccm_casadi.report_sections as sections
 from ccm_casadi.common_metric import RateSweep
+from ccm_casadi.interval import lower_text
 
 SOURCES = [Path(m.__file__) for m in (report, sections, report_figures)]
 
@@ -138,3 +139,24 @@ def test_comparison_remarks_call_a_ratio_verified_only_when_it_is(vrr, srr, word
     summary["plant_at_setpoint"] = {"controllability": 1.0}
     text = " ".join(sections._comparison_remarks(SimpleNamespace(summary=summary, common={})))
     assert words in text and "certified" not in text
+
+
+@pytest.mark.parametrize("common, worst, pair, words", [
+    (-0.23, 0.03, -0.99, "neither proves contraction, so they are not compared"),
+    (-0.23, 0.03, -np.inf, "neither proves contraction"),
+    (0.20, 0.21, -np.inf, "Its proved rate is **higher** than the learned pair's (-inf)"),
+    (0.20, 0.21, 0.26, "the pair provably beats it"),
+    (0.10, 0.30, 0.26, None),                   # the pair's bound is below its worst point
+    (0.050986, 0.06, 0.2, "proved 0.0509, worst"),   # a bound is written rounded down
+])
+def test_common_metric_is_compared_only_where_a_bound_proves_contraction(common, worst, pair,
+                                                                         words):
+    text = sections._common_verified("constant common metric",
+                                     {"verified_beta": common, "falsified_worst": worst,
+                                      "boxes": 10}, pair)
+    assert text.startswith("The constant common metric, verified by the same verifier: "
+                           f"proved {lower_text(common)}, worst")
+    if words is None:
+        assert "provably" not in text and "higher" not in text and "Neither" not in text
+    else:
+        assert words in text

@@ -627,3 +627,15 @@ def test_every_committed_pair_is_the_current_codes_design(name):
     network = run_module.MetricNetwork.for_model(scenario.model, scenario.hidden_layers)
     key = str(np.load(ROOT / "reports" / name / "weights.npz")["key"])
     assert key == run_module.design_key(scenario, network, tset)
+
+
+@pytest.mark.parametrize("boxes", [None, 0])
+def test_design_key_carries_the_verifier_version_only_when_training_asks_it(monkeypatch, boxes):
+    from dataclasses import replace
+    scenario = load_scenario(ROOT / "problems" / "paper_example.toml")
+    tset = replace(run_module.training_settings(scenario), verifier_boxes=boxes)
+    network = run_module.MetricNetwork.for_model(scenario.model, scenario.hidden_layers)
+    before = run_module.design_key(scenario, network, tset)
+    monkeypatch.setattr(run_module, "VERIFIER_VERSION", run_module.VERIFIER_VERSION + 1)
+    after = run_module.design_key(scenario, network, tset)
+    assert (before != after) == (boxes is None)     # None: the default 1 M boxes per call

@@ -306,3 +306,62 @@ def test_lowest_boxes_are_the_frontier_below_the_goal_lowest_first():
     assert np.all(np.diff(low["lower"]) >= 0) and np.all(low["lower"] < 0.52)
     assert np.all(low["lo"] <= low["hi"])
     assert verify(rate_problem(model, metric), target=0.3, max_boxes=3_000).lowest == {}
+
+
+def _families(C2, CG=None, NG=None):
+    """Affine families ``N = I + NG ε``, ``C = C2 + CG ε`` with no error radii."""
+    C2 = np.asarray(C2, float)
+    k = 1 if CG is None else CG.shape[-1]
+    CG = np.zeros(C2.shape + (k,)) if CG is None else CG
+    NG = np.zeros(C2.shape + (k,)) if NG is None else NG
+    N2 = np.broadcast_to(np.eye(C2.shape[-1]), C2.shape).copy()
+    return N2, NG, np.zeros_like(C2), C2, CG, np.zeros_like(C2)
+
+
+@pytest.mark.parametrize("n", [2, 3])
+def test_a_top_the_test_refuses_is_widened_and_only_confirmed_tops_are_kept(n):
+    """Known answers: N = I and C = diag(λ) have λ_max(C, N) = max λ."""
+    from ccm_casadi.verify import _confirmed_top, _positivity_test
+    lam = np.array([1.0, 100.0, 1.0, 1.0, 5.0])
+    forms = _families([np.diag([v] + [0.0] * (n - 1)) for v in lam])
+    t_lo = np.array([0.25, 0.0, 0.0, 0.0, 0.0])
+    t_hi = np.array([0.5, 0.5, 0.5, 1.5, 0.5])
+    finite = np.array([True, True, False, True, True])   # box 2: nothing may be claimed
+    top, widened = _confirmed_top(t_lo, t_hi, finite, _positivity_test(*forms), forms)
+    assert top[0] == 1.25                # 0.25 + 4 · 0.25: refused at 0.5, confirmed
+    assert np.isinf(top[1])              # 2, 8, 32 are all below 100
+    assert np.isinf(top[2])
+    assert top[3] == 1.5                 # confirmed as it is: not widened
+    assert top[4] == 8.0                 # 2 is refused, 8 = 16 · 0.5 is confirmed
+    np.testing.assert_array_equal(widened, [True, False, False, False, True])
+
+
+@pytest.mark.parametrize("n", [2, 3])
+def test_widened_tops_bound_every_member_of_the_families(n):
+    """Soundness: a confirmed top is above λ_max(C, N) at sampled members and vertices."""
+    from ccm_casadi.verify import _confirmed_top, _positivity_test
+    rng = np.random.default_rng(n)
+    B, k = 200, 2
+    A = rng.normal(size=(B, n, n))
+    C2 = A @ np.swapaxes(A, 1, 2)
+    CG = rng.normal(scale=0.3, size=(B, n, n, k))
+    CG = 0.5 * (CG + np.swapaxes(CG, 1, 2))
+    NG = rng.normal(scale=0.05, size=(B, n, n, k))
+    NG = 0.5 * (NG + np.swapaxes(NG, 1, 2))
+    forms = _families(C2, CG, NG)
+    centre = np.linalg.eigvalsh(C2)[:, -1]       # the centre's eigenvalue: too low a top
+    # from a bracket of 0.5 % of it the tries are 1.015, 1.075 and 1.315 times the centre's
+    # eigenvalue: a top is confirmed close above the family's maximum or not at all
+    top, widened = _confirmed_top(0.995 * centre, centre, np.ones(B, bool),
+                                  _positivity_test(*forms), forms)
+    assert widened.sum() > B // 4 and np.isinf(top).sum() > B // 10   # both outcomes occur
+    members = [rng.uniform(-1, 1, k) for _ in range(64)] + [
+        np.array(v, float) - 1.0 for v in np.ndindex(*(3,) * k)]   # and the grid -1, 0, 1
+    worst = np.full(B, -np.inf)
+    for e in members:
+        C = C2 + CG @ e
+        N = np.eye(n) + NG @ e
+        Li = np.linalg.inv(np.linalg.cholesky(N))
+        worst = np.maximum(worst, np.linalg.eigvalsh(Li @ C @ np.swapaxes(Li, 1, 2))[:, -1])
+    ok = np.isfinite(top)
+    assert np.all(worst[ok] < top[ok])

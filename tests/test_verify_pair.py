@@ -101,6 +101,6 @@ def test_bisection_finds_the_generalised_eigenvalue_of_point_matrices(lam):
     def forms(A):
         return [[Affine(np.full(B, A[i, j]), np.zeros((B, k)), np.zeros(B)) for j in range(2)]
                 for i in range(2)]
-    lb, _ = _rate_bound(forms(M), forms(S), None, B, k, structural=True)
+    lb, _, _ = _rate_bound(forms(M), forms(S), None, B, k, structural=True)
     assert lb[0] <= 1 - lam
     assert lb[0] >= 1 - lam - 1e-4
