@@ -576,7 +576,7 @@ def markdown(doc: dict) -> str:
     for name, s in doc["spread"].items():
         if s:
             # verified figures are lower bounds: written rounded down
-            low = lower_text if name.startswith("verified") else (lambda v: f"{v:.4f}")
+            low = lower_text if name.startswith("verified") else _fmt
             lines.append(f"| {name} | {s['n']} | {low(s['min'])} | {low(s['max'])} | "
                          f"{s['mean']:.4f} | {s['std']:.4f} | {s['range']:.4f} |")
     lines += ["", "## Findings", ""] + [f"- {t}" for t in doc["findings"]]

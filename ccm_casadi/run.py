@@ -888,8 +888,9 @@ def _certified_rates(scenario, verification) -> tuple:
     if verification is None:
         return float("nan"), 0.0
     vb = verification["pair"]["verified_beta"]
-    # the nearest float to a decimal at most vb is itself at most vb (vb is a float)
-    certified = float(lower_text(vb)) if np.isfinite(vb) else float(vb)
+    # the nearest float to a decimal at most vb is itself at most vb (vb is a float);
+    # ±inf and NaN come back as they are
+    certified = float(lower_text(vb))
     return certified, float(min(scenario.beta, max(certified, 0.0)))
 
 

@@ -103,9 +103,10 @@ Why the bound is sound, step by step
 6. **Not proved is never proved.** A NaN or infinite value anywhere, a
    metric that is not proved positive definite on the box, or a bracket top
    that LDLᵀ confirms neither as it is nor widened gives the box the bound
-   ``−inf``; it can only be split, never counted as proved. Libm's ``exp``, ``tanh``, ``log`` are
-   assumed accurate to 16 ulps (:data:`ccm_casadi.interval.TRANSCENDENTAL_ULPS`),
-   a stated margin well above their documented error.
+   ``−inf``; it can only be split, never counted as proved. Libm's ``exp``,
+   ``tanh``, ``log`` are assumed accurate to 16 ulps
+   (:data:`ccm_casadi.interval.TRANSCENDENTAL_ULPS`), a stated margin well
+   above their documented error.
 
 Search
 ------
