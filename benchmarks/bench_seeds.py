@@ -505,34 +505,28 @@ def _point_text(p: dict) -> str:
 
 
 def markdown(doc: dict) -> str:
-    """The Markdown report of a study (see :func:`main`)."""
-    ceiling = doc["ceiling"]
+    """The Markdown report of a study (see :func:`main`), from ``seed_study.md.in``."""
     runs = [r for r in doc["seeds"] if "falsified" in r]
-    verified = any("verified" in r for r in runs)
-    lines = [f"# Seed study: {doc['scenario']}", "",
-             f"Command: `{doc['command']}`  ",
-             f"Seeds {doc['seed_list']}; IPOPT Hessian in training: "
-             f"{doc.get('hessian', 'gauss-newton')}; {doc['workers']} Dask worker(s) "
-             f"({doc['cluster']}); ccm_casadi {doc['versions']['ccm_casadi']}, casadi "
-             f"{doc['versions']['casadi']}, numpy {doc['versions']['numpy']}, dask "
-             f"{doc['versions']['dask']}; {doc['machine']['platform']}, "
-             f"{doc['machine']['cpu_count']} cores, load average at start "
-             f"{doc['machine']['load_average_start']}; total wall time "
-             f"{doc['wall_seconds']:.0f} s.", "",
-             "Each pair is trained as `python -m ccm_casadi.run "
-             f"{doc['scenario']} --retrain` trains a candidate seed "
-             "(`ccm_casadi.seeds.train_candidate`, one Dask task per seed; weights, check "
-             "points and falsifier counterexamples all follow the seed). "
-             "*Ranking* is the figure `run` ranks the candidates by (the falsifier from "
-             "seeded random starts and the box vertices only). "
-             "*Held-out* figures are sampled on the run's held-out grid at "
-             f"β = {doc['beta']}; *falsified* figures are the worst rates a multi-start IPOPT "
-             f"search found on the continuous domain, started from {doc['falsifier_starts']} "
-             "seeded random points per domain, the box vertices, the held-out grid's 16 lowest "
-             f"points (robust: the grid's worst and the nominal worst) and the 16 lowest of a "
-             f"seeded sample of {doc['samples']} uniform points and {doc['samples']} points "
-             "with x+ on a face of X. They are upper bounds of the true minimum, so a verified "
-             "bound can never exceed them.", ""]
+    c = doc.get("committed")
+    located = runs + ([dict(c, seed="committed")] if c and "falsified" in c else [])
+    v, m = doc["versions"], doc["machine"]
+    template = (Path(__file__).parent / "seed_study.md.in").read_text()
+    return template.format(
+        scenario=doc["scenario"], command=doc["command"], seed_list=doc["seed_list"],
+        hessian=doc.get("hessian", "gauss-newton"), workers=doc["workers"],
+        cluster=doc["cluster"], v_ccm=v["ccm_casadi"], v_casadi=v["casadi"],
+        v_numpy=v["numpy"], v_dask=v["dask"], platform=m["platform"],
+        cpu_count=m["cpu_count"], load=m["load_average_start"],
+        wall=f"{doc['wall_seconds']:.0f}", beta=doc["beta"], starts=doc["falsifier_starts"],
+        samples=doc["samples"], m_floor=doc["m_floor"], table=_seed_table(doc),
+        spread=_spread_rows(doc), findings="\n".join(f"- {t}" for t in doc["findings"]),
+        where=_where_rows(located), timings=_timing_lines(runs), how=_how_lines(located))
+
+
+def _seed_table(doc: dict) -> str:
+    """One row per seed (and the committed pair's), a verified column when any was run."""
+    ceiling = doc["ceiling"]
+    verified = any("verified" in r for r in doc["seeds"] if "falsified" in r)
     head = ("| seed | training s | rounds | converged | held-out fraction | held-out worst | "
             "robust grid β_ℓ | ranking nominal / robust | falsified nominal | falsified robust |")
     rule = "|---|---|---|---|---|---|---|---|---|---|"
@@ -541,7 +535,7 @@ def markdown(doc: dict) -> str:
         rule += "---|"
     head += f" falsified ≥ {ceiling}? |"
     rule += "---|"
-    lines += [head, rule]
+    lines = [head, rule]
     for r in doc["seeds"]:
         if "falsified" not in r:
             lines.append(f"| {r['seed']} | {r.get('status', 'error')} |" + " |" * (
@@ -570,38 +564,30 @@ def markdown(doc: dict) -> str:
             f"– | {_fmt(f['nominal']['worst'])} | {_fmt(f['robust']['worst'])} |"
             + (" – |" if verified else "")
             + f" {'yes' if f['nominal']['worst'] >= ceiling else 'no'} |")
-    lines += ["", "Spread across the seeds that finished (std: population, ddof = 0):", "",
-              "| figure | n | min | max | mean | std | max − min |",
-              "|---|---|---|---|---|---|---|"]
+    return "\n".join(lines)
+
+
+def _spread_rows(doc: dict) -> str:
+    """The spread table's rows; verified figures are lower bounds, written rounded down."""
+    rows = []
     for name, s in doc["spread"].items():
         if s:
-            # verified figures are lower bounds: written rounded down
             low = lower_text if name.startswith("verified") else _fmt
-            lines.append(f"| {name} | {s['n']} | {low(s['min'])} | {low(s['max'])} | "
-                         f"{s['mean']:.4f} | {s['std']:.4f} | {s['range']:.4f} |")
-    lines += ["", "## Findings", ""] + [f"- {t}" for t in doc["findings"]]
-    lines += ["", "## Where the falsified minima are", "",
-              "λ(M) are the eigenvalues of M(x, r̂) and M(x+, r̂) (floor m = "
-              f"{doc['m_floor']}). *Floor share* is the part of the critical quadratic form "
-              "the floor supplies: m|v|²/vᵀM(x)v and m|w|²/wᵀM(x+)w, with v the top "
-              "generalised eigenvector and w = Φv (1 means L Lᵀ adds nothing in that "
-              "direction). *Rate, half floor* is the rate at the same point with the same L "
-              "and K and the floor halved. |x+ − x| is the step; where it is small, "
-              "M(x+) ≈ M(x) and any metric gives a rate ≲ 1 − ρ(Φ)² (Φ = A + BK): "
-              "only the gain K, not the metric, can raise that bound (1 − ρ(A)² is it with "
-              "K = 0; 1 − ‖Φ‖² is the identity metric's rate there).", "",
-              "| seed | domain | rate | point | x on | x+ on | u, r, r̂ on | λ(M(x)) | "
-              "λ(M(x+)) | floor share x / x+ | rate, half floor | \\|x+ − x\\| | "
-              "1 − ρ(Φ)² | 1 − ρ(A)² | 1 − ‖Φ‖² |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    located = runs + ([dict(c, seed="committed")] if c and "falsified" in c else [])
+            rows.append(f"| {name} | {s['n']} | {low(s['min'])} | {low(s['max'])} | "
+                        f"{s['mean']:.4f} | {s['std']:.4f} | {s['range']:.4f} |")
+    return "\n".join(rows)
+
+
+def _where_rows(located: list) -> str:
+    """Where each pair's falsified minimum lies: one row per pair and domain."""
+    rows = []
     for r in located:
         for dom in ("nominal", "robust"):
             f = r["falsified"][dom]
             w = f.get("where")
             if not w:
                 continue
-            lines.append(
+            rows.append(
                 f"| {r['seed']} | {dom} | {f['worst']:.4f} | {_point_text(f['point'])} | "
                 f"{', '.join(w['faces_x']) or '–'} | {', '.join(w['faces_x_next']) or '–'} | "
                 f"{', '.join(w['faces_u'] + w['faces_r'] + w['faces_r_hat']) or '–'} | "
@@ -610,8 +596,12 @@ def markdown(doc: dict) -> str:
                 f"{w['rate_half_floor']:.4f} | {w['step_norm']:.2e} | "
                 f"{w['fixed_point_bound']:.4f} | {w['open_loop_bound']:.4f} | "
                 f"{w['identity_metric_rate']:.4f} |")
-    lines += ["", "Per-seed timings (s): training (in the task) / held-out and robust grids / "
-              "falsifier nominal + robust / whole task:", ""]
+    return "\n".join(rows)
+
+
+def _timing_lines(runs: list) -> str:
+    """Per seed: training, grids, falsifier and task seconds, points and last status."""
+    lines = []
     for r in runs:
         f = r["falsified"]
         lines.append(f"- seed {r['seed']}: {r['training_seconds']:.1f} / "
@@ -621,9 +611,12 @@ def markdown(doc: dict) -> str:
                      f"{r['solver_status']}" + (
                          f"; verification {r['verified']['seconds_wall']:.1f}"
                          if "verified" in r else ""))
-    lines += ["", "How each worst rate was found: lowest of the sample / the falsifier "
-              "(its starts included) / after holding the bound coordinates fixed and "
-              "solving again (*polish*):", ""]
+    return "\n".join(lines)
+
+
+def _how_lines(located: list) -> str:
+    """Per pair and domain: the sample's, the falsifier's and the polished worst rate."""
+    lines = []
     for r in located:
         for dom in ("nominal", "robust"):
             f = r["falsified"][dom]
@@ -631,7 +624,7 @@ def markdown(doc: dict) -> str:
                          f"({f['sample']['points']} sample points with x+ in X) / "
                          f"{_fmt(f['falsifier_worst'])} ({f['starts']} starts) / "
                          f"{_fmt(f['worst'])}")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines)
 
 
 def findings(doc: dict) -> list:

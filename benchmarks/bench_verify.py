@@ -150,38 +150,36 @@ def main(argv=None) -> int:
             problem = rate_problem(model, metric, robust=robust, network=network, weights=weights)
             rows += _run(problem, model, metric, deltas, levels[robust], client, settings,
                          starts[robust])
-    lines = [f"# Verifier benchmark ({args.folder.name})", "",
-             f"Command: `python {' '.join(sys.argv)}`; {workers} Dask workers on "
-             f"{platform.platform()} ({os.cpu_count()} cores); "
-             f"total {time.perf_counter() - t0:.0f} s; load average {load:.1f} at the start "
-             f"and {os.getloadavg()[0]:.1f} at the end (other processes slow the workers)."
-             " One branch and bound per domain (batch "
-             f"{settings.batch}, chunk {settings.chunk}"
-             f"{'' if args.batch is not None else ', as the run'}), the falsifier started "
-             "from the run's start set (its random starts and the held-out grid's 16 lowest "
-             "points), stopped at the worst rate seen minus "
-             f"tol = {args.tol} or at {args.budget} boxes; a level β* − δ is listed with the "
-             "boxes and seconds at which the proved bound first reached it (— : not within the "
-             "budget). Rows marked *given* are absolute levels (the scenario's design rates, "
-             "and the issue's robust target 0.18) rather than offsets from β*.", "",
-             "| domain | falsified worst β* | δ | level | boxes | seconds | run boxes/s |",
-             "|---|---|---|---|---|---|---|"]
-    for r in rows:
-        delta = f"{r['delta']:.4f} (*given*)" if r["kind"] else f"{r['delta']}"
-        lines.append(f"| {r['domain']} | {r['falsified_worst']:.4f} | {delta} | "
-                     f"{r['level']:.4f} | {r['boxes'] if r['proved'] else '—'} | "
-                     f"{_fmt(r['seconds'])} | {r['boxes_per_second']:.0f} |")
-    for dom in dict.fromkeys(r["domain"] for r in rows):
-        r = next(v for v in rows if v["domain"] == dom)
-        lines.append(f"\n{dom}: {r['run_boxes']} boxes in {r['run_seconds']:.0f} s, proved "
-                     f"β ≥ {lower_text(r['run_verified_beta'])} (stopped: {r['stopped']}); the "
-                     f"falsifier's worst rate {r['falsifier_worst']:.4f}.")
+    info = {"folder": args.folder.name, "command": " ".join(sys.argv), "workers": workers,
+            "platform": platform.platform(), "cores": os.cpu_count(),
+            "total": f"{time.perf_counter() - t0:.0f}", "load_start": f"{load:.1f}",
+            "load_end": f"{os.getloadavg()[0]:.1f}", "batch": settings.batch,
+            "chunk": settings.chunk, "as_run": "" if args.batch is not None else ", as the run",
+            "tol": args.tol, "budget": args.budget}
     # beside, not inside, the run's report folder (that one holds only what the run writes)
     out = Path(__file__).resolve().parents[1] / "reports" / "benchmarks" / args.folder.name
     out.mkdir(parents=True, exist_ok=True)
-    storage.write_text(out / "bench_verify.md", "\n".join(lines) + "\n")
+    storage.write_text(out / "bench_verify.md", markdown(rows, info))
     storage.write_json(out / "bench_verify.json", rows)
     return 0
+
+
+def markdown(rows: list, info: dict) -> str:
+    """The table of :func:`main` from ``bench_verify.md.in``; ``info`` fills its header."""
+    table = []
+    for r in rows:
+        delta = f"{r['delta']:.4f} (*given*)" if r["kind"] else f"{r['delta']}"
+        table.append(f"| {r['domain']} | {r['falsified_worst']:.4f} | {delta} | "
+                     f"{r['level']:.4f} | {r['boxes'] if r['proved'] else '—'} | "
+                     f"{_fmt(r['seconds'])} | {r['boxes_per_second']:.0f} |")
+    summaries = []
+    for dom in dict.fromkeys(r["domain"] for r in rows):
+        r = next(v for v in rows if v["domain"] == dom)
+        summaries.append(f"\n{dom}: {r['run_boxes']} boxes in {r['run_seconds']:.0f} s, proved "
+                         f"β ≥ {lower_text(r['run_verified_beta'])} (stopped: {r['stopped']}); "
+                         f"the falsifier's worst rate {r['falsifier_worst']:.4f}.")
+    template = (Path(__file__).parent / "bench_verify.md.in").read_text()
+    return template.format(table="\n".join(table), summaries="\n".join(summaries), **info)
 
 
 def _fmt(v) -> str:
