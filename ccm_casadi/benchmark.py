@@ -31,52 +31,10 @@ import casadi as ca
 import numpy as np
 
 from .codegen import CController, ExportSettings, build_shared_library, export_controller
+from .codegen.sources import fill_template
 from .geodesic import GeodesicController, GeodesicSettings
 
 __all__ = ["benchmark_controller", "sample_points", "time_c_loop"]
-
-_HARNESS = """\
-#define _POSIX_C_SOURCE 199309L
-#include <stdio.h>
-#include <time.h>
-
-#include "ccm_controller.h"
-
-#define NPTS {npts}
-#define ROUNDS {rounds}
-#define W (2 * CCM_NX + CCM_NU + CCM_NR)
-
-static const double points[NPTS * W] = {{
-{points}
-}};
-static double elapsed[NPTS * ROUNDS];
-
-int main(void) {{
-  double u[CCM_NU], sink = 0.0;
-  struct timespec t0, t1;
-  int i, r, codes = 0;
-  for (i = 0; i < NPTS; ++i) {{ /* warm-up */
-    const double *p = points + i * W;
-    codes += ccm_control(p, p + CCM_NX, p + 2 * CCM_NX, p + 2 * CCM_NX + CCM_NU, u) != 0;
-    sink += u[0];
-  }}
-  for (r = 0; r < ROUNDS; ++r) {{
-    for (i = 0; i < NPTS; ++i) {{
-      const double *p = points + i * W;
-      clock_gettime(CLOCK_MONOTONIC, &t0);
-      ccm_control(p, p + CCM_NX, p + 2 * CCM_NX, p + 2 * CCM_NX + CCM_NU, u);
-      clock_gettime(CLOCK_MONOTONIC, &t1);
-      sink += u[0];
-      elapsed[r * NPTS + i] = 1e6 * (double)(t1.tv_sec - t0.tv_sec)
-                              + 1e-3 * (double)(t1.tv_nsec - t0.tv_nsec);
-    }}
-  }}
-  printf("%d %.17g\\n", codes, sink);
-  for (i = 0; i < NPTS * ROUNDS; ++i) printf("%.4f\\n", elapsed[i]);
-  return 0;
-}}
-"""
-
 
 def sample_points(model, count: int, seed: int, near: float | None = None) -> np.ndarray:
     """Random ``(x, x*, u*, r̂)`` rows uniformly in the model's boxes.
@@ -133,7 +91,8 @@ def time_c_loop(exported, points: np.ndarray, rounds: int, cflags: list[str],
     """
     body = ",\n".join(", ".join(repr(float(v)) for v in row) for row in points)
     src = workdir / "bench_main.c"
-    src.write_text(_HARNESS.format(npts=len(points), rounds=rounds, points=body))
+    src.write_text(fill_template("timing_harness.c.in", npts=len(points), rounds=rounds,
+                                 points=body))
     exe = workdir / "bench_main"
     subprocess.run(["cc", *cflags, "-I", str(exported.directory), "-o", str(exe), str(src),
                     str(exported.source), "-lm"], check=True, capture_output=True, text=True)

@@ -20,7 +20,7 @@ from ..model import Model
 from .kernels import node_kernels, work_sizes
 from .settings import ExportedController, ExportSettings, as_export_settings
 
-__all__ = ["generate_sources", "export_controller", "FILE_NAMES"]
+__all__ = ["generate_sources", "export_controller", "fill_template", "FILE_NAMES"]
 
 #: Names of the generated files, in the order :func:`generate_sources` returns them.
 FILE_NAMES = ("ccm_controller.h", "ccm_controller.c", "example_main.c", "Makefile")
@@ -43,7 +43,26 @@ def _template(name: str) -> _Template:
     return _Template(text)
 
 
-def _fill(template: str, **values) -> str:
+def fill_template(template: str, **values) -> str:
+    """The file ``templates/<template>`` with its ``${name}`` placeholders filled.
+
+    Parameters
+    ----------
+    template : str
+        File name in ``ccm_casadi/codegen/templates``.
+    **values
+        One value per placeholder (``str()`` of each is written).
+
+    Returns
+    -------
+    str
+        The filled text.
+
+    Raises
+    ------
+    KeyError
+        If a placeholder has no value.
+    """
     return _template(template).substitute(**values)
 
 
@@ -78,10 +97,10 @@ def _header(model: Model, settings: ExportSettings, nz: int) -> str:
     geo = settings.geodesic
     outside = ""
     if settings.check_boxes:
-        outside = _fill("outside_box_code.h.in",
+        outside = fill_template("outside_box_code.h.in",
                         state_box=_box_text(model.state_box, "x"),
                         parameter_box=_box_text(model.parameter_box, "r"))
-    return _fill("ccm_controller.h.in", name=model.name, n=model.n, m=model.m, l=model.l,
+    return fill_template("ccm_controller.h.in", name=model.name, n=model.n, m=model.m, l=model.l,
                  nz=nz, degree=geo.degree, nodes=geo.nodes, quadrature=geo.quadrature,
                  box=_box_text(model.input_box, "u"), max_newton=settings.max_newton_steps,
                  outside_box_code=outside)
@@ -91,7 +110,7 @@ def _driver(model: Model, settings: ExportSettings, nz: int, funs: list) -> str:
     geo = settings.geodesic
     s, w = quadrature_rule(geo.nodes, geo.quadrature)
     basis, basis_derivative = curve_basis(geo.degree, s)
-    return _fill(
+    return fill_template(
         "driver.c.in", n=model.n, m=model.m, l=model.l, nz=nz, nq=s.size, nb=geo.degree - 1,
         s_nodes=_c_array(s), w_nodes=_c_array(w), b_table=_c_array(basis),
         db_table=_c_array(basis_derivative), max_newton=int(settings.max_newton_steps),
@@ -105,8 +124,8 @@ def _driver(model: Model, settings: ExportSettings, nz: int, funs: list) -> str:
 
 def _entry_points(model: Model, settings: ExportSettings) -> str:
     if not settings.check_boxes:
-        return _fill("entry_points.c.in")
-    return _fill("entry_points_box_check.c.in",
+        return fill_template("entry_points.c.in")
+    return fill_template("entry_points_box_check.c.in",
                  x_lo=_c_array(model.state_box[:, 0]), x_hi=_c_array(model.state_box[:, 1]),
                  r_lo=_c_array(model.parameter_box[:, 0]),
                  r_hi=_c_array(model.parameter_box[:, 1]))
@@ -118,7 +137,7 @@ def _example(model: Model) -> str:
     demo_point = np.concatenate([state_mid,
                                  state_mid + 0.1 * np.diff(model.state_box, axis=1).ravel(),
                                  model.input_box.mean(axis=1), model.parameter_box.mean(axis=1)])
-    return _fill("example_main.c.in", name=model.name, n=n, m=m, l=l, group=2 * n + m + l,
+    return fill_template("example_main.c.in", name=model.name, n=n, m=m, l=l, group=2 * n + m + l,
                  m_minus_1=m - 1, demo=" ".join(f"{v:g}" for v in demo_point))
 
 
@@ -154,14 +173,14 @@ def generate_sources(model: Model, metric: ca.Function,
     if metric.is_a("MXFunction"):
         metric = metric.expand()
     funs, kernel_code = node_kernels(metric, model.n, model.l)
-    source = _fill("ccm_controller.c.in", name=model.name,
-                   fast_tanh=_fill("fast_tanh.c.in") if settings.fast_tanh else "",
+    source = fill_template("ccm_controller.c.in", name=model.name,
+                   fast_tanh=fill_template("fast_tanh.c.in") if settings.fast_tanh else "",
                    casadi_version=ca.__version__, kernels=kernel_code,
                    driver=_driver(model, settings, nz, funs),
                    entry_points=_entry_points(model, settings))
     return {"ccm_controller.h": _header(model, settings, nz), "ccm_controller.c": source,
             "example_main.c": _example(model),
-            "Makefile": _fill("Makefile.in", cflags=settings.cflags)}
+            "Makefile": fill_template("Makefile.in", cflags=settings.cflags)}
 
 
 def export_controller(model: Model, metric: ca.Function,
