@@ -231,6 +231,62 @@ class EstimateResult:
         return self.status
 
 
+
+def _window_objective(model: Model, N: int, s: MheSettings, scale, lo, width) -> tuple:
+    """The window's decision, parameters and weighted least-squares objective (symbols).
+
+    ``r = lo + width ⊙ z`` with ``z ∈ [0, 1]ˡ``. Equation error: the one-step
+    residuals of the measured states. Output error (``s.output_error``): the
+    decision is ``(z, ξ)`` with ``ξ`` the window's first state, the states are
+    simulated from it, and an arrival cost ``(s − m)ᵀ Λ (s − m)`` on
+    ``s = (S ξ, z)`` is added (``Λ = 0`` when unused).
+    """
+    n, m, l = model.n, model.m, model.l
+    z = ca.SX.sym("z", l)
+    X = ca.SX.sym("X", n, N + 1)
+    U = ca.SX.sym("U", m, N)
+    w = ca.SX.sym("w", N)
+    z_prev = ca.SX.sym("z_prev", l)
+    r = ca.DM(lo) + ca.DM(width) * z
+    data = 0
+    start = ca.SX.sym("start", N + 1)  # 1 up to the first measured slot, then 0
+    if s.output_error:
+        xi = ca.SX.sym("xi", n)  # estimated first state of the window
+        x_hat = xi
+        for i in range(N):
+            x_hat = start[i + 1] * xi + (1 - start[i + 1]) * model.step(x_hat, U[:, i], r)
+            data += w[i] * ca.sumsqr(scale * (X[:, i + 1] - x_hat))
+        # the measured first state of the window: the last slot where start = 1
+        first = ca.mtimes(X, start - ca.vertcat(start[1:], 0))
+        data += ca.sumsqr(scale * (first - xi)) * ca.fmax(ca.mmax(w), 0)
+        decision = ca.vertcat(z, xi)
+        arrival_mean = ca.SX.sym("arrival_mean", n + l)
+        arrival_info = ca.SX.sym("arrival_info", n + l, n + l)
+        dev = ca.vertcat(scale * xi, z) - arrival_mean
+        data += ca.bilin(arrival_info, dev, dev)
+    else:
+        for i in range(N):
+            res = scale * (X[:, i + 1] - model.step(X[:, i], U[:, i], r))
+            data += w[i] * ca.sumsqr(res)
+        decision = z
+    total = ca.fmax(ca.sum1(w), 1e-300)
+    objective = data / total + s.prior_weight * ca.sumsqr(z - z_prev)
+    p = ca.vertcat(ca.vec(X), ca.vec(U), w, z_prev, start)
+    if s.output_error:
+        p = ca.vertcat(p, arrival_mean, ca.vec(arrival_info))
+    return decision, p, objective
+
+
+def _augmented_step(model: Model, scale, lo, width) -> BufferedCall:
+    """One step of the augmented state ``s = (S x, z)`` and its Jacobian (arrival cost)."""
+    n, m, l = model.n, model.m, model.l
+    sx, u_sym = ca.SX.sym("sx", n + l), ca.SX.sym("u", m)
+    x_of = sx[:n] / scale
+    s_next = ca.vertcat(scale * model.step(x_of, u_sym, ca.DM(lo) + ca.DM(width) * sx[n:]),
+                        sx[n:])
+    return BufferedCall(ca.Function(
+        "augmented_step", [sx, u_sym], [s_next, ca.densify(ca.jacobian(s_next, sx))]))
+
 class MovingHorizonEstimator:
     """Least-squares estimate of a constant parameter over a moving window.
 
@@ -259,7 +315,7 @@ class MovingHorizonEstimator:
         if not s.min_steps <= N:
             raise ConfigError(f"MheSettings.min_steps must be in [1, horizon = {N}], got "
                               f"{s.min_steps}")
-        n, m, l = model.n, model.m, model.l
+        n, l = model.n, model.l
         sw = np.ones(n) if s.state_weights is None else np.asarray(s.state_weights, float)
         if sw.shape != (n,) or not np.all(np.isfinite(sw)) or np.any(sw < 0):
             raise ConfigError(f"MheSettings.state_weights must be {n} non-negative numbers, "
@@ -268,39 +324,7 @@ class MovingHorizonEstimator:
         self._width = model.parameter_box[:, 1] - model.parameter_box[:, 0]
         scale = ca.DM(sw / (model.state_box[:, 1] - model.state_box[:, 0]))
 
-        z = ca.SX.sym("z", l)
-        X = ca.SX.sym("X", n, N + 1)
-        U = ca.SX.sym("U", m, N)
-        w = ca.SX.sym("w", N)
-        z_prev = ca.SX.sym("z_prev", l)
-        r = ca.DM(self._lo) + ca.DM(self._width) * z
-        data = 0
-        start = ca.SX.sym("start", N + 1)  # 1 up to the first measured slot, then 0
-        if s.output_error:
-            xi = ca.SX.sym("xi", n)  # estimated first state of the window
-            x_hat = xi
-            for i in range(N):
-                x_hat = start[i + 1] * xi + (1 - start[i + 1]) * model.step(x_hat, U[:, i], r)
-                data += w[i] * ca.sumsqr(scale * (X[:, i + 1] - x_hat))
-            # the measured first state of the window: the last slot where start = 1
-            first = ca.mtimes(X, start - ca.vertcat(start[1:], 0))
-            data += ca.sumsqr(scale * (first - xi)) * ca.fmax(ca.mmax(w), 0)
-            decision = ca.vertcat(z, xi)
-            # arrival cost (s − m)ᵀ Λ (s − m) on s = (S ξ, z); Λ = 0 when unused
-            arrival_mean = ca.SX.sym("arrival_mean", n + l)
-            arrival_info = ca.SX.sym("arrival_info", n + l, n + l)
-            dev = ca.vertcat(scale * xi, z) - arrival_mean
-            data += ca.bilin(arrival_info, dev, dev)
-        else:
-            for i in range(N):
-                res = scale * (X[:, i + 1] - model.step(X[:, i], U[:, i], r))
-                data += w[i] * ca.sumsqr(res)
-            decision = z
-        total = ca.fmax(ca.sum1(w), 1e-300)
-        objective = data / total + s.prior_weight * ca.sumsqr(z - z_prev)
-        p = ca.vertcat(ca.vec(X), ca.vec(U), w, z_prev, start)
-        if s.output_error:
-            p = ca.vertcat(p, arrival_mean, ca.vec(arrival_info))
+        decision, p, objective = _window_objective(model, N, s, scale, self._lo, self._width)
         options = ipopt_options(tol=s.tol, max_iter=s.max_iter, print_level=s.print_level,
                                 extra={"acceptable_tol": s.acceptable_tol, **s.ipopt_options},
                                 error_on_fail=False)
@@ -320,13 +344,7 @@ class MovingHorizonEstimator:
         self._age_weights = s.forgetting ** np.arange(N - 1, -1, -1, dtype=float)
         self._x_fill = model.state_box.mean(axis=1)
         self._u_fill = model.input_box.mean(axis=1)
-        # one step of the augmented state s = (S x, z) and its Jacobian, for the arrival cost
-        sx, u_sym = ca.SX.sym("sx", n + l), ca.SX.sym("u", m)
-        x_of = sx[:n] / scale
-        s_next = ca.vertcat(scale * model.step(x_of, u_sym, ca.DM(self._lo) + ca.DM(self._width)
-                                               * sx[n:]), sx[n:])
-        self._transition = BufferedCall(ca.Function(
-            "augmented_step", [sx, u_sym], [s_next, ca.densify(ca.jacobian(s_next, sx))]))
+        self._transition = _augmented_step(model, scale, self._lo, self._width)
         self._scale = np.asarray(scale, float).ravel()
         self.reset()
 
