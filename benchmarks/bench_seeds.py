@@ -738,8 +738,8 @@ def _floor_sentence(w: dict, ceiling: float) -> str:
     return "; ".join(parts) + "."
 
 
-def main(argv=None) -> int:
-    """Command line of the study (see the module docstring)."""
+def _arguments(argv) -> tuple:
+    """The parsed command line and its seeds (distinct integers ≥ 0)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="paper_example")
     ap.add_argument("--seeds", default="0,1,2", help="comma-separated seeds")
@@ -762,6 +762,83 @@ def main(argv=None) -> int:
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
         ap.error("--seeds must be distinct integers ≥ 0")
+    return args, seeds
+
+
+def _train_all(client, path: str, scenario, seeds: list, args, t0: float) -> tuple:
+    """Every seed's task and the committed pair's judgement: ``(records, committed)``."""
+    from distributed import TimeoutError as DaskTimeout
+    from distributed import as_completed
+
+    records = {s: {"seed": s, "status": "timed out"} for s in seeds}
+    futures = {client.submit(train_seed, path, s, args.starts, args.samples, args.hessian,
+                             key=f"bench-seed-{s}", pure=False): s for s in seeds}
+    # the committed pair, if it is one of these seeds' pairs: judged the same way
+    c_seed = None if args.no_committed or args.hessian else committed_seed(path, seeds)
+    committed_future = None if c_seed is None else client.submit(
+        judge_saved, path, str(ROOT / "reports" / scenario.name / "weights.npz"), c_seed,
+        args.starts, args.samples, key="bench-committed", pure=False)
+    try:
+        for fut in as_completed(list(futures), timeout=args.timeout):
+            s = futures[fut]
+            try:
+                records[s] = fut.result()
+            except Exception as exc:   # a failed seed is reported, not hidden
+                records[s] = {"seed": s, "status": f"failed: {type(exc).__name__}: {exc}"}
+                continue
+            r = records[s]
+            print(f"seed {s}: {r['training_seconds']:.0f} s, {r['rounds']} rounds, "
+                  f"held-out worst {r['heldout']['worst']:.4f}, falsified "
+                  f"{r['falsified']['nominal']['worst']:.4f} / "
+                  f"{r['falsified']['robust']['worst']:.4f}", flush=True)
+    except DaskTimeout:
+        print(f"timeout after {args.timeout:.0f} s; unfinished seeds are reported as such",
+              flush=True)
+        client.cancel([f for f in futures if not f.done()])
+    committed = None
+    if committed_future is not None:
+        try:
+            committed = committed_future.result(
+                timeout=max(1.0, args.timeout - (time.perf_counter() - t0)))
+        except DaskTimeout:
+            committed = {"status": "timed out"}
+        except Exception as exc:
+            committed = {"status": f"failed: {type(exc).__name__}: {exc}"}
+    return records, committed
+
+
+def _spreads(runs: list, verified: bool) -> dict:
+    """:func:`_spread` of each figure over the seeds that finished."""
+    spread = {
+        "training seconds": _spread([r["training_seconds"] for r in runs]),
+        "rounds": _spread([r["rounds"] for r in runs]),
+        "held-out fraction": _spread([r["heldout"]["fraction"] for r in runs]),
+        "held-out worst": _spread([r["heldout"]["worst"] for r in runs]),
+        "robust grid β_ℓ": _spread([r["heldout"]["robust_grid_rate"] for r in runs]),
+        "falsified nominal": _spread([r["falsified"]["nominal"]["worst"] for r in runs]),
+        "falsified robust": _spread([r["falsified"]["robust"]["worst"] for r in runs])}
+    if verified:
+        spread["verified nominal"] = _spread([r["verified"]["verified_beta"] for r in runs])
+    return spread
+
+
+def _environment(workers: int, cluster: str, load_start) -> dict:
+    """Versions and machine of the study (its report's header)."""
+    import dask
+
+    return {"workers": workers, "cluster": cluster,
+            "versions": {"ccm_casadi": ccm_casadi.__version__, "casadi": ca.__version__,
+                         "numpy": np.__version__, "dask": dask.__version__,
+                         "python": platform.python_version()},
+            "machine": {"platform": platform.platform(), "processor": platform.processor(),
+                        "cpu_count": os.cpu_count(),
+                        "load_average_start": (None if load_start is None else
+                                               [round(v, 2) for v in load_start])}}
+
+
+def main(argv=None) -> int:
+    """Command line of the study (see the module docstring)."""
+    args, seeds = _arguments(argv)
     path = str(resolve_scenario(args.scenario)) if not args.scenario.endswith(".toml") \
         else args.scenario
     scenario = load_scenario(Path(path))
@@ -771,50 +848,11 @@ def main(argv=None) -> int:
         os.path.relpath(sys.argv[0]) if argv is None else "benchmarks/bench_seeds.py",
         *(sys.argv[1:] if argv is None else argv)])
     load_start = os.getloadavg() if hasattr(os, "getloadavg") else None
-    import dask
-    from distributed import TimeoutError as DaskTimeout
-    from distributed import as_completed
-
     t0 = time.perf_counter()
-    records = {s: {"seed": s, "status": "not started"} for s in seeds}
     with dask_client(args.scheduler, args.workers) as client:
         workers = len(client.scheduler_info()["workers"])
         print(f"{len(seeds)} seeds on {workers} Dask worker(s)", flush=True)
-        futures = {client.submit(train_seed, path, s, args.starts, args.samples, args.hessian,
-                                 key=f"bench-seed-{s}", pure=False): s for s in seeds}
-        for s in seeds:
-            records[s]["status"] = "timed out"
-        # the committed pair, if it is one of these seeds' pairs: judged the same way
-        c_seed = None if args.no_committed or args.hessian else committed_seed(path, seeds)
-        committed_future = None if c_seed is None else client.submit(
-            judge_saved, path, str(ROOT / "reports" / scenario.name / "weights.npz"), c_seed,
-            args.starts, args.samples, key="bench-committed", pure=False)
-        try:
-            for fut in as_completed(list(futures), timeout=args.timeout):
-                s = futures[fut]
-                try:
-                    records[s] = fut.result()
-                except Exception as exc:   # a failed seed is reported, not hidden
-                    records[s] = {"seed": s, "status": f"failed: {type(exc).__name__}: {exc}"}
-                    continue
-                r = records[s]
-                print(f"seed {s}: {r['training_seconds']:.0f} s, {r['rounds']} rounds, "
-                      f"held-out worst {r['heldout']['worst']:.4f}, falsified "
-                      f"{r['falsified']['nominal']['worst']:.4f} / "
-                      f"{r['falsified']['robust']['worst']:.4f}", flush=True)
-        except DaskTimeout:
-            print(f"timeout after {args.timeout:.0f} s; unfinished seeds are reported as such",
-                  flush=True)
-            client.cancel([f for f in futures if not f.done()])
-        committed = None
-        if committed_future is not None:
-            try:
-                committed = committed_future.result(
-                    timeout=max(1.0, args.timeout - (time.perf_counter() - t0)))
-            except DaskTimeout:
-                committed = {"status": "timed out"}
-            except Exception as exc:
-                committed = {"status": f"failed: {type(exc).__name__}: {exc}"}
+        records, committed = _train_all(client, path, scenario, seeds, args, t0)
         if args.verify_boxes:
             for s in seeds:
                 if "falsified" in records[s]:
@@ -827,31 +865,15 @@ def main(argv=None) -> int:
     for r in runs:
         r["committed_pair"] = (_compare(committed, r) if committed and "weights" in committed
                                and committed["seed"] == r["seed"] else None)
-    spread = {
-        "training seconds": _spread([r["training_seconds"] for r in runs]),
-        "rounds": _spread([r["rounds"] for r in runs]),
-        "held-out fraction": _spread([r["heldout"]["fraction"] for r in runs]),
-        "held-out worst": _spread([r["heldout"]["worst"] for r in runs]),
-        "robust grid β_ℓ": _spread([r["heldout"]["robust_grid_rate"] for r in runs]),
-        "falsified nominal": _spread([r["falsified"]["nominal"]["worst"] for r in runs]),
-        "falsified robust": _spread([r["falsified"]["robust"]["worst"] for r in runs])}
-    if args.verify_boxes:
-        spread["verified nominal"] = _spread([r["verified"]["verified_beta"] for r in runs])
     doc = {"scenario": scenario.name, "command": command, "seed_list": seeds,
            "beta": scenario.beta, "beta_relaxed": scenario.beta_relaxed,
            "ceiling": CONSTANT_METRIC_CEILING, "m_floor": scenario.m_floor,
            "falsifier_starts": args.starts, "samples": args.samples,
            "verify_boxes": args.verify_boxes,
-           "workers": workers, "cluster": args.scheduler or "local cluster, 1 thread each",
-           "versions": {"ccm_casadi": ccm_casadi.__version__, "casadi": ca.__version__,
-                        "numpy": np.__version__, "dask": dask.__version__,
-                        "python": platform.python_version()},
-           "machine": {"platform": platform.platform(), "processor": platform.processor(),
-                       "cpu_count": os.cpu_count(),
-                       "load_average_start": (None if load_start is None else
-                                              [round(v, 2) for v in load_start])},
-           "wall_seconds": wall, "spread": spread, "seeds": [records[s] for s in seeds],
-           "committed": committed}
+           **_environment(workers, args.scheduler or "local cluster, 1 thread each",
+                          load_start),
+           "wall_seconds": wall, "spread": _spreads(runs, bool(args.verify_boxes)),
+           "seeds": [records[s] for s in seeds], "committed": committed}
     doc["hessian"] = args.hessian or training_settings(scenario).hessian
     doc["findings"] = findings(doc)
     stem = "seed_study" + (f"_{args.hessian}" if args.hessian else "")
