@@ -637,6 +637,28 @@ def findings(doc: dict) -> list:
             f"seed {r['seed']} ({r.get('status')})" for r in missing) + ".")
     if not runs:
         return out
+    out += _ceiling_sentences(runs, ceiling)
+    out += _ranking_sentence(runs)
+    verified = [r for r in runs if "verified" in r]
+    if verified:
+        ok = [r["seed"] for r in verified if r["verified"]["verified_beta"] >= ceiling]
+        out.append(f"Verified nominal β ≥ {ceiling} for seed(s) {ok or 'none'} with the box "
+                   f"budget {doc['verify_boxes']}.")
+    else:
+        out.append("No verification was run (no --verify-boxes); the falsified figures are "
+                   "upper bounds only.")
+    out += _where_sentences(runs, ceiling)
+    out += _committed_sentence(runs, doc.get("committed"))
+    threads = {tuple(sorted((r.get("worker") or {}).items())) for r in runs}
+    envs = sorted({f"{k}={v}" for t in threads for k, v in t if k != "pid"})
+    out.append("The training tasks ran in Dask worker processes with " + ", ".join(envs) +
+               " (a shell's `run --retrain` may use more BLAS threads).")
+    return out
+
+
+def _ceiling_sentences(runs: list, ceiling: float) -> list:
+    """Which seeds' falsified worst nominal rate lies below, or reaches, the ceiling."""
+    out = []
     below = [r["seed"] for r in runs if r["falsified"]["nominal"]["worst"] < ceiling]
     reach = [r["seed"] for r in runs if r["falsified"]["nominal"]["worst"] >= ceiling]
     if below:
@@ -647,26 +669,28 @@ def findings(doc: dict) -> list:
     if reach:
         out.append(f"Seed(s) {reach} have a falsified worst nominal rate ≥ {ceiling}; only a "
                    "verified bound can confirm that the true minimum is.")
+    return out
+
+
+def _ranking_sentence(runs: list) -> list:
+    """How the run's ranking figure compares with the worst rates found here."""
     over = [(r["seed"], r["library_ranking"]["falsified_nominal"] - r["falsified"]["nominal"]
              ["worst"]) for r in runs if "library_ranking" in r]
-    if over:
-        best_rank = max(runs, key=lambda r: (r["library_ranking"]["falsified_nominal"], -r["seed"]))
-        best_here = max(runs, key=lambda r: (r["falsified"]["nominal"]["worst"], -r["seed"]))
-        out.append(
-            "The figure `run` ranks candidate seeds by (falsifier from random starts and box "
-            "vertices only) is above the worst rate found here by " + ", ".join(
-                f"{d:+.4f} (seed {s})" for s, d in over) +
-            f"; it {'picks the same seed' if best_rank is best_here else 'picks another seed'}"
-            f" (seed {best_rank['seed']}; best here: seed {best_here['seed']}).")
-    verified = [r for r in runs if "verified" in r]
-    if verified:
-        ok = [r["seed"] for r in verified if r["verified"]["verified_beta"] >= ceiling]
-        out.append(f"Verified nominal β ≥ {ceiling} for seed(s) {ok or 'none'} with the box "
-                   f"budget {doc['verify_boxes']}.")
-    else:
-        out.append("No verification was run (no --verify-boxes); the falsified figures are "
-                   "upper bounds only.")
-    faces = {}
+    if not over:
+        return []
+    best_rank = max(runs, key=lambda r: (r["library_ranking"]["falsified_nominal"], -r["seed"]))
+    best_here = max(runs, key=lambda r: (r["falsified"]["nominal"]["worst"], -r["seed"]))
+    return [
+        "The figure `run` ranks candidate seeds by (falsifier from random starts and box "
+        "vertices only) is above the worst rate found here by " + ", ".join(
+            f"{d:+.4f} (seed {s})" for s, d in over) +
+        f"; it {'picks the same seed' if best_rank is best_here else 'picks another seed'}"
+        f" (seed {best_rank['seed']}; best here: seed {best_here['seed']})."]
+
+
+def _where_sentences(runs: list, ceiling: float) -> list:
+    """Where the worst points lie, per domain, and what limits each nominal minimum."""
+    out, faces = [], {}
     for r in runs:
         for dom in ("nominal", "robust"):
             w = r["falsified"][dom].get("where")
@@ -684,27 +708,27 @@ def findings(doc: dict) -> list:
         w = r["falsified"]["nominal"].get("where")
         if w:
             out.append(f"Seed {r['seed']}, nominal minimum: " + _floor_sentence(w, ceiling))
-    committed = doc.get("committed")
-    if committed and "falsified" in committed:
-        mine = next((r for r in runs if r.get("committed_pair")), None)
-        if mine is not None:
-            c = mine["committed_pair"]
-            gap = (mine["falsified"]["nominal"]["worst"]
-                   - committed["falsified"]["nominal"]["worst"])
-            out.append(
-                f"The committed pair ({committed['path']}) is seed {mine['seed']}'s; "
-                f"retrained here it is {'identical' if c['identical'] else 'not identical'} "
-                f"(largest weight difference {c['max_abs_weight_difference']:.3g}). Judged the "
-                f"same way: committed held-out worst {committed['heldout']['worst']:.4f}, "
-                f"falsified {committed['falsified']['nominal']['worst']:.4f} / "
-                f"{committed['falsified']['robust']['worst']:.4f}; retrained "
-                f"{mine['heldout']['worst']:.4f}, {mine['falsified']['nominal']['worst']:.4f} / "
-                f"{mine['falsified']['robust']['worst']:.4f} (nominal difference {gap:+.4f}).")
-    threads = {tuple(sorted((r.get("worker") or {}).items())) for r in runs}
-    envs = sorted({f"{k}={v}" for t in threads for k, v in t if k != "pid"})
-    out.append("The training tasks ran in Dask worker processes with " + ", ".join(envs) +
-               " (a shell's `run --retrain` may use more BLAS threads).")
     return out
+
+
+def _committed_sentence(runs: list, committed: dict | None) -> list:
+    """The committed pair against the same seed retrained here (when it is one of them)."""
+    if not (committed and "falsified" in committed):
+        return []
+    mine = next((r for r in runs if r.get("committed_pair")), None)
+    if mine is None:
+        return []
+    c = mine["committed_pair"]
+    gap = mine["falsified"]["nominal"]["worst"] - committed["falsified"]["nominal"]["worst"]
+    return [
+        f"The committed pair ({committed['path']}) is seed {mine['seed']}'s; "
+        f"retrained here it is {'identical' if c['identical'] else 'not identical'} "
+        f"(largest weight difference {c['max_abs_weight_difference']:.3g}). Judged the "
+        f"same way: committed held-out worst {committed['heldout']['worst']:.4f}, "
+        f"falsified {committed['falsified']['nominal']['worst']:.4f} / "
+        f"{committed['falsified']['robust']['worst']:.4f}; retrained "
+        f"{mine['heldout']['worst']:.4f}, {mine['falsified']['nominal']['worst']:.4f} / "
+        f"{mine['falsified']['robust']['worst']:.4f} (nominal difference {gap:+.4f})."]
 
 
 #: Thresholds of the plain-language classification of a worst point (interpretation only).

@@ -2,7 +2,8 @@
 
 ``bench_seeds.py`` keeps every figure of its study in ``seed_study*.json``;
 rendering that file again must give the committed ``seed_study*.md`` to the
-byte, so neither the template nor the code can drift from a committed table.
+byte, and its findings must be the sentences the code derives from its
+numbers, so neither the template nor the code can drift from a committed table.
 """
 
 import json
@@ -35,9 +36,18 @@ def test_seed_study_markdown_is_its_json_rendered(bench_seeds, path):
     assert bench_seeds.markdown(doc) == path.with_suffix(".md").read_text()
 
 
-def test_a_changed_figure_changes_the_markdown(bench_seeds):
+@pytest.mark.parametrize("path", STUDIES, ids=lambda p: f"{p.parent.name}/{p.stem}")
+def test_seed_study_findings_follow_from_its_numbers(bench_seeds, path):
+    doc = json.loads(path.read_text())
+    assert bench_seeds.findings(doc) == doc["findings"]
+
+
+def test_a_changed_figure_changes_the_markdown_and_the_findings(bench_seeds):
     doc = json.loads(STUDIES[0].read_text())
     seed = next(r for r in doc["seeds"] if "falsified" in r)
     text = bench_seeds.markdown(doc)
     seed["falsified"]["nominal"]["worst"] -= 0.01
     assert bench_seeds.markdown(doc) != text
+    doc["seeds"] = [dict(r, falsified=dict(r["falsified"], nominal=dict(
+        r["falsified"]["nominal"], worst=0.0))) if "falsified" in r else r for r in doc["seeds"]]
+    assert any("below" in s for s in bench_seeds.findings(doc))
