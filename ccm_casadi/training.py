@@ -68,7 +68,12 @@ Solver
     upper-triangular sparsity with one copy). ``μ`` is a Levenberg–Marquardt
     damping updated inside the Hessian callback from the ratio of actual to
     predicted decrease of the last step, so that IPOPT's steps stay short while
-    few residuals are active. IPOPT factorises that positive definite matrix
+    few residuals are active. (Nielsen's smooth update, ``μ ← μ max(1/3,
+    1 − (2ρ − 1)³)``, was measured and not adopted: on the paper example's
+    seeds 0–2 it took 65 / 111 / 59 IPOPT iterations instead of 172 / 93 /
+    261, but the run's kept pair then proved β = 0.26 in 474 k boxes instead
+    of 147 k and its robust bound was 0.0866 after 3.8 M of the 4 M boxes,
+    where the committed pair's reaches 0.1975.) IPOPT factorises that positive definite matrix
     with MUMPS without pivoting, scaling or reordering (``_DEFINITE_MUMPS``).
     An iteration callback stops the solve as soon as
     every training point is satisfied (``λ_min(Ω) ≥ ε``), or when the loss fell by
