@@ -510,7 +510,7 @@ def markdown(doc: dict) -> str:
     c = doc.get("committed")
     located = runs + ([dict(c, seed="committed")] if c and "falsified" in c else [])
     v, m = doc["versions"], doc["machine"]
-    template = (Path(__file__).parent / "seed_study.md.in").read_text()
+    template = (Path(__file__).parent / "seed_study.md.in").read_text(encoding="utf-8")
     return template.format(
         scenario=doc["scenario"], command=doc["command"], seed_list=doc["seed_list"],
         hessian=doc.get("hessian", "gauss-newton"), workers=doc["workers"],
@@ -519,8 +519,13 @@ def markdown(doc: dict) -> str:
         cpu_count=m["cpu_count"], load=m["load_average_start"],
         wall=f"{doc['wall_seconds']:.0f}", beta=doc["beta"], starts=doc["falsifier_starts"],
         samples=doc["samples"], m_floor=doc["m_floor"], table=_seed_table(doc),
-        spread=_spread_rows(doc), findings="\n".join(f"- {t}" for t in doc["findings"]),
+        spread=_spread_rows(doc), findings=_lines(f"- {t}" for t in doc["findings"]),
         where=_where_rows(located), timings=_timing_lines(runs), how=_how_lines(located))
+
+
+def _lines(rows) -> str:
+    """Each row followed by a newline (nothing for no rows: an empty section adds no line)."""
+    return "".join(f"{row}\n" for row in rows)
 
 
 def _seed_table(doc: dict) -> str:
@@ -575,7 +580,7 @@ def _spread_rows(doc: dict) -> str:
             low = lower_text if name.startswith("verified") else _fmt
             rows.append(f"| {name} | {s['n']} | {low(s['min'])} | {low(s['max'])} | "
                         f"{s['mean']:.4f} | {s['std']:.4f} | {s['range']:.4f} |")
-    return "\n".join(rows)
+    return _lines(rows)
 
 
 def _where_rows(located: list) -> str:
@@ -596,7 +601,7 @@ def _where_rows(located: list) -> str:
                 f"{w['rate_half_floor']:.4f} | {w['step_norm']:.2e} | "
                 f"{w['fixed_point_bound']:.4f} | {w['open_loop_bound']:.4f} | "
                 f"{w['identity_metric_rate']:.4f} |")
-    return "\n".join(rows)
+    return _lines(rows)
 
 
 def _timing_lines(runs: list) -> str:
@@ -611,7 +616,7 @@ def _timing_lines(runs: list) -> str:
                      f"{r['solver_status']}" + (
                          f"; verification {r['verified']['seconds_wall']:.1f}"
                          if "verified" in r else ""))
-    return "\n".join(lines)
+    return _lines(lines)
 
 
 def _how_lines(located: list) -> str:
@@ -624,7 +629,7 @@ def _how_lines(located: list) -> str:
                          f"({f['sample']['points']} sample points with x+ in X) / "
                          f"{_fmt(f['falsifier_worst'])} ({f['starts']} starts) / "
                          f"{_fmt(f['worst'])}")
-    return "\n".join(lines)
+    return _lines(lines)
 
 
 def findings(doc: dict) -> list:

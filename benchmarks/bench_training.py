@@ -424,7 +424,7 @@ def _write(rows, out, path, scenario, network, seed, args, argv) -> int:
     def fmt(v, spec):
         return "—" if v is None else format(v, spec)
 
-    template = (Path(__file__).parent / "bench_training.md.in").read_text()
+    template = (Path(__file__).parent / "bench_training.md.in").read_text(encoding="utf-8")
     peers = [r["seconds"] for r in rows if r["method"].startswith("torch-")]
     table = []
     for r in rows:

@@ -111,7 +111,7 @@ def main(argv=None) -> int:
              f"{lower_text(r['bound_verified_beta'])} | "
              f"{r['bound_falsified_worst']:.4f} | {r['bound_boxes']} | {r['bound_stopped']} | "
              f"{r['bound_seconds']:.0f} |" for r in rows]
-    template = (Path(__file__).parent / "bench_verifier_feedback.md.in").read_text()
+    template = (Path(__file__).parent / "bench_verifier_feedback.md.in").read_text(encoding="utf-8")
     text = template.format(
         beta=args.beta, margin=args.margin, hidden=network.hidden_layers,
         weights=network.n_weights, seed=args.seed, command=info["command"],

@@ -165,21 +165,27 @@ def main(argv=None) -> int:
 
 
 def markdown(rows: list, info: dict) -> str:
-    """The table of :func:`main` from ``bench_verify.md.in``; ``info`` fills its header."""
+    """The Markdown of :func:`main` from ``bench_verify.md.in``.
+
+    ``rows`` are the rows of ``bench_verify.json``; ``info`` fills the header:
+    ``folder``, ``command``, ``workers``, ``platform``, ``cores``, ``total``,
+    ``load_start``, ``load_end``, ``batch``, ``chunk``, ``as_run``, ``tol`` and
+    ``budget`` (a missing key raises ``KeyError``).
+    """
     table = []
     for r in rows:
         delta = f"{r['delta']:.4f} (*given*)" if r["kind"] else f"{r['delta']}"
         table.append(f"| {r['domain']} | {r['falsified_worst']:.4f} | {delta} | "
                      f"{r['level']:.4f} | {r['boxes'] if r['proved'] else '—'} | "
-                     f"{_fmt(r['seconds'])} | {r['boxes_per_second']:.0f} |")
+                     f"{_fmt(r['seconds'])} | {r['boxes_per_second']:.0f} |\n")
     summaries = []
     for dom in dict.fromkeys(r["domain"] for r in rows):
         r = next(v for v in rows if v["domain"] == dom)
         summaries.append(f"\n{dom}: {r['run_boxes']} boxes in {r['run_seconds']:.0f} s, proved "
                          f"β ≥ {lower_text(r['run_verified_beta'])} (stopped: {r['stopped']}); "
-                         f"the falsifier's worst rate {r['falsifier_worst']:.4f}.")
-    template = (Path(__file__).parent / "bench_verify.md.in").read_text()
-    return template.format(table="\n".join(table), summaries="\n".join(summaries), **info)
+                         f"the falsifier's worst rate {r['falsifier_worst']:.4f}.\n")
+    template = (Path(__file__).parent / "bench_verify.md.in").read_text(encoding="utf-8")
+    return template.format(table="".join(table), summaries="".join(summaries), **info)
 
 
 def _fmt(v) -> str:

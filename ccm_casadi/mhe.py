@@ -231,7 +231,6 @@ class EstimateResult:
         return self.status
 
 
-
 def _window_objective(model: Model, N: int, s: MheSettings, scale, lo, width) -> tuple:
     """The window's decision, parameters and weighted least-squares objective (symbols).
 
@@ -286,6 +285,7 @@ def _augmented_step(model: Model, scale, lo, width) -> BufferedCall:
                         sx[n:])
     return BufferedCall(ca.Function(
         "augmented_step", [sx, u_sym], [s_next, ca.densify(ca.jacobian(s_next, sx))]))
+
 
 class MovingHorizonEstimator:
     """Least-squares estimate of a constant parameter over a moving window.

@@ -73,8 +73,9 @@ Solver
     seeds 0–2 it took 65 / 111 / 59 IPOPT iterations instead of 172 / 93 /
     261, but the run's kept pair then proved β = 0.26 in 474 k boxes instead
     of 147 k and its robust bound was 0.0866 after 3.8 M of the 4 M boxes,
-    where the committed pair's reaches 0.1975.) IPOPT factorises that positive definite matrix
-    with MUMPS without pivoting, scaling or reordering (``_DEFINITE_MUMPS``).
+    where the committed pair's reaches 0.1975.) IPOPT factorises that positive
+    definite matrix with MUMPS without pivoting, scaling or reordering
+    (``_DEFINITE_MUMPS``).
     An iteration callback stops the solve as soon as
     every training point is satisfied (``λ_min(Ω) ≥ ε``), or when the loss fell by
     less than 10 % over the last 25 iterations (a few points the network cannot

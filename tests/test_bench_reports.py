@@ -1,4 +1,4 @@
-"""The committed benchmark reports are what the committed benchmark code writes.
+"""The committed seed studies are what the committed ``bench_seeds.py`` writes.
 
 ``bench_seeds.py`` keeps every figure of its study in ``seed_study*.json``;
 rendering that file again must give the committed ``seed_study*.md`` to the
@@ -6,6 +6,7 @@ byte, and its findings must be the sentences the code derives from its
 numbers, so neither the template nor the code can drift from a committed table.
 """
 
+import copy
 import json
 import sys
 from pathlib import Path
@@ -26,28 +27,50 @@ def bench_seeds():
     return bench_seeds
 
 
+def _study(path) -> dict:
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
 def test_there_are_committed_seed_studies():
     assert STUDIES, "no reports/benchmarks/*/seed_study*.json"
 
 
 @pytest.mark.parametrize("path", STUDIES, ids=lambda p: f"{p.parent.name}/{p.stem}")
 def test_seed_study_markdown_is_its_json_rendered(bench_seeds, path):
-    doc = json.loads(path.read_text())
-    assert bench_seeds.markdown(doc) == path.with_suffix(".md").read_text()
+    assert bench_seeds.markdown(_study(path)) == path.with_suffix(".md").read_text(
+        encoding="utf-8")
 
 
 @pytest.mark.parametrize("path", STUDIES, ids=lambda p: f"{p.parent.name}/{p.stem}")
 def test_seed_study_findings_follow_from_its_numbers(bench_seeds, path):
-    doc = json.loads(path.read_text())
+    doc = _study(path)
     assert bench_seeds.findings(doc) == doc["findings"]
 
 
 def test_a_changed_figure_changes_the_markdown_and_the_findings(bench_seeds):
-    doc = json.loads(STUDIES[0].read_text())
+    doc = _study(STUDIES[0])
     seed = next(r for r in doc["seeds"] if "falsified" in r)
     text = bench_seeds.markdown(doc)
     seed["falsified"]["nominal"]["worst"] -= 0.01
     assert bench_seeds.markdown(doc) != text
-    doc["seeds"] = [dict(r, falsified=dict(r["falsified"], nominal=dict(
-        r["falsified"]["nominal"], worst=0.0))) if "falsified" in r else r for r in doc["seeds"]]
-    assert any("below" in s for s in bench_seeds.findings(doc))
+    finished = [r["seed"] for r in doc["seeds"] if "falsified" in r]
+    for r in doc["seeds"]:
+        if "falsified" in r:
+            r["falsified"]["nominal"]["worst"] = 0.0
+    ceiling = doc["ceiling"]
+    assert any(s.startswith(f"The falsified worst nominal rate is below {ceiling} for "
+                            f"seed(s) {finished}:") for s in bench_seeds.findings(doc))
+
+
+def test_a_study_where_no_seed_finished_leaves_its_sections_empty(bench_seeds):
+    doc = copy.deepcopy(_study(STUDIES[0]))
+    doc["seeds"] = [{"seed": r["seed"], "status": "timed out"} for r in doc["seeds"]]
+    doc["spread"] = {k: None for k in doc["spread"]}
+    doc["committed"] = {"status": "timed out"}
+    doc["findings"] = bench_seeds.findings(doc)
+    text = bench_seeds.markdown(doc)
+    assert doc["findings"][0].startswith("Did not finish: seed ")
+    assert "| 0 | timed out |" in text
+    # an empty section adds no line: one blank line between a table's rule and the next heading
+    assert "|---|---|---|---|---|---|---|\n\n## Findings\n\n- Did not finish: seed " in text
+    assert text.endswith("(*polish*):\n\n")

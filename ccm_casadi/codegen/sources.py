@@ -98,12 +98,12 @@ def _header(model: Model, settings: ExportSettings, nz: int) -> str:
     outside = ""
     if settings.check_boxes:
         outside = fill_template("outside_box_code.h.in",
-                        state_box=_box_text(model.state_box, "x"),
-                        parameter_box=_box_text(model.parameter_box, "r"))
-    return fill_template("ccm_controller.h.in", name=model.name, n=model.n, m=model.m, l=model.l,
-                 nz=nz, degree=geo.degree, nodes=geo.nodes, quadrature=geo.quadrature,
-                 box=_box_text(model.input_box, "u"), max_newton=settings.max_newton_steps,
-                 outside_box_code=outside)
+                                state_box=_box_text(model.state_box, "x"),
+                                parameter_box=_box_text(model.parameter_box, "r"))
+    return fill_template("ccm_controller.h.in", name=model.name, n=model.n, m=model.m,
+                         l=model.l, nz=nz, degree=geo.degree, nodes=geo.nodes,
+                         quadrature=geo.quadrature, box=_box_text(model.input_box, "u"),
+                         max_newton=settings.max_newton_steps, outside_box_code=outside)
 
 
 def _driver(model: Model, settings: ExportSettings, nz: int, funs: list) -> str:
@@ -126,9 +126,10 @@ def _entry_points(model: Model, settings: ExportSettings) -> str:
     if not settings.check_boxes:
         return fill_template("entry_points.c.in")
     return fill_template("entry_points_box_check.c.in",
-                 x_lo=_c_array(model.state_box[:, 0]), x_hi=_c_array(model.state_box[:, 1]),
-                 r_lo=_c_array(model.parameter_box[:, 0]),
-                 r_hi=_c_array(model.parameter_box[:, 1]))
+                         x_lo=_c_array(model.state_box[:, 0]),
+                         x_hi=_c_array(model.state_box[:, 1]),
+                         r_lo=_c_array(model.parameter_box[:, 0]),
+                         r_hi=_c_array(model.parameter_box[:, 1]))
 
 
 def _example(model: Model) -> str:
@@ -137,8 +138,9 @@ def _example(model: Model) -> str:
     demo_point = np.concatenate([state_mid,
                                  state_mid + 0.1 * np.diff(model.state_box, axis=1).ravel(),
                                  model.input_box.mean(axis=1), model.parameter_box.mean(axis=1)])
-    return fill_template("example_main.c.in", name=model.name, n=n, m=m, l=l, group=2 * n + m + l,
-                 m_minus_1=m - 1, demo=" ".join(f"{v:g}" for v in demo_point))
+    return fill_template("example_main.c.in", name=model.name, n=n, m=m, l=l,
+                         group=2 * n + m + l, m_minus_1=m - 1,
+                         demo=" ".join(f"{v:g}" for v in demo_point))
 
 
 def generate_sources(model: Model, metric: ca.Function,
@@ -174,10 +176,11 @@ def generate_sources(model: Model, metric: ca.Function,
         metric = metric.expand()
     funs, kernel_code = node_kernels(metric, model.n, model.l)
     source = fill_template("ccm_controller.c.in", name=model.name,
-                   fast_tanh=fill_template("fast_tanh.c.in") if settings.fast_tanh else "",
-                   casadi_version=ca.__version__, kernels=kernel_code,
-                   driver=_driver(model, settings, nz, funs),
-                   entry_points=_entry_points(model, settings))
+                           fast_tanh=fill_template("fast_tanh.c.in") if settings.fast_tanh
+                           else "",
+                           casadi_version=ca.__version__, kernels=kernel_code,
+                           driver=_driver(model, settings, nz, funs),
+                           entry_points=_entry_points(model, settings))
     return {"ccm_controller.h": _header(model, settings, nz), "ccm_controller.c": source,
             "example_main.c": _example(model),
             "Makefile": fill_template("Makefile.in", cflags=settings.cflags)}
