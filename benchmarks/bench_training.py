@@ -218,8 +218,9 @@ def torch_train(model, network, settings, method: str, progress=print, max_steps
                 steps += 1
         w = theta.detach().numpy().copy()
         last_data, last_w = data, w
-        data, added, violations, checked, worst, _ = _refine(network.batch(w), check_sets,
-                                                             data, s, distinct)
+        # the package's check, float32 screen included (the same refinement for every method)
+        data, added, violations, checked, worst, _ = _refine(
+            network.batch(w), check_sets, data, s, distinct, network.batch(w, np.float32))
         progress(f"  {method} round {k}: {steps} steps, satisfied={satisfied(theta)}, "
                  f"check {violations}/{checked} (worst {worst:+.4f}), "
                  f"{time.perf_counter() - t0:.1f} s")

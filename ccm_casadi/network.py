@@ -184,13 +184,19 @@ class MetricNetwork:
         M, K = self.symbolic(ca.DM(np.asarray(theta, float)), x, r)
         return ca.Function("metric", [x, r], [M, K], ["x", "r"], ["M", "K"])
 
-    def batch(self, theta):
+    def batch(self, theta, dtype=np.float64):
         """NumPy batch evaluator ``(X, R) -> (M, K)`` of the network.
 
         Parameters
         ----------
         theta : array_like
             Flat weights.
+        dtype : numpy dtype, optional
+            Precision of the layers (default float64). ``np.float32`` is about
+            5× faster on this kind of host (NumPy's float64 ``tanh`` is not
+            vectorised on AVX2) and its outputs differ by about 1e-7 relative:
+            for screening many points, not for training or certificates.
+            ``M`` and ``K`` are returned in float64 either way.
 
         Returns
         -------
@@ -198,7 +204,8 @@ class MetricNetwork:
             ``(X (N,n), R (N,l)) -> (M (N,n,n), K (N,m,n))``.
         """
         theta = np.asarray(theta, dtype=float)
-        layers = [(W.reshape(o, a, order="F"), b) for W, b, a, o in self._layers(theta)]
+        layers = [(W.reshape(o, a, order="F").astype(dtype), b.astype(dtype))
+                  for W, b, a, o in self._layers(theta)]
         lo = np.concatenate([self.x_box[:, 0], self.r_box[:, 0]])
         hi = np.concatenate([self.x_box[:, 1], self.r_box[:, 1]])
         n, m = self.n, self.m
@@ -207,10 +214,12 @@ class MetricNetwork:
 
         def evaluate(X, R):
             h = (np.hstack([np.atleast_2d(X), np.atleast_2d(R)]) - lo) * (2.0 / (hi - lo)) - 1.0
+            h = h.astype(dtype, copy=False)
             for i, (W, b) in enumerate(layers):
                 h = h @ W.T + b
                 if i < len(layers) - 1:
                     h = np.tanh(h)
+            h = h.astype(np.float64, copy=False)
             N = h.shape[0]
             L = np.zeros((N, n, n))
             L[:, rows, cols] = h[:, :rows.size]

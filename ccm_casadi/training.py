@@ -58,7 +58,13 @@ Evaluation
     two broadcasts (51 → 15 ms at 5 751 active rows), the check's network
     evaluated once per distinct ``(x, r̂)`` (26 580 of its 620 307 robust
     lattice points) and the MUMPS options took the training from 34–38 s to
-    20 s.
+    20 s. The check then rates its points with the network in float32 first
+    and only those near a decision again in float64 (:func:`_margins`; NumPy's
+    float64 ``tanh`` costs 26 ns an element on an AVX2 host, float32's 4 ns):
+    its robust lattice took 0.7 s instead of 2.4 s, and seeds 0–2 of the
+    paper example, the chemostat, the fermenter and the defaults scenario
+    trained to the same weights, bit for bit, with the checks' share of
+    seed 0's training going from 3.6 s to 1.8 s.
 
 Solver
     One IPOPT solve per round (``hessian="gauss-newton"``, the default)
@@ -1355,8 +1361,43 @@ def _take(data: TrainingData, idx) -> TrainingData:
     return TrainingData(*[getattr(data, f)[idx] for f in TrainingData.FIELDS])
 
 
+# float32 screening of the check (_margins): a margin within this of a decision is rated
+# again in float64; the float32 network's margins differ from float64's by about 1e-6 on the
+# paper example's check sets (measured), so this leaves a factor of about 1 000
+_SCREEN_TOLERANCE = 1e-3
+# above this fraction of points near a decision, rating them all in float64 is cheaper
+_SCREEN_MAX_FRACTION = 0.25
+
+
+def _margins(batch, part: TrainingData, distinct=None, screen=None) -> np.ndarray:
+    """Rate minus the point's ``β`` at check points, exact wherever a decision depends on it.
+
+    Without ``screen`` every margin is the float64 :func:`_rates`. With
+    ``screen`` (the float32 :meth:`MetricNetwork.batch`: the check's robust
+    lattice in about a fifth of the time) every point is first rated with it;
+    those whose screened margin is within ``_SCREEN_TOLERANCE`` of 0 or of the
+    smallest screened margin are rated again in float64. :func:`_refine` only
+    looks at margins ``≤ 0`` and at the smallest one, so its answer is the
+    float64 answer as long as the float32 error stays below the tolerance. That
+    is checked on the points rated twice: if any differs by more than a tenth
+    of the tolerance, or more than ``_SCREEN_MAX_FRACTION`` of the points are
+    near a decision, every point is rated in float64.
+    """
+    if screen is None or not len(part):
+        return _rates(batch, part, distinct=distinct) - part.beta
+    rough = _rates(screen, part, distinct=distinct) - part.beta
+    near = np.flatnonzero(rough <= max(0.0, float(rough.min())) + _SCREEN_TOLERANCE)
+    if near.size > _SCREEN_MAX_FRACTION * rough.size:
+        return _rates(batch, part, distinct=distinct) - part.beta
+    exact = _rates(batch, _take(part, near)) - part.beta[near]
+    if near.size and np.max(np.abs(exact - rough[near])) > 0.1 * _SCREEN_TOLERANCE:
+        return _rates(batch, part, distinct=distinct) - part.beta
+    rough[near] = exact
+    return rough
+
+
 def _refine(batch, check_sets, data: TrainingData, s: TrainingSettings,
-            distinct=None) -> tuple:
+            distinct=None, screen=None) -> tuple:
     """The check after a solve and the counterexamples it adds.
 
     A check point *violates* when its rate is below ``β + beta_margin/2``;
@@ -1365,7 +1406,9 @@ def _refine(batch, check_sets, data: TrainingData, s: TrainingSettings,
     sets, each set's worst first (margins rounded to 1e-9, ties by index).
 
     ``distinct`` holds each check set's :func:`_check_distinct` (they are
-    fixed for a training, so it is computed once).
+    fixed for a training, so it is computed once). ``screen``, the network's
+    float32 batch, rates the points first (:func:`_margins`): the answer is
+    the same, in less time.
 
     Returns
     -------
@@ -1377,7 +1420,7 @@ def _refine(batch, check_sets, data: TrainingData, s: TrainingSettings,
     for part, known in zip(check_sets, distinct, strict=True):
         if not len(part):
             continue
-        margin = _rates(batch, part, distinct=known) - part.beta
+        margin = _margins(batch, part, known, screen)
         n_checked += margin.size
         worst = min(worst, float(margin.min()))
         v = int(np.sum(margin <= -0.5 * s.beta_margin))
@@ -1682,7 +1725,8 @@ class _Trainer:
                      f"{int((~sat).sum())} of {sat.size} training points below the margin ε")
         # counterexample search on points training never saw
         self.data, added, violations, n_checked, worst, per_set = _refine(
-            self.network.batch(self.theta), self.check_sets, self.data, s, self.check_distinct)
+            self.network.batch(self.theta), self.check_sets, self.data, s, self.check_distinct,
+            self.network.batch(self.theta, np.float32))
         external = self._add_from(self.counterexamples, k)
         # training points count like check points: rate above β + beta_margin/2
         slack = _rates(self.network.batch(self.theta), oracle_data) - oracle_data.beta

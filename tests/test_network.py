@@ -62,6 +62,19 @@ def test_numpy_batch_equals_casadi_function(cstr):
             np.testing.assert_allclose(K2, K, rtol=0, atol=1e-12)
 
 
+def test_float32_batch_is_the_network_to_float32_rounding(cstr):
+    rng = np.random.default_rng(2)
+    for net in networks(cstr):
+        theta = rng.normal(0.0, 1.0, net.n_weights)
+        X, R = random_inputs(net, 200, rng, spread=1.5)
+        M, K = net.batch(theta)(X, R)
+        M32, K32 = net.batch(theta, np.float32)(X, R)
+        assert M32.dtype == K32.dtype == np.float64
+        scale = max(np.abs(M).max(), np.abs(K).max())
+        assert 0 < np.abs(M32 - M).max() < 1e-5 * scale
+        assert np.abs(K32 - K).max() < 1e-5 * scale
+
+
 def test_symbolic_in_mx_equals_the_function(cstr):
     """The training graph (MX weights) is the same network as the saved Function."""
     net = MetricNetwork.for_model(cstr, hidden_layers=(6, 5))

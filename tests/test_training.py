@@ -28,6 +28,7 @@ from ccm_casadi.training import (
     _distinct_rows,
     _Gradient,
     _Hessian,
+    _margins,
     _ProxHessian,
     _rates,
     face_data,
@@ -185,6 +186,59 @@ def test_rates_evaluate_each_distinct_state_once(cstr):
     assert len(_distinct_rows(np.hstack([data.x, data.r_metric]))[0]) < len(data)
     np.testing.assert_allclose(_rates(batch, data), ref, atol=1e-12)
     np.testing.assert_allclose(_rates(batch, data, chunk=7), ref, atol=1e-12)
+
+
+def _screen_case(model, seed=1):
+    """A network and points whose margins are mostly positive, a tenth of them not."""
+    net = MetricNetwork.for_model(model, hidden_layers=(5, 4))
+    data, _ = grid_data(model, TrainingSettings(beta=0.2, x_count=5, u_count=3, r_count=2))
+    theta = net.initial_weights(seed)
+    rng = np.random.default_rng(seed)
+    offset = np.where(rng.random(len(data)) < 0.1, rng.uniform(-0.05, 0.0, len(data)),
+                      rng.uniform(0.01, 0.5, len(data)))
+    return net, theta, replace(data, beta=_rates(net.batch(theta), data) - offset)
+
+
+@pytest.mark.parametrize("which", ["cstr", "plant3"])
+def test_float32_screen_gives_the_float64_decisions(which, cstr, plant3):
+    # the check decides on margins <= 0 and on the smallest one: with the float32 screen
+    # those are float64 margins (the rest are float32's, within 1e-5)
+    net, theta, data = _screen_case({"cstr": cstr, "plant3": plant3}[which])
+    exact = _margins(net.batch(theta), data)
+    screened = _margins(net.batch(theta), data, screen=net.batch(theta, np.float32))
+    assert np.any(exact <= 0) and np.any(exact > 0)
+    bad = exact <= 0
+    np.testing.assert_array_equal(screened <= 0, bad)
+    np.testing.assert_allclose(screened[bad], exact[bad], rtol=0, atol=1e-14)
+    assert abs(screened.min() - exact.min()) <= 1e-14
+    np.testing.assert_allclose(screened, exact, rtol=0, atol=1e-5)
+    assert np.any(screened != exact)  # the screen was used: not every point was rated twice
+
+
+def test_a_screen_that_disagrees_falls_back_to_float64(cstr):
+    # a screen off by about 0.01, far more than float32's rounding (each metric scaled by
+    # its own factor): the points rated twice disagree, so every point is rated in float64
+    net, theta, data = _screen_case(cstr)
+    float64 = net.batch(theta)
+
+    def wrong(X, R):
+        M, K = float64(X, R)
+        return M * (1.0 + 0.01 * np.sin(1e3 * X[:, :1]))[:, :, None], K
+
+    exact = _margins(float64, data)
+    rough = _margins(wrong, data)
+    assert np.max(np.abs(rough - exact)) > 1e-3
+    assert np.mean(rough <= max(0.0, rough.min()) + 1e-3) < 0.25  # not the other fallback
+    np.testing.assert_array_equal(_margins(float64, data, screen=wrong), exact)
+
+
+def test_a_screen_with_most_points_near_a_decision_rates_all_in_float64(cstr):
+    net, theta, data = _screen_case(cstr)
+    data = replace(data, beta=data.beta + 0.3)  # most margins now below 0
+    exact = _margins(net.batch(theta), data)
+    assert np.mean(exact <= 0) > 0.5
+    screened = _margins(net.batch(theta), data, screen=net.batch(theta, np.float32))
+    np.testing.assert_array_equal(screened, exact)
 
 
 @pytest.mark.parametrize("which", ["cstr", "plant3"])
