@@ -39,6 +39,7 @@ from ccm_casadi.certificate import certify, heldout_axis, robust_rate
 from ccm_casadi.engine import dask_client
 from ccm_casadi.interval import lower_text
 from ccm_casadi.network import MetricNetwork
+from ccm_casadi.report import versions, versions_text
 from ccm_casadi.run import resolve_scenario, training_settings
 from ccm_casadi.scenario import load_scenario
 from ccm_casadi.seeds import falsified_rates
@@ -417,7 +418,7 @@ def _write(rows, out, path, scenario, network, seed, args, argv) -> int:
     info = {"scenario": str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path),
             "beta": scenario.beta, "beta_relaxed": scenario.beta_relaxed,
             "weights": network.n_weights, "machine": platform.platform(),
-            "python": platform.python_version(), "rows": rows}
+            "python": platform.python_version(), "versions": versions("torch"), "rows": rows}
     info["seed"], info["command"] = seed, "python benchmarks/bench_training.py " + " ".join(
         argv if argv is not None else sys.argv[1:])
     storage.write_json(out / "bench_training.json", info)
@@ -441,7 +442,8 @@ def _write(rows, out, path, scenario, network, seed, args, argv) -> int:
     text = template.format(
         name=path.stem, beta=scenario.beta, beta_relaxed=scenario.beta_relaxed,
         weights=network.n_weights, boxes=args.verify_boxes, workers=args.workers, seed=seed,
-        command=info["command"], budget=f"{args.time_budget:.0f}", threads=args.peer_threads,
+        command=info["command"], versions=versions_text(info["versions"]),
+        budget=f"{args.time_budget:.0f}", threads=args.peer_threads,
         load=f"{os.getloadavg()[0]:.1f}", table="\n".join(table), split=_split_text(rows))
     storage.write_text(out / "bench_training.md", text)
     print(text)

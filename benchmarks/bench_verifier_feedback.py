@@ -37,6 +37,7 @@ from ccm_casadi.falsify import FalsifierCounterexamples
 from ccm_casadi.interval import lower_text
 from ccm_casadi.model import load_model
 from ccm_casadi.network import MetricNetwork
+from ccm_casadi.report import versions, versions_text
 from ccm_casadi.training import TrainingSettings, train
 from ccm_casadi.verify import rate_problem, verify
 
@@ -101,7 +102,8 @@ def main(argv=None) -> int:
     info = {"command": "python benchmarks/bench_verifier_feedback.py " + " ".join(
                 argv if argv is not None else sys.argv[1:]),
             "machine": platform.platform(), "python": platform.python_version(),
-            "settings": vars(args) | {"out": str(args.out)}, "weights": network.n_weights,
+            "versions": versions("dask"), "settings": vars(args) | {"out": str(args.out)},
+            "weights": network.n_weights,
             "training_seconds": training_s, "rounds": len(result.rounds),
             "converged": result.converged, "asked": rows}
     args.out.mkdir(parents=True, exist_ok=True)
@@ -118,7 +120,8 @@ def main(argv=None) -> int:
         verifier_boxes=args.verifier_boxes, check_boxes=args.check_boxes, tol=args.tol,
         workers=args.workers, training=f"{training_s:.0f}", rounds=len(result.rounds),
         converged="yes" if result.converged else "no", load=f"{os.getloadavg()[0]:.1f}",
-        machine=info["machine"], table="\n".join(table))
+        machine=info["machine"], versions=versions_text(info["versions"]),
+        table="\n".join(table))
     storage.write_text(args.out / "verifier_feedback.md", text)
     print(text)
     return 0

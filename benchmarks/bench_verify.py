@@ -40,6 +40,7 @@ from ccm_casadi.engine import dask_client
 from ccm_casadi.falsify import Falsifier
 from ccm_casadi.interval import lower_text
 from ccm_casadi.network import MetricNetwork
+from ccm_casadi.report import versions, versions_text
 from ccm_casadi.run import grid_starts, heldout_counts, training_settings
 from ccm_casadi.scenario import load_scenario, resolve_scenario
 from ccm_casadi.verify import rate_problem, verify
@@ -155,7 +156,8 @@ def main(argv=None) -> int:
             "total": f"{time.perf_counter() - t0:.0f}", "load_start": f"{load:.1f}",
             "load_end": f"{os.getloadavg()[0]:.1f}", "batch": settings.batch,
             "chunk": settings.chunk, "as_run": "" if args.batch is not None else ", as the run",
-            "tol": args.tol, "budget": args.budget}
+            "tol": args.tol, "budget": args.budget,
+            "versions": versions_text(versions("dask"))}
     # beside, not inside, the run's report folder (that one holds only what the run writes)
     out = Path(__file__).resolve().parents[1] / "reports" / "benchmarks" / args.folder.name
     out.mkdir(parents=True, exist_ok=True)
@@ -169,8 +171,8 @@ def markdown(rows: list, info: dict) -> str:
 
     ``rows`` are the rows of ``bench_verify.json``; ``info`` fills the header:
     ``folder``, ``command``, ``workers``, ``platform``, ``cores``, ``total``,
-    ``load_start``, ``load_end``, ``batch``, ``chunk``, ``as_run``, ``tol`` and
-    ``budget`` (a missing key raises ``KeyError``).
+    ``load_start``, ``load_end``, ``batch``, ``chunk``, ``as_run``, ``tol``,
+    ``budget`` and ``versions`` (a missing key raises ``KeyError``).
     """
     table = []
     for r in rows:

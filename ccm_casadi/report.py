@@ -33,10 +33,25 @@ from .reference import ReferenceGenerator
 from .report_sections import ReportContext, render
 
 __all__ = ["loop_metrics", "lemma1_bound", "plant_at_setpoint", "RateMap", "RunAnalysis",
-           "analyse_run", "write_report"]
+           "analyse_run", "write_report", "versions", "versions_text"]
 
 
-def _versions() -> dict:
+def versions(*extra: str) -> dict:
+    """Python, the package, its core dependencies and the platform, for a report's header.
+
+    Parameters
+    ----------
+    *extra : str
+        Names of further modules to list (e.g. ``"torch"``, ``"dask"``); one that
+        is not installed is listed as ``"not installed"``.
+
+    Returns
+    -------
+    dict
+        Name to version string.
+    """
+    import importlib
+
     import casadi
     import clarabel
     import cvxpy
@@ -44,10 +59,33 @@ def _versions() -> dict:
     import scipy
 
     from . import __version__
-    return {"python": platform.python_version(), "ccm_casadi": __version__,
-            "casadi": casadi.__version__, "numpy": np.__version__, "scipy": scipy.__version__,
-            "cvxpy": cvxpy.__version__, "clarabel": getattr(clarabel, "__version__", "?"),
-            "matplotlib": mpl.__version__, "platform": platform.platform()}
+    out = {"python": platform.python_version(), "ccm_casadi": __version__,
+           "casadi": casadi.__version__, "numpy": np.__version__, "scipy": scipy.__version__,
+           "cvxpy": cvxpy.__version__, "clarabel": getattr(clarabel, "__version__", "?"),
+           "matplotlib": mpl.__version__, "platform": platform.platform()}
+    for name in extra:
+        try:
+            out[name] = str(getattr(importlib.import_module(name), "__version__", "?"))
+        except ImportError:
+            out[name] = "not installed"
+    return out
+
+
+def versions_text(v: dict) -> str:
+    """:func:`versions` as one line: ``"python 3.11.7, ccm_casadi 0.1.0, …; Linux-…"``.
+
+    Parameters
+    ----------
+    v : dict
+        What :func:`versions` returned (its ``platform``, if any, comes last).
+
+    Returns
+    -------
+    str
+        The line.
+    """
+    parts = [f"{k} {val}" for k, val in v.items() if k != "platform"]
+    return ", ".join(parts) + (f"; {v['platform']}" if "platform" in v else "")
 
 
 def _true_references(scenario) -> np.ndarray:
@@ -621,7 +659,7 @@ def write_report(out: Path, *, scenario, cert, cert_true, robust, beta_certified
     if analysis.noise is not None:
         summary["noise"] = analysis.noise
     timings["report_s"] = time.perf_counter() - t_rep
-    summary.update(versions=_versions(), seed=scenario.seed, command=command)
+    summary.update(versions=versions(), seed=scenario.seed, command=command)
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=_json_default))
     ctx = ReportContext(
         scenario=scenario, summary=summary, cert=cert, cert_true=cert_true, robust=robust,
