@@ -1381,16 +1381,21 @@ def _margins(batch, part: TrainingData, distinct=None, screen=None) -> np.ndarra
     float64 answer as long as the float32 error stays below the tolerance. That
     is checked on the points rated twice: if any differs by more than a tenth
     of the tolerance, or more than ``_SCREEN_MAX_FRACTION`` of the points are
-    near a decision, every point is rated in float64.
+    near a decision, every point is rated in float64. A screened margin that
+    is not finite counts as near a decision, and one that is finite where the
+    float64 margin is not (or the other way round) as a disagreement.
     """
     if screen is None or not len(part):
         return _rates(batch, part, distinct=distinct) - part.beta
     rough = _rates(screen, part, distinct=distinct) - part.beta
-    near = np.flatnonzero(rough <= max(0.0, float(rough.min())) + _SCREEN_TOLERANCE)
+    lowest = np.min(rough, where=np.isfinite(rough), initial=np.inf)
+    near = np.flatnonzero(~(rough > max(0.0, lowest) + _SCREEN_TOLERANCE))  # NaN: near
     if near.size > _SCREEN_MAX_FRACTION * rough.size:
         return _rates(batch, part, distinct=distinct) - part.beta
     exact = _rates(batch, _take(part, near)) - part.beta[near]
-    if near.size and np.max(np.abs(exact - rough[near])) > 0.1 * _SCREEN_TOLERANCE:
+    finite = np.isfinite(exact)
+    if np.any(finite != np.isfinite(rough[near])) or np.any(
+            np.abs(exact[finite] - rough[near][finite]) > 0.1 * _SCREEN_TOLERANCE):
         return _rates(batch, part, distinct=distinct) - part.beta
     rough[near] = exact
     return rough

@@ -232,6 +232,22 @@ def test_a_screen_that_disagrees_falls_back_to_float64(cstr):
     np.testing.assert_array_equal(_margins(float64, data, screen=wrong), exact)
 
 
+def test_a_screen_that_is_not_finite_somewhere_gives_the_float64_margins(cstr):
+    # NaN where float64 is finite (the first state's metric): near a decision, and a
+    # disagreement, so every point is rated in float64
+    net, theta, data = _screen_case(cstr)
+    float64, float32 = net.batch(theta), net.batch(theta, np.float32)
+
+    def nan_somewhere(X, R):
+        M, K = float32(X, R)
+        M[np.all(X == data.x[0], axis=1)] = np.nan
+        return M, K
+
+    assert np.isnan(_margins(nan_somewhere, data)).any()
+    np.testing.assert_array_equal(_margins(float64, data, screen=nan_somewhere),
+                                  _margins(float64, data))
+
+
 def test_a_screen_with_most_points_near_a_decision_rates_all_in_float64(cstr):
     net, theta, data = _screen_case(cstr)
     data = replace(data, beta=data.beta + 0.3)  # most margins now below 0
