@@ -58,13 +58,15 @@ Evaluation
     two broadcasts (51 → 15 ms at 5 751 active rows), the check's network
     evaluated once per distinct ``(x, r̂)`` (26 580 of its 620 307 robust
     lattice points) and the MUMPS options took the training from 34–38 s to
-    20 s. The check then rates its points with the network in float32 first
-    and only those near a decision again in float64 (:func:`_margins`; NumPy's
-    float64 ``tanh`` costs 26 ns an element on an AVX2 host, float32's 4 ns):
-    its robust lattice took 0.7 s instead of 2.4 s, and seeds 0–2 of the
-    paper example, the chemostat, the fermenter and the defaults scenario
-    trained to the same weights, bit for bit, with the checks' share of
-    seed 0's training going from 3.6 s to 1.8 s.
+    20 s. The check then rates its points with the network in float32 and the
+    entry-by-entry kernel :func:`_screen_rates` first, and only those near a
+    decision again in float64 (:func:`_margins`; NumPy's float64 ``tanh``
+    costs 26 ns an element on an AVX2 host, float32's 4 ns, and its stacked
+    ``matmul`` of 2×2 and 3×3 matrices far more than their arithmetic). Seeds
+    0–2 of the paper example, the chemostat, the fermenter and the defaults
+    scenario trained to the same weights, bit for bit; the checks of seed 0's
+    training took 1.7 s instead of 3.6 s, the fermenter's 2.7 s instead of
+    10.4 s (its training 5.4 s instead of 13 s).
 
 Solver
     One IPOPT solve per round (``hessian="gauss-newton"``, the default)
@@ -1314,12 +1316,16 @@ def _concat_all(parts: list) -> TrainingData:
                           for f in TrainingData.FIELDS])
 
 
-def _rates(batch, data: TrainingData, chunk: int = 200_000, distinct=None) -> np.ndarray:
+def _rates(batch, data: TrainingData, chunk: int = 200_000, distinct=None,
+           kernel=None) -> np.ndarray:
     """Contraction rate at linearised points (see :mod:`ccm_casadi.rates`).
 
     The network is evaluated once per distinct ``(x, r̂)`` (on the check's
     robust lattice, 26 580 for 620 307 points), then at every successor.
     ``distinct`` is ``_distinct_rows`` of ``[x, r̂]`` when already known.
+    ``kernel(M, M+, A, B, K)`` gives the rates (default: :func:`_rates_2x2`
+    for two states, else :func:`point_rates`; the screen uses
+    :func:`_screen_rates`).
     """
     if not len(data):
         return np.empty(0)
@@ -1334,9 +1340,80 @@ def _rates(batch, data: TrainingData, chunk: int = 200_000, distinct=None) -> np
         sl = slice(s, s + chunk)
         M, K = M_all[at_x[sl]], K_all[at_x[sl]]
         Mn, _ = batch(data.x_next[sl], data.r_metric[sl])
-        out[sl] = (_rates_2x2(M, Mn, data.A[sl], data.B[sl], K) if M.shape[1] == 2
-                   else point_rates(M, Mn, data.A[sl], data.B[sl], K))
+        if kernel is not None:
+            out[sl] = kernel(M, Mn, data.A[sl], data.B[sl], K)
+        else:
+            out[sl] = (_rates_2x2(M, Mn, data.A[sl], data.B[sl], K) if M.shape[1] == 2
+                       else point_rates(M, Mn, data.A[sl], data.B[sl], K))
     return out
+
+
+def _entries(X) -> list:
+    """The ``(N,)`` entries ``X[:, i, j]`` of a stack of matrices, as nested lists."""
+    return [[X[:, i, j] for j in range(X.shape[2])] for i in range(X.shape[1])]
+
+
+def _screen_rates(M, Mn, A, B, K) -> np.ndarray:
+    """``1 − λ_max(Φᵀ M+ Φ, M)`` for the float32 screen (:func:`_margins`), ``n ≤ 3``.
+
+    The products are written entry by entry over the batch (NumPy's stacked
+    ``matmul`` of 2×2 and 3×3 matrices costs far more than the arithmetic), and
+    the largest root of ``det(S − λ M) = 0``, i.e. of the characteristic
+    polynomial ``λⁿ − c₁ λⁿ⁻¹ + …`` of ``W = M⁻¹ S``, is taken in closed form
+    (for ``n = 3`` by the trigonometric solution of the depressed cubic; its
+    roots are real since the pencil is symmetric-definite). A root of
+    multiplicity ``k`` is then found to about ``ε^(1/k)`` of its size, 1e-5 at
+    worst: far inside the screen's tolerance, and every decision is taken on the
+    float64 rates anyway. ``n > 3``: :func:`point_rates`.
+    """
+    n, m = M.shape[1], B.shape[2]
+    if n > 3:
+        return point_rates(M, Mn, A, B, K)
+    a, b, k, mn = _entries(A), _entries(B), _entries(K), _entries(Mn)
+    phi = [[a[i][j] + sum(b[i][q] * k[q][j] for q in range(m)) for j in range(n)]
+           for i in range(n)]
+    t = [[sum(mn[i][q] * phi[q][j] for q in range(n)) for j in range(n)] for i in range(n)]
+    s = [[sum(phi[q][i] * t[q][j] for q in range(n)) for j in range(n)] for i in range(n)]
+    M = 0.5 * (M + np.swapaxes(M, 1, 2))
+    mm = _entries(M)
+    with np.errstate(all="ignore"):
+        if n == 1:
+            return 1.0 - s[0][0] / mm[0][0]
+        if n == 2:
+            det = mm[0][0] * mm[1][1] - mm[0][1] * mm[0][1]
+            w = [[(mm[1][1] * s[0][j] - mm[0][1] * s[1][j]) / det for j in range(2)],
+                 [(mm[0][0] * s[1][j] - mm[0][1] * s[0][j]) / det for j in range(2)]]
+            half = 0.5 * (w[0][0] + w[1][1])
+            disc = (0.5 * (w[0][0] - w[1][1])) ** 2 + w[0][1] * w[1][0]
+            return 1.0 - (half + np.sqrt(np.maximum(disc, 0.0)))
+        return 1.0 - _largest_cubic_root(_inverse_times(mm, s))
+
+
+def _inverse_times(mm, s) -> list:
+    """Entries of ``M⁻¹ S`` for 3×3 stacks (``M`` symmetric), by the adjugate."""
+    adj = [[mm[(j + 1) % 3][(i + 1) % 3] * mm[(j + 2) % 3][(i + 2) % 3]
+            - mm[(j + 1) % 3][(i + 2) % 3] * mm[(j + 2) % 3][(i + 1) % 3]
+            for j in range(3)] for i in range(3)]
+    det = sum(mm[0][q] * adj[q][0] for q in range(3))
+    return [[sum(adj[i][q] * s[q][j] for q in range(3)) / det for j in range(3)]
+            for i in range(3)]
+
+
+def _largest_cubic_root(w) -> np.ndarray:
+    """Largest eigenvalue of 3×3 stacks ``W`` whose eigenvalues are real (trigonometric)."""
+    c1 = w[0][0] + w[1][1] + w[2][2]
+    c2 = (w[0][0] * w[1][1] - w[0][1] * w[1][0] + w[0][0] * w[2][2] - w[0][2] * w[2][0]
+          + w[1][1] * w[2][2] - w[1][2] * w[2][1])
+    c3 = (w[0][0] * (w[1][1] * w[2][2] - w[1][2] * w[2][1])
+          - w[0][1] * (w[1][0] * w[2][2] - w[1][2] * w[2][0])
+          + w[0][2] * (w[1][0] * w[2][1] - w[1][1] * w[2][0]))
+    # λ = y + c1/3: y³ + p y + q = 0
+    p = c2 - c1 * c1 / 3.0
+    q = -2.0 * c1 ** 3 / 27.0 + c1 * c2 / 3.0 - c3
+    r = np.sqrt(np.maximum(-p / 3.0, 0.0))
+    safe = np.where(r > 0, r, 1.0)
+    cos3 = np.clip(-q / (2.0 * safe ** 3), -1.0, 1.0)
+    return c1 / 3.0 + np.where(r > 0, 2.0 * r * np.cos(np.arccos(cos3) / 3.0), 0.0)
 
 
 def _rates_2x2(M, Mn, A, B, K) -> np.ndarray:
@@ -1373,8 +1450,8 @@ def _margins(batch, part: TrainingData, distinct=None, screen=None) -> np.ndarra
     """Rate minus the point's ``β`` at check points, exact wherever a decision depends on it.
 
     Without ``screen`` every margin is the float64 :func:`_rates`. With
-    ``screen`` (the float32 :meth:`MetricNetwork.batch`: the check's robust
-    lattice in about a fifth of the time) every point is first rated with it;
+    ``screen`` (the float32 :meth:`MetricNetwork.batch`, with the kernel
+    :func:`_screen_rates`) every point is first rated with it;
     those whose screened margin is within ``_SCREEN_TOLERANCE`` of 0 or of the
     smallest screened margin are rated again in float64. :func:`_refine` only
     looks at margins ``≤ 0`` and at the smallest one, so its answer is the
@@ -1387,7 +1464,7 @@ def _margins(batch, part: TrainingData, distinct=None, screen=None) -> np.ndarra
     """
     if screen is None or not len(part):
         return _rates(batch, part, distinct=distinct) - part.beta
-    rough = _rates(screen, part, distinct=distinct) - part.beta
+    rough = _rates(screen, part, distinct=distinct, kernel=_screen_rates) - part.beta
     lowest = np.min(rough, where=np.isfinite(rough), initial=np.inf)
     near = np.flatnonzero(~(rough > max(0.0, lowest) + _SCREEN_TOLERANCE))  # NaN: near
     if near.size > _SCREEN_MAX_FRACTION * rough.size:

@@ -31,6 +31,7 @@ from ccm_casadi.training import (
     _margins,
     _ProxHessian,
     _rates,
+    _screen_rates,
     face_data,
     grid_data,
     points_data,
@@ -186,6 +187,36 @@ def test_rates_evaluate_each_distinct_state_once(cstr):
     assert len(_distinct_rows(np.hstack([data.x, data.r_metric]))[0]) < len(data)
     np.testing.assert_allclose(_rates(batch, data), ref, atol=1e-12)
     np.testing.assert_allclose(_rates(batch, data, chunk=7), ref, atol=1e-12)
+
+
+def _random_pencils(rng, N, n, m):
+    def pd():
+        L = rng.standard_normal((N, n, n))
+        return L @ np.swapaxes(L, 1, 2) + 0.05 * np.eye(n)
+    return (pd(), pd(), 0.5 * rng.standard_normal((N, n, n)), rng.standard_normal((N, n, m)),
+            0.3 * rng.standard_normal((N, m, n)))
+
+
+@pytest.mark.parametrize("n,m", [(1, 1), (2, 1), (2, 2), (3, 1), (3, 2)])
+def test_screen_rates_are_the_generalised_eigenvalue(n, m):
+    args = _random_pencils(np.random.default_rng(n + 10 * m), 5000, n, m)
+    ref = point_rates(*args)
+    np.testing.assert_allclose(_screen_rates(*args), ref, rtol=0,
+                               atol=1e-11 * max(1.0, np.abs(ref).max()))
+
+
+def test_screen_rates_at_known_roots():
+    # Φ = diag(√d) and M+ = M = I: the eigenvalues are d; a triple root is the worst case
+    # of the closed form (found to about ε^(1/3))
+    N = 4
+    d = np.array([[0.7, 0.7, 0.7], [0.9, 0.2, 0.1], [0.5, 0.5, 0.1], [0.3, 0.6, 0.6]])
+    A = np.zeros((N, 3, 3))
+    A[:, range(3), range(3)] = np.sqrt(d)
+    eye = np.tile(np.eye(3), (N, 1, 1))
+    got = _screen_rates(eye, eye, A, np.zeros((N, 3, 1)), np.zeros((N, 1, 3)))
+    np.testing.assert_allclose(got, 1.0 - d.max(axis=1), rtol=0, atol=1e-7)
+    args = _random_pencils(np.random.default_rng(4), 50, 4, 1)  # n > 3: point_rates itself
+    np.testing.assert_array_equal(_screen_rates(*args), point_rates(*args))
 
 
 def _screen_case(model, seed=1):
