@@ -42,7 +42,8 @@ def versions(*extra: str) -> dict:
     Parameters
     ----------
     *extra : str
-        Names of further modules to list (e.g. ``"torch"``, ``"dask"``); one that
+        Names of further installed distributions to list (e.g. ``"torch"``,
+        ``"dask"``), read from their metadata without importing them; one that
         is not installed is listed as ``"not installed"``.
 
     Returns
@@ -50,7 +51,7 @@ def versions(*extra: str) -> dict:
     dict
         Name to version string.
     """
-    import importlib
+    from importlib import metadata
 
     import casadi
     import clarabel
@@ -65,8 +66,8 @@ def versions(*extra: str) -> dict:
            "matplotlib": mpl.__version__, "platform": platform.platform()}
     for name in extra:
         try:
-            out[name] = str(getattr(importlib.import_module(name), "__version__", "?"))
-        except ImportError:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
             out[name] = "not installed"
     return out
 

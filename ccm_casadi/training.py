@@ -64,9 +64,10 @@ Evaluation
     costs 26 ns an element on an AVX2 host, float32's 4 ns, and its stacked
     ``matmul`` of 2×2 and 3×3 matrices far more than their arithmetic). Seeds
     0–2 of the paper example, the chemostat, the fermenter and the defaults
-    scenario trained to the same weights, bit for bit; the checks of seed 0's
-    training took 1.7 s instead of 3.6 s, the fermenter's 2.7 s instead of
-    10.4 s (its training 5.4 s instead of 13 s).
+    scenario trained to the same weights, bit for bit. Against the check
+    before the screen, seed 0's checks took 1.7 s instead of 3.6 s and the
+    fermenter's 2.7 s instead of 10.4 s (its training 5.4 s instead of 13 s);
+    the entry-by-entry kernel alone took them from 2.2 s and 9.6 s.
 
 Solver
     One IPOPT solve per round (``hessian="gauss-newton"``, the default)
@@ -1413,7 +1414,8 @@ def _largest_cubic_root(w) -> np.ndarray:
     r = np.sqrt(np.maximum(-p / 3.0, 0.0))
     safe = np.where(r > 0, r, 1.0)
     cos3 = np.clip(-q / (2.0 * safe ** 3), -1.0, 1.0)
-    return c1 / 3.0 + np.where(r > 0, 2.0 * r * np.cos(np.arccos(cos3) / 3.0), 0.0)
+    root = c1 / 3.0 + np.where(r > 0, 2.0 * r * np.cos(np.arccos(cos3) / 3.0), 0.0)
+    return np.where(np.isfinite(p) & np.isfinite(q), root, np.nan)  # r = NaN is not r = 0
 
 
 def _rates_2x2(M, Mn, A, B, K) -> np.ndarray:
@@ -1451,22 +1453,31 @@ def _margins(batch, part: TrainingData, distinct=None, screen=None) -> np.ndarra
 
     Without ``screen`` every margin is the float64 :func:`_rates`. With
     ``screen`` (the float32 :meth:`MetricNetwork.batch`, with the kernel
-    :func:`_screen_rates`) every point is first rated with it;
-    those whose screened margin is within ``_SCREEN_TOLERANCE`` of 0 or of the
-    smallest screened margin are rated again in float64. :func:`_refine` only
-    looks at margins ``≤ 0`` and at the smallest one, so its answer is the
-    float64 answer as long as the float32 error stays below the tolerance. That
-    is checked on the points rated twice: if any differs by more than a tenth
-    of the tolerance, or more than ``_SCREEN_MAX_FRACTION`` of the points are
-    near a decision, every point is rated in float64. A screened margin that
-    is not finite counts as near a decision, and one that is finite where the
-    float64 margin is not (or the other way round) as a disagreement.
+    :func:`_screen_rates`) every point is first rated with it; those whose
+    screened margin is within ``_SCREEN_TOLERANCE`` of 0 or of the smallest
+    screened margin are rated again in float64. :func:`_refine` only looks at
+    margins ``≤ 0`` and at the smallest one, so it takes the float64 decisions
+    as long as the screen's error stays below half the tolerance (for the
+    smallest margin two points' errors add). That error is checked on the
+    points rated twice only (it is assumed elsewhere): if any differs by more
+    than a tenth of the tolerance, or more than ``_SCREEN_MAX_FRACTION`` of the
+    points are near a decision, every point is rated in float64. A screened
+    margin that is not finite counts as near a decision, and one that is finite
+    where the float64 margin is not (or the other way round) as a disagreement.
+
+    The margins rated again are float64 margins of a smaller batch, and NumPy's
+    products can round a row differently in a batch of another size (one row
+    is a matrix-vector product): they may differ from the whole set's float64
+    margins in the last bit (1e-16). A decision moves only if a margin lies that
+    close to 0 or to a boundary of its rounding to 1e-9; measured, six trainings
+    gave the same weights to the bit with and without the screen.
     """
     if screen is None or not len(part):
         return _rates(batch, part, distinct=distinct) - part.beta
     rough = _rates(screen, part, distinct=distinct, kernel=_screen_rates) - part.beta
     lowest = np.min(rough, where=np.isfinite(rough), initial=np.inf)
-    near = np.flatnonzero(~(rough > max(0.0, lowest) + _SCREEN_TOLERANCE))  # NaN: near
+    # a margin that is not finite (NaN, ±inf) is near a decision
+    near = np.flatnonzero(~(np.isfinite(rough) & (rough > max(0.0, lowest) + _SCREEN_TOLERANCE)))
     if near.size > _SCREEN_MAX_FRACTION * rough.size:
         return _rates(batch, part, distinct=distinct) - part.beta
     exact = _rates(batch, _take(part, near)) - part.beta[near]

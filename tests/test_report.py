@@ -161,10 +161,13 @@ def test_common_metric_is_compared_only_where_a_bound_proves_contraction(common,
     else:
         assert words in text
 
+
 def test_versions_lists_extra_modules_and_writes_one_line():
-    v = report.versions("json", "no_such_module_xyz")
+    import pytest as installed
+
+    v = report.versions("pytest", "no_such_module_xyz")
     assert v["ccm_casadi"] and v["casadi"] and v["no_such_module_xyz"] == "not installed"
-    assert v["json"]  # a standard-library module: listed, with "?" if it has no version
+    assert v["pytest"] == installed.__version__
     line = report.versions_text(v)
     assert line.startswith(f"python {v['python']}, ccm_casadi {v['ccm_casadi']}, ")
     assert line.endswith(f"; {v['platform']}") and "no_such_module_xyz not installed" in line

@@ -246,6 +246,18 @@ def test_float32_screen_gives_the_float64_decisions(which, cstr, plant3):
     assert np.any(screened != exact)  # the screen was used: not every point was rated twice
 
 
+def test_float32_screen_gives_the_smallest_margin_when_none_is_near_zero(cstr):
+    # every margin well above 0: only the points near the smallest are rated again
+    net, theta, data = _screen_case(cstr)
+    data = replace(data, beta=data.beta - 0.1)
+    exact = _margins(net.batch(theta), data)
+    screened = _margins(net.batch(theta), data, screen=net.batch(theta, np.float32))
+    assert exact.min() > 0.05
+    assert np.argmin(screened) == np.argmin(exact)
+    assert abs(screened.min() - exact.min()) <= 1e-14  # float32 is about 1e-7 off
+    assert np.sum(screened != exact) > 0.9 * exact.size
+
+
 def test_a_screen_that_disagrees_falls_back_to_float64(cstr):
     # a screen off by about 0.01, far more than float32's rounding (each metric scaled by
     # its own factor): the points rated twice disagree, so every point is rated in float64
