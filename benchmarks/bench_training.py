@@ -17,6 +17,12 @@ table and a json next to the scenario's report.
 Usage::
 
     python benchmarks/bench_training.py [scenario] [--out reports/benchmarks/paper_example]
+        [--repeat 3] [--verify-boxes 600000]
+
+With ``--repeat N`` every method is trained ``N`` times, interleaved, and the
+table gives each method's median run, every run's wall time and, run by run,
+IPOPT's time over the fastest peer's (the host's speed drifts: single runs
+of the same code gave 0.87× and 1.01× on one day).
 
 PyTorch is an optional dependency (``pip install -e .[bench]``).
 """
@@ -323,7 +329,12 @@ def main(argv=None) -> int:
                         help="Dask workers of the verifier (default 2; 0: this process)")
     parser.add_argument("--keep-weights", action="store_true",
                         help="also save each method's weights next to the table")
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="train every method this many times, interleaved (all methods "
+                             "once, then again), and report the median wall time (default 1)")
     args = parser.parse_args(argv)
+    if args.repeat < 1:
+        parser.error(f"--repeat must be at least 1, got {args.repeat}")
     path = resolve_scenario(args.scenario)
     scenario = load_scenario(path)
     seed = args.seed if args.seed is not None else (
@@ -339,15 +350,21 @@ def main(argv=None) -> int:
     with contextlib.ExitStack() as stack:
         client = (stack.enter_context(dask_client(None, args.workers))
                   if args.verify_boxes and args.workers > 0 else None)
-        rows = [_bench_method(method, model, network, settings, resolved, scenario, args, out,
-                              client) for method in args.methods.split(",")]
+        methods = args.methods.split(",")
+        # interleaved: a change in the host's speed during the run falls on every method
+        runs = {method: [] for method in methods}
+        for k in range(args.repeat):
+            for method in methods:
+                print(f"== {method}" + (f" (repeat {k + 1} of {args.repeat})"
+                                        if args.repeat > 1 else ""), flush=True)
+                runs[method].append(_train_method(method, model, network, settings, args))
+        rows = [_judge_method(method, runs[method], model, network, resolved, scenario, args,
+                              out, client) for method in methods]
     return _write(rows, out, path, scenario, network, seed, args, argv)
 
 
-def _bench_method(method, model, network, settings, resolved, scenario, args, out,
-                  client) -> dict:
-    """Train one method's pair and judge it: one row of the table."""
-    print(f"== {method}", flush=True)
+def _train_method(method, model, network, settings, args) -> dict:
+    """Train one method's pair once: its weights, wall time and round figures."""
     if method in IPOPT_METHODS:
         t0 = time.perf_counter()
         res = train(model, network, replace(settings, hessian=IPOPT_METHODS[method]),
@@ -361,10 +378,27 @@ def _bench_method(method, model, network, settings, resolved, scenario, args, ou
         run = torch_train(model, network, settings, kind,
                           max_steps=2000 if kind == "lbfgs" else 3000,
                           time_budget=args.time_budget, threads=args.peer_threads)
+    return run
+
+
+def _judge_method(method, runs, model, network, resolved, scenario, args, out,
+                  client) -> dict:
+    """One row of the table: the median of a method's runs, its pair judged once.
+
+    The row's wall time and time split are those of the run with the median
+    wall time (the lower median for an even count); ``all_seconds`` lists every
+    run's, and ``same_pair`` says whether every run gave the same weights.
+    """
+    order = sorted(range(len(runs)), key=lambda i: runs[i]["seconds"])
+    run = runs[order[(len(runs) - 1) // 2]]
+    same = all(np.array_equal(r["weights"], runs[0]["weights"]) for r in runs)
+    if not same:
+        print(f"  {method}: the runs gave different weights; the median run's pair is judged")
     verdict = judge(model, network, run["weights"], scenario, resolved, args.verify_boxes,
                     client)
-    row = {"method": method, "seconds": run["seconds"], "rounds": run["rounds"],
-           "converged": run["converged"], "points": run["points"],
+    row = {"method": method, "seconds": run["seconds"],
+           "all_seconds": [r["seconds"] for r in runs], "same_pair": same,
+           "rounds": run["rounds"], "converged": run["converged"], "points": run["points"],
            "fraction_satisfied": run["fraction_satisfied"], "split": run.get("split"),
            **verdict}
     # training and then verifying the design rate, the time a user waits for a proved pair
@@ -413,6 +447,29 @@ def _split_text(rows) -> str:
     return "\n".join(lines) if lines else "| — | | | | | | | | | |"
 
 
+def _repeat_text(rows, repeat: int) -> str:
+    """How often each method was trained, every run's wall time and the paired ratios."""
+    if repeat == 1:
+        return "Each method was trained once."
+    times = "; ".join(f"{r['method']} " + " / ".join(f"{t:.1f}" for t in r["all_seconds"])
+                      for r in rows)
+    text = (f"Each method was trained {repeat} times, interleaved (every method once, then "
+            f"again), and each row is its run with the median wall time (all runs, in "
+            f"seconds: {times}).")
+    peers = [r["all_seconds"] for r in rows if r["method"].startswith("torch-")]
+    for r in rows:
+        if r["method"] in IPOPT_METHODS and peers:
+            ratios = [t / min(p[k] for p in peers) for k, t in enumerate(r["all_seconds"])]
+            text += (f" {r['method']} over the fastest peer of the same repeat: "
+                     + ", ".join(f"{v:.2f}" for v in ratios) + ".")
+    differ = [r["method"] for r in rows if not r["same_pair"]]
+    if differ:
+        text += f" **The runs of {', '.join(differ)} gave different weights.**"
+    else:
+        text += " Every method gave the same weights in every run."
+    return text
+
+
 def _write(rows, out, path, scenario, network, seed, args, argv) -> int:
     """Write ``bench_training.json`` and ``bench_training.md``."""
     info = {"scenario": str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path),
@@ -444,7 +501,8 @@ def _write(rows, out, path, scenario, network, seed, args, argv) -> int:
         weights=network.n_weights, boxes=args.verify_boxes, workers=args.workers, seed=seed,
         command=info["command"], versions=versions_text(info["versions"]),
         budget=f"{args.time_budget:.0f}", threads=args.peer_threads,
-        load=f"{os.getloadavg()[0]:.1f}", table="\n".join(table), split=_split_text(rows))
+        load=f"{os.getloadavg()[0]:.1f}", table="\n".join(table), split=_split_text(rows),
+        repeats=_repeat_text(rows, args.repeat))
     storage.write_text(out / "bench_training.md", text)
     print(text)
     return 0

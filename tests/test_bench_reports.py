@@ -4,6 +4,7 @@
 rendering that file again must give the committed ``seed_study*.md`` to the
 byte, and its findings must be the sentences the code derives from its
 numbers, so neither the template nor the code can drift from a committed table.
+Also ``bench_training.py``'s summary of repeated runs (paired ratios).
 """
 
 import copy
@@ -17,14 +18,32 @@ ROOT = Path(__file__).resolve().parent.parent
 STUDIES = sorted((ROOT / "reports" / "benchmarks").glob("*/seed_study*.json"))
 
 
-@pytest.fixture(scope="module")
-def bench_seeds():
+def _benchmark(name):
     sys.path.insert(0, str(ROOT / "benchmarks"))
     try:
-        import bench_seeds
+        return __import__(name)
     finally:
         sys.path.remove(str(ROOT / "benchmarks"))
-    return bench_seeds
+
+
+@pytest.fixture(scope="module")
+def bench_seeds():
+    return _benchmark("bench_seeds")
+
+
+def test_bench_training_pairs_each_repeat_with_the_fastest_peer_of_that_repeat():
+    bench_training = _benchmark("bench_training")
+    rows = [{"method": "ipopt", "all_seconds": [10.0, 12.0, 11.0], "same_pair": True},
+            {"method": "torch-lbfgs", "all_seconds": [20.0, 10.0, 30.0], "same_pair": True},
+            {"method": "torch-adam", "all_seconds": [40.0, 40.0, 22.0], "same_pair": True}]
+    text = bench_training._repeat_text(rows, 3)
+    assert "ipopt 10.0 / 12.0 / 11.0; torch-lbfgs 20.0 / 10.0 / 30.0" in text
+    assert "ipopt over the fastest peer of the same repeat: 0.50, 1.20, 0.50." in text
+    assert text.endswith("Every method gave the same weights in every run.")
+    rows[0]["same_pair"] = False
+    assert bench_training._repeat_text(rows, 3).endswith(
+        "**The runs of ipopt gave different weights.**")
+    assert bench_training._repeat_text(rows[:1], 1) == "Each method was trained once."
 
 
 def _study(path) -> dict:
