@@ -471,14 +471,41 @@ def _repeat_text(rows, repeat: int) -> str:
 
 
 def _write(rows, out, path, scenario, network, seed, args, argv) -> int:
-    """Write ``bench_training.json`` and ``bench_training.md``."""
+    """Write ``bench_training.json`` and ``bench_training.md`` (:func:`markdown` of it)."""
     info = {"scenario": str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path),
-            "beta": scenario.beta, "beta_relaxed": scenario.beta_relaxed,
+            "name": path.stem, "beta": scenario.beta, "beta_relaxed": scenario.beta_relaxed,
             "weights": network.n_weights, "machine": platform.platform(),
-            "python": platform.python_version(), "versions": versions("torch"), "rows": rows}
+            "python": platform.python_version(), "versions": versions("torch"),
+            "settings": {"verify_boxes": args.verify_boxes, "workers": args.workers,
+                         "time_budget": args.time_budget, "peer_threads": args.peer_threads,
+                         "repeat": args.repeat},
+            "load_end": os.getloadavg()[0], "rows": rows}
     info["seed"], info["command"] = seed, "python benchmarks/bench_training.py " + " ".join(
         argv if argv is not None else sys.argv[1:])
     storage.write_json(out / "bench_training.json", info)
+    text = markdown(info)
+    storage.write_text(out / "bench_training.md", text)
+    print(text)
+    return 0
+
+
+def markdown(info: dict) -> str:
+    """``bench_training.md`` from the contents of ``bench_training.json``.
+
+    Parameters
+    ----------
+    info : dict
+        What :func:`main` writes: ``name``, ``beta``, ``beta_relaxed``,
+        ``weights``, ``seed``, ``command``, ``versions``, ``settings``
+        (``verify_boxes``, ``workers``, ``time_budget``, ``peer_threads``,
+        ``repeat``), ``load_end`` and ``rows``.
+
+    Returns
+    -------
+    str
+        The Markdown (from ``bench_training.md.in``).
+    """
+    rows, st = info["rows"], info["settings"]
 
     def fmt(v, spec):
         return "—" if v is None else format(v, spec)
@@ -496,16 +523,13 @@ def _write(rows, out, path, scenario, network, seed, args, argv) -> int:
                      f"{r['falsified_nominal']:.4f} | {r['falsified_robust']:.4f} | "
                      f"{vb} | {fmt(r['verified_seconds'], '.1f')} | "
                      f"{fmt(r['to_verified_design'], '.1f')} |")
-    text = template.format(
-        name=path.stem, beta=scenario.beta, beta_relaxed=scenario.beta_relaxed,
-        weights=network.n_weights, boxes=args.verify_boxes, workers=args.workers, seed=seed,
-        command=info["command"], versions=versions_text(info["versions"]),
-        budget=f"{args.time_budget:.0f}", threads=args.peer_threads,
-        load=f"{os.getloadavg()[0]:.1f}", table="\n".join(table), split=_split_text(rows),
-        repeats=_repeat_text(rows, args.repeat))
-    storage.write_text(out / "bench_training.md", text)
-    print(text)
-    return 0
+    return template.format(
+        name=info["name"], beta=info["beta"], beta_relaxed=info["beta_relaxed"],
+        weights=info["weights"], boxes=st["verify_boxes"], workers=st["workers"],
+        seed=info["seed"], command=info["command"], versions=versions_text(info["versions"]),
+        budget=f"{st['time_budget']:.0f}", threads=st["peer_threads"],
+        load=f"{info['load_end']:.1f}", table="\n".join(table), split=_split_text(rows),
+        repeats=_repeat_text(rows, st["repeat"]))
 
 
 if __name__ == "__main__":

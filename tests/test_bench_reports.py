@@ -4,7 +4,8 @@
 rendering that file again must give the committed ``seed_study*.md`` to the
 byte, and its findings must be the sentences the code derives from its
 numbers, so neither the template nor the code can drift from a committed table.
-Also ``bench_training.py``'s summary of repeated runs (paired ratios).
+The same holds for ``bench_training.json`` and ``bench_training.md``, and
+``bench_training.py``'s summary of repeated runs (paired ratios) is checked.
 """
 
 import copy
@@ -29,6 +30,13 @@ def _benchmark(name):
 @pytest.fixture(scope="module")
 def bench_seeds():
     return _benchmark("bench_seeds")
+
+
+def test_bench_training_markdown_is_its_json_rendered():
+    bench_training = _benchmark("bench_training")
+    path = ROOT / "reports" / "benchmarks" / "paper_example" / "bench_training.json"
+    assert bench_training.markdown(_study(path)) == path.with_suffix(".md").read_text(
+        encoding="utf-8")
 
 
 def test_bench_training_pairs_each_repeat_with_the_fastest_peer_of_that_repeat():
