@@ -54,7 +54,6 @@ import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
-import casadi as ca
 import numpy as np
 
 import ccm_casadi
@@ -66,6 +65,7 @@ from ccm_casadi.falsify import Falsifier
 from ccm_casadi.interval import lower_text
 from ccm_casadi.network import MetricNetwork
 from ccm_casadi.rates import point_rates
+from ccm_casadi.report import versions
 from ccm_casadi.run import design_key, heldout_counts, resolve_scenario, training_settings
 from ccm_casadi.scenario import load_scenario
 from ccm_casadi.verify import _point_dict, centre_rates, rate_problem, verify
@@ -853,12 +853,7 @@ def _spreads(runs: list, verified: bool) -> dict:
 
 def _environment(workers: int, cluster: str, load_start) -> dict:
     """Versions and machine of the study (its report's header)."""
-    import dask
-
-    return {"workers": workers, "cluster": cluster,
-            "versions": {"ccm_casadi": ccm_casadi.__version__, "casadi": ca.__version__,
-                         "numpy": np.__version__, "dask": dask.__version__,
-                         "python": platform.python_version()},
+    return {"workers": workers, "cluster": cluster, "versions": versions("dask"),
             "machine": {"platform": platform.platform(), "processor": platform.processor(),
                         "cpu_count": os.cpu_count(),
                         "load_average_start": (None if load_start is None else

@@ -1375,19 +1375,14 @@ def _screen_rates(M, Mn, A, B, K) -> np.ndarray:
            for i in range(n)]
     t = [[sum(mn[i][q] * phi[q][j] for q in range(n)) for j in range(n)] for i in range(n)]
     s = [[sum(phi[q][i] * t[q][j] for q in range(n)) for j in range(n)] for i in range(n)]
-    M = 0.5 * (M + np.swapaxes(M, 1, 2))
     mm = _entries(M)
     with np.errstate(all="ignore"):
         if n == 1:
             return 1.0 - s[0][0] / mm[0][0]
         if n == 2:
-            det = mm[0][0] * mm[1][1] - mm[0][1] * mm[0][1]
-            w = [[(mm[1][1] * s[0][j] - mm[0][1] * s[1][j]) / det for j in range(2)],
-                 [(mm[0][0] * s[1][j] - mm[0][1] * s[0][j]) / det for j in range(2)]]
-            half = 0.5 * (w[0][0] + w[1][1])
-            disc = (0.5 * (w[0][0] - w[1][1])) ** 2 + w[0][1] * w[1][0]
-            return 1.0 - (half + np.sqrt(np.maximum(disc, 0.0)))
-        return 1.0 - _largest_cubic_root(_inverse_times(mm, s))
+            return 1.0 - _largest_root_2x2(mm, s)
+        sym = [[0.5 * (mm[i][j] + mm[j][i]) for j in range(3)] for i in range(3)]
+        return 1.0 - _largest_cubic_root(_inverse_times(sym, s))
 
 
 def _inverse_times(mm, s) -> list:
@@ -1427,13 +1422,18 @@ def _rates_2x2(M, Mn, A, B, K) -> np.ndarray:
     """
     Phi = A + B @ K
     S = np.swapaxes(Phi, 1, 2) @ Mn @ Phi
-    m11, m12, m22 = M[:, 0, 0], 0.5 * (M[:, 0, 1] + M[:, 1, 0]), M[:, 1, 1]
-    s11, s12, s22 = S[:, 0, 0], 0.5 * (S[:, 0, 1] + S[:, 1, 0]), S[:, 1, 1]
+    return 1.0 - _largest_root_2x2(_entries(M), _entries(S))
+
+
+def _largest_root_2x2(mm, ss) -> np.ndarray:
+    """Largest root of ``det(S − λ M) = 0`` from the entries of 2×2 stacks (symmetrised here)."""
+    m11, m12, m22 = mm[0][0], 0.5 * (mm[0][1] + mm[1][0]), mm[1][1]
+    s11, s12, s22 = ss[0][0], 0.5 * (ss[0][1] + ss[1][0]), ss[1][1]
     a = m11 * m22 - m12 * m12
     b = -(s11 * m22 + s22 * m11 - 2.0 * s12 * m12)
     c = s11 * s22 - s12 * s12
     disc = np.sqrt(np.maximum(b * b - 4.0 * a * c, 0.0))
-    return 1.0 - (-b + disc) / (2.0 * a)
+    return (-b + disc) / (2.0 * a)
 
 
 def _take(data: TrainingData, idx) -> TrainingData:
@@ -1472,19 +1472,22 @@ def _margins(batch, part: TrainingData, distinct=None, screen=None) -> np.ndarra
     close to 0 or to a boundary of its rounding to 1e-9; measured, six trainings
     gave the same weights to the bit with and without the screen.
     """
-    if screen is None or not len(part):
+    def everywhere():
         return _rates(batch, part, distinct=distinct) - part.beta
+
+    if screen is None or not len(part):
+        return everywhere()
     rough = _rates(screen, part, distinct=distinct, kernel=_screen_rates) - part.beta
     lowest = np.min(rough, where=np.isfinite(rough), initial=np.inf)
     # a margin that is not finite (NaN, ±inf) is near a decision
     near = np.flatnonzero(~(np.isfinite(rough) & (rough > max(0.0, lowest) + _SCREEN_TOLERANCE)))
     if near.size > _SCREEN_MAX_FRACTION * rough.size:
-        return _rates(batch, part, distinct=distinct) - part.beta
+        return everywhere()
     exact = _rates(batch, _take(part, near)) - part.beta[near]
     finite = np.isfinite(exact)
     if np.any(finite != np.isfinite(rough[near])) or np.any(
             np.abs(exact[finite] - rough[near][finite]) > 0.1 * _SCREEN_TOLERANCE):
-        return _rates(batch, part, distinct=distinct) - part.beta
+        return everywhere()
     rough[near] = exact
     return rough
 
@@ -1817,12 +1820,13 @@ class _Trainer:
             self.say(f"  round {k + 1} solve ended ({status}, {iterations} iterations) with "
                      f"{int((~sat).sum())} of {sat.size} training points below the margin ε")
         # counterexample search on points training never saw
+        batch = self.network.batch(self.theta)
         self.data, added, violations, n_checked, worst, per_set = _refine(
-            self.network.batch(self.theta), self.check_sets, self.data, s, self.check_distinct,
+            batch, self.check_sets, self.data, s, self.check_distinct,
             self.network.batch(self.theta, np.float32))
         external = self._add_from(self.counterexamples, k)
         # training points count like check points: rate above β + beta_margin/2
-        slack = _rates(self.network.batch(self.theta), oracle_data) - oracle_data.beta
+        slack = _rates(batch, oracle_data) - oracle_data.beta
         train_bad = int(np.sum(slack <= -0.5 * s.beta_margin))
         self.converged = violations == 0 and external == 0 and train_bad == 0
         # the verifier is dear (branch and bound): asked only of a pair that passes all else,
