@@ -29,7 +29,7 @@ import numpy as np
 
 from .errors import ConfigError
 from .falsify import Falsifier
-from .interval import lower_text
+from .interval import lower_text, upper_text
 from .model import Model
 from .verify import centre_rates, rate_problem, verify
 
@@ -184,7 +184,7 @@ def certify_continuous(model: Model, metric: ca.Function, *, network=None, weigh
     say("  verifying the nominal rate over the continuous domain (branch and bound)")
     nominal = _domain(model, metric, False, s, network, weights, starts, client, progress)
     say(f"    verified β ≥ {lower_text(nominal['verified_beta'])}; worst point found "
-        f"{nominal['falsified_worst']:.4f} ({nominal['boxes']} boxes, "
+        f"{upper_text(nominal['falsified_worst'])} ({nominal['boxes']} boxes, "
         f"{nominal['seconds']:.0f} s, {nominal['stopped']})")
     out = {"verified_beta": nominal["verified_beta"],
            "falsified_worst": nominal["falsified_worst"],
@@ -204,7 +204,7 @@ def certify_continuous(model: Model, metric: ca.Function, *, network=None, weigh
         robust = _domain(model, metric, True, s, network, weights, robust_starts, client,
                          progress)
         say(f"    verified β_ℓ ≥ {lower_text(robust['verified_beta'])}; worst point found "
-            f"{robust['falsified_worst']:.4f} ({robust['boxes']} boxes, "
+            f"{upper_text(robust['falsified_worst'])} ({robust['boxes']} boxes, "
             f"{robust['seconds']:.0f} s, {robust['stopped']})")
         out.update({"verified_beta_relaxed": robust["verified_beta"],
                     "falsified_worst_relaxed": robust["falsified_worst"],

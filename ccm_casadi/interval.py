@@ -37,14 +37,14 @@ The same operations exist for affine forms in :mod:`ccm_casadi.affine`, and
 from __future__ import annotations
 
 from dataclasses import dataclass
-from decimal import ROUND_FLOOR, Decimal, localcontext
+from decimal import ROUND_CEILING, ROUND_FLOOR, Decimal, localcontext
 
 import numpy as np
 
 from .errors import VerificationError
 
 __all__ = ["Interval", "point_matmul", "interval_matmul", "TRANSCENDENTAL_ULPS", "gamma",
-           "round_down", "round_up", "up_sum", "lower_text"]
+           "round_down", "round_up", "up_sum", "lower_text", "upper_text"]
 
 TRANSCENDENTAL_ULPS = 16
 _EPS = np.finfo(float).eps          # 2⁻⁵², one ulp at 1
@@ -89,12 +89,40 @@ def lower_text(value, digits: int = 4) -> str:
     str
         E.g. ``lower_text(0.050986) == "0.0509"``, ``lower_text(-0.99152) == "-0.9916"``.
     """
+    return _directed_text(value, digits, ROUND_FLOOR)
+
+
+def upper_text(value, digits: int = 4) -> str:
+    """An upper bound written with ``digits`` decimals, rounded up (never below it).
+
+    For the figures that bound from above: a sampled worst rate (the minimum
+    is at most that) and the gap between it and a proved bound (the width of
+    the interval that holds the true minimum), so that no text understates them.
+
+    Parameters
+    ----------
+    value : float
+        The bound (``±inf`` and NaN are written as they are).
+    digits : int
+        Decimals.
+
+    Returns
+    -------
+    str
+        E.g. ``upper_text(0.005014) == "0.0051"``, ``upper_text(-0.99152) == "-0.9915"``.
+    """
+    return _directed_text(value, digits, ROUND_CEILING)
+
+
+def _directed_text(value, digits: int, rounding: str) -> str:
+    """``value`` with ``digits`` decimals, its exact binary value rounded as ``rounding`` says."""
     value = float(value) + 0.0      # -0.0 is written as 0
     if not np.isfinite(value):
         return format(value, f".{digits}f")
     with localcontext() as ctx:
         ctx.prec = 400          # every float's exact value fits: quantize never signals
-        return str(Decimal(value).quantize(Decimal(1).scaleb(-digits), rounding=ROUND_FLOOR))
+        text = str(Decimal(value).quantize(Decimal(1).scaleb(-digits), rounding=rounding))
+    return "0." + "0" * digits if text == "-0." + "0" * digits else text  # -0.00001 rounded up
 
 
 def _step(v):

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .interval import lower_text
+from .interval import lower_text, upper_text
 
 __all__ = ["ReportContext", "render", "header", "training", "verified_certificate",
            "sampled_check", "common_baseline", "common_comparison", "online", "noise",
@@ -196,8 +196,8 @@ def _verifier_rounds(tlog: dict, beta: float) -> list:
          "seconds |", "|---|---|---|---|---|---|---|"]
     for a in asked:
         L.append(f"| {a['round']} | {'yes' if a['proved'] else 'no'} | "
-                 f"{lower_text(a['verified_beta'])} | {a['falsified_worst']:.4f} | {a['boxes']} | "
-                 f"{a['added']} | {a['seconds']:.0f} |")
+                 f"{lower_text(a['verified_beta'])} | {upper_text(a['falsified_worst'])} | "
+                 f"{a['boxes']} | {a['added']} | {a['seconds']:.0f} |")
     return L + [""]
 
 
@@ -219,8 +219,8 @@ def _candidates(tlog: dict) -> list:
     for c in tlog["candidates"]:
         proved = (f"{'yes' if c.get('proved') else 'no'} | " if asked else "")
         L.append(f"| {c['seed']} | {c['rounds']} | {'yes' if c['converged'] else 'no'} | "
-                 f"{proved}{c['falsified_nominal']:.4f} | {c['falsified_robust']:.4f} | "
-                 f"{c['seconds']:.0f} |")
+                 f"{proved}{upper_text(c['falsified_nominal'])} | "
+                 f"{upper_text(c['falsified_robust'])} | {c['seconds']:.0f} |")
     return L + [""]
 
 
@@ -236,7 +236,7 @@ def _verdict(verified: float, worst: float, target: float, what: str) -> str:
         return (f"{what} = {target} does **not** hold: a domain point has rate {worst:.4f}; "
                 f"the largest rate proved is {lower_text(verified)}.")
     return (f"{what} = {target} is neither proved nor refuted within the budget: proved "
-            f"{lower_text(verified)}, worst point found {worst:.4f}.")
+            f"{lower_text(verified)}, worst point found {upper_text(worst)}.")
 
 
 @_section
@@ -255,7 +255,8 @@ def verified_certificate(ctx: ReportContext) -> list:
         "arithmetic through the plant's and the network's CasADi graphs with outward rounding "
         f"(`ccm_casadi/verify.py` says why each step is sound), on {c.get('workers')} Dask "
         "workers. The worst point is the lowest rate at a concrete domain point, from the box "
-        "centres and a multi-start IPOPT falsifier: a *sampled* upper bound of the minimum."
+        "centres and a multi-start IPOPT falsifier: a *sampled* upper bound of the minimum. "
+        "Proved bounds are written rounded down, worst points and gaps rounded up."
         + (" These figures (and their seconds) were computed by an earlier run with the same "
            "metric, plant and budgets and reused from its `verification.json`."
            if c.get("reused") else "") + "\n")
@@ -268,8 +269,8 @@ def verified_certificate(ctx: ReportContext) -> list:
             continue
         point = c.get("falsified_point" if name == "nominal" else "falsified_point_relaxed", {})
         lines.append(f"| {label} | **{lower_text(d['verified_beta'])}** | "
-                     f"{d['falsified_worst']:.4f} at "
-                     f"{_point_text(point)} | {d['gap']:.4f} | {d['boxes']} | "
+                     f"{upper_text(d['falsified_worst'])} at "
+                     f"{_point_text(point)} | {upper_text(d['gap'])} | {d['boxes']} | "
                      f"{_fmt(d.get('boxes_per_second'), '.0f')} | {d['seconds']:.0f} | "
                      f"{d['stopped']} |")
     verdict = _verdict(c["verified_beta"], c["falsified_worst"], scenario.beta,
@@ -297,7 +298,7 @@ def _common_verified(label: str, cm: dict, pair_beta: float) -> str:
     """
     vb = cm["verified_beta"]
     text = (f"The {label}, verified by the same verifier: proved {lower_text(vb)}, worst point "
-            f"found {cm['falsified_worst']:.4f} ({cm['boxes']} boxes).")
+            f"found {upper_text(cm['falsified_worst'])} ({cm['boxes']} boxes).")
     if not max(vb, pair_beta) > 0:
         return text + (" Neither this bound nor the learned pair's "
                        f"({lower_text(pair_beta)}) is positive: neither proves contraction, so "

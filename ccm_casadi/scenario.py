@@ -196,7 +196,7 @@ _SCHEMA = {
                  "check_points": (int, False), "add_per_round": (int, False),
                  "certify_factor": (int, False), "beta_margin": (float, False),
                  "diagonal_floor": (float, False), "diagonal_weight": (float, False),
-                 "verifier_boxes": (int, False)},
+                 "verifier_boxes": (int, False), "screen_check": (bool, False)},
     "verification": {"tol": (float, False), "max_boxes": (int, False),
                      "robust_max_boxes": (int, False), "falsifier_starts": (int, False),
                      "robust": (bool, False)},
@@ -426,6 +426,8 @@ def _scenario_numbers(path, v, model) -> dict:
         _fail(path, "noise.measurement_std", f"{model.n} non-negative numbers", noise.tolist())
     training = {k.split(".", 1)[1]: val for k, val in v.items() if k.startswith("training.")}
     for k, val in training.items():
+        if isinstance(val, bool):
+            continue  # checked as true or false above
         if k in _MAY_BE_ZERO and val < 0:
             _fail(path, f"training.{k}", "a number ≥ 0", val)
         elif k not in _MAY_BE_ZERO and val <= 0:

@@ -281,6 +281,14 @@ class TrainingSettings:
         the continuous nominal domain (the run's ``verifier`` callable; see
         :func:`train`). 0: training does not ask the verifier. ``None``:
         1 000 000.
+    screen_check : bool or None
+        Rate the check points with the network in float32 first and only those
+        near a decision again in float64 (``None``, the default, or true); false
+        rates every check point in float64. The decisions are the same either
+        way up to rounding (see :func:`_margins`); false is there to confirm
+        that on a plant of one's own, or for a network whose float32 evaluation
+        overflows (the screen then falls back to float64 by itself, and
+        :class:`RoundLog` counts it).
     seed : int
         Seed of the weight initialisation and of the random check points.
     jit : bool
@@ -308,6 +316,7 @@ class TrainingSettings:
     diagonal_floor: float = 0.1
     diagonal_weight: float = 1.0
     verifier_boxes: int | None = None
+    screen_check: bool | None = None
     seed: int = 0
     jit: bool = True
 
@@ -350,6 +359,9 @@ class TrainingSettings:
         for name in ("face_points", "jit"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        if self.screen_check is not None and not isinstance(self.screen_check, (bool, np.bool_)):
+            raise ConfigError(f"screen_check must be true, false or None, got "
+                              f"{self.screen_check!r}")
 
     def resolved(self, model: Model) -> "TrainingSettings":
         """These settings with every ``None`` size and budget derived from the plant.
@@ -1165,6 +1177,13 @@ class RoundLog:
     verifier_added : int
         Points added from the ``verifier`` callable (called only when the round
         had converged on everything else).
+    rated_again : int
+        Check points the float32 screen found near a decision and rated again
+        in float64 (``TrainingSettings.screen_check``).
+    screen_fallbacks : int
+        Check sets rated in float64 throughout because the screen was not
+        trusted there (too many points near a decision, a float64 rating
+        too far from the screen's, or a non-finite one on one side only).
     """
 
     round: int
@@ -1183,6 +1202,8 @@ class RoundLog:
     product_seconds: float = 0.0
     external_added: int = 0
     verifier_added: int = 0
+    rated_again: int = 0
+    screen_fallbacks: int = 0
 
 
 @dataclass
@@ -1448,7 +1469,16 @@ _SCREEN_TOLERANCE = 1e-3
 _SCREEN_MAX_FRACTION = 0.25
 
 
-def _margins(batch, part: TrainingData, distinct=None, screen=None) -> np.ndarray:
+@dataclass
+class _ScreenTally:
+    """How the float32 screen of the check went (:func:`_margins`), summed over its calls."""
+
+    rated_again: int = 0  # points near a decision, rated again in float64
+    fallbacks: int = 0    # check sets rated in float64 throughout instead
+
+
+def _margins(batch, part: TrainingData, distinct=None, screen=None,
+             tally: _ScreenTally | None = None) -> np.ndarray:
     """Rate minus the point's ``β`` at check points, exact wherever a decision depends on it.
 
     Without ``screen`` every margin is the float64 :func:`_rates`. With
@@ -1471,9 +1501,17 @@ def _margins(batch, part: TrainingData, distinct=None, screen=None) -> np.ndarra
     margins in the last bit (1e-16). A decision moves only if a margin lies that
     close to 0 or to a boundary of its rounding to 1e-9; measured, six trainings
     gave the same weights to the bit with and without the screen.
+
+    ``tally``, when given, counts the points rated again and the fallbacks.
     """
+    tally = tally if tally is not None else _ScreenTally()
+
     def everywhere():
         return _rates(batch, part, distinct=distinct) - part.beta
+
+    def fallback():
+        tally.fallbacks += 1
+        return everywhere()
 
     if screen is None or not len(part):
         return everywhere()
@@ -1482,18 +1520,19 @@ def _margins(batch, part: TrainingData, distinct=None, screen=None) -> np.ndarra
     # a margin that is not finite (NaN, ±inf) is near a decision
     near = np.flatnonzero(~(np.isfinite(rough) & (rough > max(0.0, lowest) + _SCREEN_TOLERANCE)))
     if near.size > _SCREEN_MAX_FRACTION * rough.size:
-        return everywhere()
+        return fallback()
     exact = _rates(batch, _take(part, near)) - part.beta[near]
     finite = np.isfinite(exact)
     if np.any(finite != np.isfinite(rough[near])) or np.any(
             np.abs(exact[finite] - rough[near][finite]) > 0.1 * _SCREEN_TOLERANCE):
-        return everywhere()
+        return fallback()
+    tally.rated_again += near.size
     rough[near] = exact
     return rough
 
 
 def _refine(batch, check_sets, data: TrainingData, s: TrainingSettings,
-            distinct=None, screen=None) -> tuple:
+            distinct=None, screen=None, tally: _ScreenTally | None = None) -> tuple:
     """The check after a solve and the counterexamples it adds.
 
     A check point *violates* when its rate is below ``β + beta_margin/2``;
@@ -1503,8 +1542,8 @@ def _refine(batch, check_sets, data: TrainingData, s: TrainingSettings,
 
     ``distinct`` holds each check set's :func:`_check_distinct` (they are
     fixed for a training, so it is computed once). ``screen``, the network's
-    float32 batch, rates the points first (:func:`_margins`): the answer is
-    the same, in less time.
+    float32 batch, rates the points first (:func:`_margins`, which counts in
+    ``tally``): the answer is the same, in less time.
 
     Returns
     -------
@@ -1516,7 +1555,7 @@ def _refine(batch, check_sets, data: TrainingData, s: TrainingSettings,
     for part, known in zip(check_sets, distinct, strict=True):
         if not len(part):
             continue
-        margin = _margins(batch, part, known, screen)
+        margin = _margins(batch, part, known, screen, tally)
         n_checked += margin.size
         worst = min(worst, float(margin.min()))
         v = int(np.sum(margin <= -0.5 * s.beta_margin))
@@ -1821,9 +1860,10 @@ class _Trainer:
                      f"{int((~sat).sum())} of {sat.size} training points below the margin ε")
         # counterexample search on points training never saw
         batch = self.network.batch(self.theta)
+        tally = _ScreenTally()
+        screen = None if s.screen_check is False else self.network.batch(self.theta, np.float32)
         self.data, added, violations, n_checked, worst, per_set = _refine(
-            batch, self.check_sets, self.data, s, self.check_distinct,
-            self.network.batch(self.theta, np.float32))
+            batch, self.check_sets, self.data, s, self.check_distinct, screen, tally)
         external = self._add_from(self.counterexamples, k)
         # training points count like check points: rate above β + beta_margin/2
         slack = _rates(batch, oracle_data) - oracle_data.beta
@@ -1842,13 +1882,16 @@ class _Trainer:
                        violations=violations, worst_check_rate=worst, added=added,
                        solve_seconds=solve_s, evaluation_seconds=oracle.seconds,
                        product_seconds=oracle.product_seconds,
-                       external_added=external, verifier_added=proved_short)
+                       external_added=external, verifier_added=proved_short,
+                       rated_again=tally.rated_again, screen_fallbacks=tally.fallbacks)
         self.rounds.append(log)
         self.k = k + 1
         self.say(f"round {self.k}: {log.points} points, {log.iterations} iterations, loss "
                  f"{loss:.2e}, {100 * frac:.2f}% satisfied, check {violations}/{n_checked} "
                  f"violations (worst margin {worst:+.4f}), {external} external points"
                  + (f", {proved_short} verifier points" if proved_short else "")
+                 + (f", {tally.fallbacks} check set(s) rated in float64 throughout (the "
+                    "float32 screen was not trusted)" if tally.fallbacks else "")
                  + f", {log.seconds:.1f} s (solve {solve_s:.1f} s, {calls}) [{log.status}]; "
                  f"by check set: {', '.join(per_set)}")
         self.save(self.k, self.converged)

@@ -137,3 +137,19 @@ def test_lower_text_never_writes_a_figure_above_the_bound():
     for v in np.concatenate([rng.normal(size=2000), rng.normal(size=200) * 1e-5]):
         text = lower_text(v)
         assert Decimal(text) <= Decimal(float(v)) < Decimal(text) + Decimal("0.0001")
+
+
+def test_upper_text_never_writes_a_figure_below_the_bound():
+    from decimal import Decimal
+
+    from ccm_casadi.interval import upper_text
+    assert upper_text(0.005014) == "0.0051"          # to nearest it would be 0.0050
+    assert upper_text(-0.99152) == "-0.9915" and upper_text(0.25) == "0.2500"  # exact
+    assert upper_text(0.26) == "0.2601"   # the float 0.26 lies above 0.26
+    assert upper_text(0.19750000000000001) == "0.1976"   # just above 0.1975 as a float
+    assert upper_text(-1e-9) == "0.0000" and upper_text(-0.0) == "0.0000"
+    assert upper_text(float("inf")) == "inf" and upper_text(float("nan")) == "nan"
+    rng = np.random.default_rng(1)
+    for v in np.concatenate([rng.normal(size=2000), rng.normal(size=200) * 1e-5]):
+        text = upper_text(v)
+        assert Decimal(text) - Decimal("0.0001") < Decimal(float(v)) <= Decimal(text)

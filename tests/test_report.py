@@ -89,13 +89,14 @@ def test_training_lists_the_verifiers_answers_only_when_it_was_asked():
     before = "\n".join(sections.training(ctx))
     assert "verifier" not in before                # a log of a pair trained before it was asked
     log["verifier"] = [
-        {"round": 9, "proved": False, "verified_beta": 0.229, "falsified_worst": 0.2776,
+        {"round": 9, "proved": False, "verified_beta": 0.229, "falsified_worst": 0.27751,
          "boxes": 300000, "added": 254, "seconds": 88.0, "stopped": "budget"},
-        {"round": 10, "proved": True, "verified_beta": 0.26000076, "falsified_worst": 0.2776,
+        {"round": 10, "proved": True, "verified_beta": 0.26000076, "falsified_worst": 0.27751,
          "boxes": 215820, "added": 0, "seconds": 52.0, "stopped": "target proved"}]
     text = "\n".join(sections.training(ctx))
     assert text.startswith(before.rstrip("\n"))
     assert "whether β = 0.26 is proved" in text
+    # a proved bound rounded down, a sampled worst rate rounded up (to nearest: 0.2775)
     assert "| 9 | no | 0.2290 | 0.2776 | 300000 | 254 | 88 |" in text
     assert "| 10 | yes | 0.2600 | 0.2776 | 215820 | 0 | 52 |" in text
 
@@ -172,3 +173,17 @@ def test_versions_lists_extra_modules_and_writes_one_line():
     assert line.startswith(f"python {v['python']}, ccm_casadi {v['ccm_casadi']}, ")
     assert line.endswith(f"; {v['platform']}") and "no_such_module_xyz not installed" in line
     assert report.versions_text({"numpy": "2.0"}) == "numpy 2.0"
+
+
+def test_verified_table_rounds_bounds_down_and_worst_points_and_gaps_up():
+    block = {"verified_beta": 0.262371, "falsified_worst": 0.267414, "gap": 0.005043,
+             "boxes": 146614, "boxes_per_second": 6931.0, "seconds": 21.0,
+             "stopped": "tolerance"}
+    c = {"workers": 2, "nominal": block, "verified_beta": 0.262371,
+         "falsified_worst": 0.267414, "falsified_point": {"x": [1.1, -0.1]}}
+    ctx = SimpleNamespace(scenario=SimpleNamespace(beta=0.26, beta_relaxed=None),
+                          summary={"certificate": c})
+    text = "\n".join(sections.verified_certificate(ctx))
+    # to nearest these would read 0.2624, 0.2674 and 0.0050
+    assert "| nominal (r̂ = r) | **0.2623** | 0.2675 at x = [1.1, -0.1] | 0.0051 |" in text
+    assert "rounded down, worst points and gaps rounded up" in text

@@ -162,6 +162,9 @@ CASES = {
     "negative verifier budget": (
         "hidden_layers = [15, 15, 15]\n", "hidden_layers = [15, 15, 15]\n[training]\n"
         "verifier_boxes = -1\n", "training.verifier_boxes"),
+    "screen switch that is not a boolean": (
+        "hidden_layers = [15, 15, 15]\n", "hidden_layers = [15, 15, 15]\n[training]\n"
+        "screen_check = 0\n", "training.screen_check"),
     "noise realisations without noise": (
         "hidden_layers = [15, 15, 15]\n", "hidden_layers = [15, 15, 15]\n[noise]\n"
         "measurement_std = [0.0, 0.0]\nrealisations = 3\n", "noise.realisations"),
@@ -178,6 +181,12 @@ def test_a_zero_verifier_budget_switches_the_verifier_off(folder):
     path = write(folder, edited("hidden_layers = [15, 15, 15]\n",
                                 "hidden_layers = [15, 15, 15]\n[training]\nverifier_boxes = 0\n"))
     assert load_scenario(path).training == {"verifier_boxes": 0}
+
+
+def test_the_check_screen_can_be_switched_off(folder):
+    path = write(folder, edited("hidden_layers = [15, 15, 15]\n",
+                                "hidden_layers = [15, 15, 15]\n[training]\nscreen_check = false\n"))
+    assert load_scenario(path).training == {"screen_check": False}
 
 
 @pytest.mark.parametrize("old, new, key", CASES.values(), ids=list(CASES))

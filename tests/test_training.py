@@ -32,6 +32,7 @@ from ccm_casadi.training import (
     _ProxHessian,
     _rates,
     _screen_rates,
+    _ScreenTally,
     face_data,
     grid_data,
     points_data,
@@ -236,7 +237,11 @@ def test_float32_screen_gives_the_float64_decisions(which, cstr, plant3):
     # those are float64 margins (the rest are float32's, within 1e-5)
     net, theta, data = _screen_case({"cstr": cstr, "plant3": plant3}[which])
     exact = _margins(net.batch(theta), data)
-    screened = _margins(net.batch(theta), data, screen=net.batch(theta, np.float32))
+    tally = _ScreenTally()
+    screened = _margins(net.batch(theta), data, screen=net.batch(theta, np.float32),
+                        tally=tally)
+    assert tally.fallbacks == 0 and 0 < tally.rated_again < data.x.shape[0]
+    assert tally.rated_again >= np.sum(exact <= 0)  # every margin <= 0 is near a decision
     assert np.any(exact <= 0) and np.any(exact > 0)
     bad = exact <= 0
     np.testing.assert_array_equal(screened <= 0, bad)
@@ -272,7 +277,9 @@ def test_a_screen_that_disagrees_falls_back_to_float64(cstr):
     rough = _margins(wrong, data)
     assert np.max(np.abs(rough - exact)) > 1e-3
     assert np.mean(rough <= max(0.0, rough.min()) + 1e-3) < 0.25  # not the other fallback
-    np.testing.assert_array_equal(_margins(float64, data, screen=wrong), exact)
+    tally = _ScreenTally()
+    np.testing.assert_array_equal(_margins(float64, data, screen=wrong, tally=tally), exact)
+    assert tally == _ScreenTally(rated_again=0, fallbacks=1)
 
 
 def test_a_screen_that_is_not_finite_somewhere_gives_the_float64_margins(cstr):
@@ -296,8 +303,11 @@ def test_a_screen_with_most_points_near_a_decision_rates_all_in_float64(cstr):
     data = replace(data, beta=data.beta + 0.3)  # most margins now below 0
     exact = _margins(net.batch(theta), data)
     assert np.mean(exact <= 0) > 0.5
-    screened = _margins(net.batch(theta), data, screen=net.batch(theta, np.float32))
+    tally = _ScreenTally()
+    screened = _margins(net.batch(theta), data, screen=net.batch(theta, np.float32),
+                        tally=tally)
     np.testing.assert_array_equal(screened, exact)
+    assert tally == _ScreenTally(rated_again=0, fallbacks=1)
 
 
 @pytest.mark.parametrize("which", ["cstr", "plant3"])
@@ -398,6 +408,17 @@ def test_same_seed_gives_the_same_weights(cstr, network, trained):
     again = train(cstr, network, SETTINGS)
     np.testing.assert_array_equal(again.weights, result.weights)
     assert [r.points for r in again.rounds] == [r.points for r in result.rounds]
+
+
+def test_the_check_without_its_float32_screen_takes_the_same_decisions(cstr, network, trained):
+    result, _, _ = trained
+    screened = [r.rated_again for r in result.rounds]
+    assert all(k > 0 for k in screened) and not any(r.screen_fallbacks for r in result.rounds)
+    exact = train(cstr, network, replace(SETTINGS, screen_check=False))
+    assert [r.rated_again for r in exact.rounds] == [0] * len(exact.rounds)
+    assert [r.points for r in exact.rounds] == [r.points for r in result.rounds]
+    assert [r.added for r in exact.rounds] == [r.added for r in result.rounds]
+    np.testing.assert_array_equal(exact.weights, result.weights)
 
 
 def test_insensitive_to_rounding_of_the_start(cstr, network, trained):
@@ -600,7 +621,7 @@ def test_closed_form_rates_match_the_eigenvalue_certificate(cstr, network):
     ({"seed": -1}, "seed"), ({"face_points": "yes"}, "face_points"),
     ({"diagonal_floor": -0.1}, "diagonal_floor"),
     ({"diagonal_weight": float("inf")}, "diagonal_weight"),
-    ({"diagonal_weight": 0.0}, "diagonal_weight")])
+    ({"diagonal_weight": 0.0}, "diagonal_weight"), ({"screen_check": 1}, "screen_check")])
 def test_settings_refuse_bad_values(bad, field):
     kw = {"beta": 0.2, **bad}
     with pytest.raises(ConfigError, match=field):
