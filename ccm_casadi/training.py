@@ -1178,12 +1178,14 @@ class RoundLog:
         Points added from the ``verifier`` callable (called only when the round
         had converged on everything else).
     rated_again : int
-        Check points the float32 screen found near a decision and rated again
-        in float64 (``TrainingSettings.screen_check``).
+        Check points rated with the float32 screen and again in float64
+        (``TrainingSettings.screen_check``): those near a decision, or every
+        point of a check set where more than a quarter were near one or where
+        the screen disagreed.
     screen_fallbacks : int
-        Check sets rated in float64 throughout because the screen was not
-        trusted there (too many points near a decision, a float64 rating
-        too far from the screen's, or a non-finite one on one side only).
+        Check sets where the screen disagreed with float64 (a rating too far
+        from the screen's, or a non-finite one on one side only) and every
+        point was rated in float64.
     """
 
     round: int
@@ -1473,8 +1475,8 @@ _SCREEN_MAX_FRACTION = 0.25
 class _ScreenTally:
     """How the float32 screen of the check went (:func:`_margins`), summed over its calls."""
 
-    rated_again: int = 0  # points near a decision, rated again in float64
-    fallbacks: int = 0    # check sets rated in float64 throughout instead
+    rated_again: int = 0  # points rated again in float64 (near a decision, or a whole set)
+    fallbacks: int = 0    # check sets where the screen disagreed with float64
 
 
 def _margins(batch, part: TrainingData, distinct=None, screen=None,
@@ -1509,8 +1511,9 @@ def _margins(batch, part: TrainingData, distinct=None, screen=None,
     def everywhere():
         return _rates(batch, part, distinct=distinct) - part.beta
 
-    def fallback():
-        tally.fallbacks += 1
+    def everywhere_again(disagreed):
+        tally.rated_again += len(part)
+        tally.fallbacks += int(disagreed)
         return everywhere()
 
     if screen is None or not len(part):
@@ -1520,12 +1523,12 @@ def _margins(batch, part: TrainingData, distinct=None, screen=None,
     # a margin that is not finite (NaN, ±inf) is near a decision
     near = np.flatnonzero(~(np.isfinite(rough) & (rough > max(0.0, lowest) + _SCREEN_TOLERANCE)))
     if near.size > _SCREEN_MAX_FRACTION * rough.size:
-        return fallback()
+        return everywhere_again(False)  # cheaper than picking them out
     exact = _rates(batch, _take(part, near)) - part.beta[near]
     finite = np.isfinite(exact)
     if np.any(finite != np.isfinite(rough[near])) or np.any(
             np.abs(exact[finite] - rough[near][finite]) > 0.1 * _SCREEN_TOLERANCE):
-        return fallback()
+        return everywhere_again(True)
     tally.rated_again += near.size
     rough[near] = exact
     return rough
@@ -1890,8 +1893,8 @@ class _Trainer:
                  f"{loss:.2e}, {100 * frac:.2f}% satisfied, check {violations}/{n_checked} "
                  f"violations (worst margin {worst:+.4f}), {external} external points"
                  + (f", {proved_short} verifier points" if proved_short else "")
-                 + (f", {tally.fallbacks} check set(s) rated in float64 throughout (the "
-                    "float32 screen was not trusted)" if tally.fallbacks else "")
+                 + (f", the float32 screen disagreed with float64 on {tally.fallbacks} "
+                    "check set(s), rated in float64 throughout" if tally.fallbacks else "")
                  + f", {log.seconds:.1f} s (solve {solve_s:.1f} s, {calls}) [{log.status}]; "
                  f"by check set: {', '.join(per_set)}")
         self.save(self.k, self.converged)

@@ -279,7 +279,7 @@ def test_a_screen_that_disagrees_falls_back_to_float64(cstr):
     assert np.mean(rough <= max(0.0, rough.min()) + 1e-3) < 0.25  # not the other fallback
     tally = _ScreenTally()
     np.testing.assert_array_equal(_margins(float64, data, screen=wrong, tally=tally), exact)
-    assert tally == _ScreenTally(rated_again=0, fallbacks=1)
+    assert tally == _ScreenTally(rated_again=len(data), fallbacks=1)
 
 
 def test_a_screen_that_is_not_finite_somewhere_gives_the_float64_margins(cstr):
@@ -294,8 +294,10 @@ def test_a_screen_that_is_not_finite_somewhere_gives_the_float64_margins(cstr):
         return M, K
 
     assert np.isnan(_margins(nan_somewhere, data)).any()
-    np.testing.assert_array_equal(_margins(float64, data, screen=nan_somewhere),
+    tally = _ScreenTally()
+    np.testing.assert_array_equal(_margins(float64, data, screen=nan_somewhere, tally=tally),
                                   _margins(float64, data))
+    assert tally == _ScreenTally(rated_again=len(data), fallbacks=1)
 
 
 def test_a_screen_with_most_points_near_a_decision_rates_all_in_float64(cstr):
@@ -307,7 +309,7 @@ def test_a_screen_with_most_points_near_a_decision_rates_all_in_float64(cstr):
     screened = _margins(net.batch(theta), data, screen=net.batch(theta, np.float32),
                         tally=tally)
     np.testing.assert_array_equal(screened, exact)
-    assert tally == _ScreenTally(rated_again=0, fallbacks=1)
+    assert tally == _ScreenTally(rated_again=len(data), fallbacks=0)  # no disagreement
 
 
 @pytest.mark.parametrize("which", ["cstr", "plant3"])
