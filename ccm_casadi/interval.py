@@ -95,21 +95,22 @@ def lower_text(value, digits: int = 4) -> str:
 def upper_text(value, digits: int = 4) -> str:
     """An upper bound written with ``digits`` decimals, rounded up (never below it).
 
-    For the figures that bound from above: a sampled worst rate (the minimum
-    is at most that) and the gap between it and a proved bound (the width of
-    the interval that holds the true minimum), so that no text understates them.
+    The mirror of :func:`lower_text`, for a sampled worst rate (the minimum is
+    at most that) and its gap to a proved bound (the width of the interval that
+    holds the true minimum): no text understates them.
 
     Parameters
     ----------
     value : float
-        The bound (``±inf`` and NaN are written as they are).
+        The figure bounding from above; infinities and NaN are kept.
     digits : int
-        Decimals.
+        How many decimals are written.
 
     Returns
     -------
     str
-        E.g. ``upper_text(0.005014) == "0.0051"``, ``upper_text(-0.99152) == "-0.9915"``.
+        At least ``value`` and less than one unit of its last decimal above it:
+        ``upper_text(0.005014) == "0.0051"``, ``upper_text(-0.99152) == "-0.9915"``.
     """
     return _directed_text(value, digits, ROUND_CEILING)
 
