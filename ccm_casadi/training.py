@@ -82,9 +82,14 @@ Solver
     seeds 0–2 it took 65 / 111 / 59 IPOPT iterations instead of 172 / 93 /
     261, but the run's kept pair then proved β = 0.26 in 474 k boxes instead
     of 147 k and its robust bound was 0.0866 after 3.8 M of the 4 M boxes,
-    where the committed pair's reaches 0.1975.) IPOPT factorises that positive
-    definite matrix with MUMPS without pivoting, scaling or reordering
-    (``_DEFINITE_MUMPS``).
+    where the committed pair's reaches 0.1975. Adding the inactive hinges
+    within ``ε`` of becoming active to ``J_a`` with residual 0 did the same:
+    69 / 76 / 147 iterations, β = 0.26 proved in 468 k and 659 k boxes instead
+    of 146 k and 140 k on seeds 0 and 1, robust bounds below 0 after 1 M.)
+    IPOPT factorises that positive definite matrix with MUMPS without
+    pivoting, scaling or reordering (``_DEFINITE_MUMPS``), on the OpenBLAS
+    that CasADi bundles: a generic CORE2 build, whose ``dgemm`` ran at 16
+    GFLOPS where NumPy's ran at 41 (measured on the 2-core AVX2 host).
     An iteration callback stops the solve as soon as
     every training point is satisfied (``λ_min(Ω) ≥ ε``), or when the loss fell by
     less than 10 % over the last 25 iterations (a few points the network cannot
