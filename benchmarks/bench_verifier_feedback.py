@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -101,7 +100,6 @@ def main(argv=None) -> int:
             for asked, b in zip(verifier.log, bounds, strict=True)]
     info = {"command": "python benchmarks/bench_verifier_feedback.py " + " ".join(
                 argv if argv is not None else sys.argv[1:]),
-            "machine": platform.platform(), "python": platform.python_version(),
             "versions": versions("dask"), "settings": vars(args) | {"out": str(args.out)},
             "weights": network.n_weights,
             "training_seconds": training_s, "rounds": len(result.rounds),
@@ -120,7 +118,7 @@ def main(argv=None) -> int:
         verifier_boxes=args.verifier_boxes, check_boxes=args.check_boxes, tol=args.tol,
         workers=args.workers, training=f"{training_s:.0f}", rounds=len(result.rounds),
         converged="yes" if result.converged else "no", load=f"{os.getloadavg()[0]:.1f}",
-        machine=info["machine"], versions=versions_text(info["versions"]),
+        versions=versions_text(info["versions"]),
         table="\n".join(table))
     storage.write_text(args.out / "verifier_feedback.md", text)
     print(text)
