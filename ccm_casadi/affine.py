@@ -150,8 +150,17 @@ class Affine:
         return Interval(round_down(self.c - R), round_up(self.c + R))
 
     def _rounded(self, c, G, e, scale):
-        """A form with ``8 u · scale`` added to its error (``scale`` ≥ magnitudes of terms)."""
-        e = round_up(e + round_up(8 * _U * scale) + _TINY)
+        """A form with ``8 u · scale`` added to its error (``scale`` ≥ magnitudes of terms).
+
+        ``8 u`` covers the relative rounding errors; a result that underflows
+        (below ``2⁻¹⁰²²``) has an absolute error of up to ``ν/2`` instead (``ν``
+        the smallest subnormal), once per rounded product, and a form rounds at
+        most three per coefficient and ``k/2 + 2`` in its centre, so
+        ``4 (k + 1) ν`` covers them (a single ``ν`` did not, found by an audit:
+        ``k = 200`` coefficients of ``2⁻⁶⁰⁰`` scaled by ``0.49 · 2⁻⁴⁷⁴``).
+        """
+        tiny = 4.0 * (G.shape[-1] + 1) * _TINY
+        e = round_up(e + round_up(8 * _U * scale) + tiny)
         return Affine(c, G, e)
 
     # ---- linear operations -------------------------------------------------

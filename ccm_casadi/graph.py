@@ -12,8 +12,14 @@ network are written in, Jacobians included (they are CasADi's exact ones).
 An operation without a rigorous rule raises
 :class:`~ccm_casadi.errors.VerificationError` when the program is built,
 before any bound is claimed. Constants are exact doubles; an operation on two
-constants is done in interval arithmetic, so even constant folding is rounded
-outward.
+constants left in the instruction list is done in interval arithmetic (rounded
+outward). What is bounded is the graph as CasADi holds it: CasADi already
+folds constant subexpressions when the expressions are built (rounded to
+nearest, like the model file's own Python arithmetic on its constants) and
+applies exact identities such as ``sqrt(x)**2 → x`` (found by an audit). That
+graph is the plant and the metric that training, the online controller and the
+C export evaluate too, and on the domain, where the written expressions are
+defined, the identities do not change their values.
 """
 
 from __future__ import annotations

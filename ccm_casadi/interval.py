@@ -145,13 +145,19 @@ def _step(v):
 
 
 def _down(v):
+    # +inf becomes the largest double: an exact value that rounded to +inf is at least that
+    # large, and a later operation must not read +inf as a bound (1/[inf, inf] = [0, 0])
     v, step = _step(v)
-    return v - step if step.ndim == 0 else np.subtract(v, step, out=step)
+    if step.ndim == 0:
+        return np.minimum(v - step, _MAX)
+    return np.minimum(np.subtract(v, step, out=step), _MAX, out=step)
 
 
 def _up(v):
     v, step = _step(v)
-    return v + step if step.ndim == 0 else np.add(v, step, out=step)
+    if step.ndim == 0:
+        return np.maximum(v + step, -_MAX)
+    return np.maximum(np.add(v, step, out=step), -_MAX, out=step)
 
 
 def round_down(v):
@@ -160,8 +166,12 @@ def round_down(v):
     ``v − min(|v| ε + ν, max)``: since that step is at least the spacing of
     the doubles below ``v`` (:func:`_step`) and rounding is monotone, the
     result is at most ``nextafter(v, −inf)``, at two to three times the speed.
-    ``+inf`` stays ``+inf`` (as ``−inf`` stays ``−inf`` in :func:`round_up`):
-    not finite, so never a proof.
+    ``+inf`` becomes the largest finite double (``−inf`` its negative in
+    :func:`round_up`): a result that overflowed to ``+inf`` has an exact value
+    at least that large, while ``+inf`` as a lower bound would let a later
+    operation turn it into a finite, wrong one (``1/[inf, inf] = [0, 0]`` where
+    the exact value is ``1/x²`` of an ``x`` near 1e155, found by an audit).
+    ``−inf`` stays ``−inf`` and NaN stays NaN: not finite, so never a proof.
 
     Parameters
     ----------

@@ -150,7 +150,7 @@ _TINY_ = np.finfo(float).smallest_subnormal
 # Part of every cached verification's key, and of a pair's design key when training asks
 # the verifier (run.design_key): bump it whenever a change here (or in the arithmetic it
 # uses) can change a bound, so no report reuses an older verdict or pair.
-VERIFIER_VERSION = 12
+VERIFIER_VERSION = 13
 
 __all__ = ["VERIFIER_VERSION", "RateProblem", "box_bounds", "VerificationResult", "verify",
            "rate_problem"]
@@ -645,10 +645,15 @@ def _pair_positive(t, pencil: _PairPencil) -> np.ndarray:
 def _positive_definite(Mf, N, k) -> np.ndarray:
     """Whether every member of the affine matrix family ``Mf`` is positive definite.
 
-    A congruence with ``P`` from the centre (``P M_c Pᵀ ≈ I``, any invertible
-    ``P`` is allowed) keeps LDLᵀ well conditioned; NaN anywhere is "not proved".
+    Definiteness is that of the quadratic form, so of the symmetric part
+    ``(M + Mᵀ)/2``: the LDLᵀ reads the lower triangle only, and a metric
+    Function whose output is not symmetric would otherwise be judged by
+    ``tril(M) + tril(M, −1)ᵀ`` (found by an audit: ``M = [[1, 2.4 x₂], [0, 1]]``
+    passed where its symmetric part is indefinite). A congruence with ``P``
+    from the centre (``P M_c Pᵀ ≈ I``, any invertible ``P`` is allowed) keeps
+    LDLᵀ well conditioned; NaN anywhere is "not proved".
     """
-    Mc, MG, ME = _stack(Mf, N, k)
+    Mc, MG, ME = _stack(_symmetric_part(Mf), N, k)
     P = _congruence(Mc, Mc)
     N2, NG, NE = _transform_forms(P, Mc, MG, ME)
     with np.errstate(all="ignore"):

@@ -137,3 +137,36 @@ def test_rounding_of_sums_and_products_is_covered_exactly(op):
     for i in range(N):
         total = sum(abs(Fraction(float(g))) for g in out.G[i]) + Fraction(float(out.e[i]))
         assert total <= Fraction(float(out.radius()[i]))
+
+
+def _contains(form: Affine, eps, exact: Fraction) -> bool:
+    """Whether ``c + G ε ± e`` holds ``exact`` (the form's value at the noise ``eps``)."""
+    centre = Fraction(float(form.c[0])) + sum(
+        Fraction(float(g)) * Fraction(float(s)) for g, s in zip(form.G[0], eps, strict=True))
+    return abs(exact - centre) <= Fraction(float(form.e[0]))
+
+
+def test_a_critical_point_beyond_the_double_range_is_not_dropped():
+    """Found by an audit: the slope's square (sqrt) or ``lo·hi`` (reciprocal) overflowed."""
+    with np.errstate(all="ignore"):
+        root = Affine(np.array([1e-310]), np.array([[9e-311]]), np.array([0.0])).sqrt()
+        # √(1e-310) = 1e-155 (to 16 digits), at the centre of the noise
+        assert abs(Fraction(float(root.c[0])) - Fraction(1, 10 ** 155)) <= (
+            Fraction(float(root.e[0])) - Fraction(1, 10 ** 170))
+        a = Affine.from_box(np.array([[1e154]]), np.array([[1e156]]), [0], 1)[0]
+        inverse = a.reciprocal()
+    eps = -0.818
+    x = Fraction(float(a.c[0])) + Fraction(float(a.G[0, 0])) * Fraction(eps)
+    assert _contains(inverse, [eps], 1 / x)
+
+
+def test_products_that_underflow_keep_their_error_in_the_remainder():
+    """Found by an audit: 200 coefficients of 2⁻⁶⁰⁰ scaled by 0.49·2⁻⁴⁷⁴ underflow to 0."""
+    k, s = 200, 0.49 * 2.0 ** -474
+    a = Affine(np.array([0.0]), np.full((1, k), 2.0 ** -600), np.array([0.0]))
+    eps = np.ones(k)
+    assert _contains(a.scale(s), eps, Fraction(s) * k * Fraction(2) ** -600)
+    b = Affine(np.array([0.0]), np.full((1, k), 2.0 ** -700), np.array([0.0]))
+    product = a * b.shift(2.0 ** -400)
+    exact = k * Fraction(2) ** -600 * (k * Fraction(2) ** -700 + Fraction(2) ** -400)
+    assert _contains(product, eps, exact)

@@ -115,11 +115,15 @@ def test_directed_rounding_moves_at_least_one_ulp_and_at_most_three():
         s = np.float64(a) + np.float64(b)
         assert Fraction(float(round_down(s))) <= Fraction(a) + Fraction(b) <= Fraction(
             float(round_up(s)))
-    # not finite stays not finite (never a finite bound made from an overflow), NaN stays NaN
+    # an overflow's bound on the far side stays infinite, on the near side it is the largest
+    # double (the exact value is at least that large); NaN stays NaN
     odd = np.array([np.inf, -np.inf, np.nan])
     with np.errstate(invalid="ignore"):
-        assert not np.any(np.isfinite(round_up(odd))) and not np.any(np.isfinite(round_down(odd)))
-        assert np.isnan(round_up(odd)[2]) and np.isnan(round_down(odd)[2])
+        up, down = round_up(odd), round_down(odd)
+    assert up[0] == np.inf and down[1] == -np.inf
+    assert down[0] == big and up[1] == -big
+    assert np.isnan(up[2]) and np.isnan(down[2])
+    assert round_down(np.float64(np.inf)) == big and round_up(np.float64(-np.inf)) == -big
     assert round_up(np.float64(1.0)) > 1.0 and round_down(0.0) < 0.0     # scalars too
 
 
@@ -153,3 +157,16 @@ def test_upper_text_never_writes_a_figure_below_the_bound():
     for v in np.concatenate([rng.normal(size=2000), rng.normal(size=200) * 1e-5]):
         text = upper_text(v)
         assert Decimal(text) - Decimal("0.0001") < Decimal(float(v)) <= Decimal(text)
+
+
+def test_an_overflowed_bound_never_turns_into_a_finite_wrong_one():
+    """Found by an audit: x² of x = 1e155 overflowed to [inf, inf], and 1/x² became [0, 0]."""
+    def point(v):
+        return Interval(np.array([v]), np.array([v]))
+
+    with np.errstate(over="ignore", divide="ignore"):
+        cases = [(point(1e155).sq().reciprocal(), Fraction(1, 10 ** 310)),
+                 (point(1e-320).reciprocal().reciprocal(), Fraction(1e-320)),
+                 (point(1e200).sq().sqrt().reciprocal(), Fraction(1, 10 ** 200))]
+    for out, exact in cases:
+        assert Fraction(float(out.lo[0])) <= exact <= Fraction(float(out.hi[0]))
