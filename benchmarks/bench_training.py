@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
-import platform
 import sys
 import time
 from dataclasses import replace
@@ -474,8 +473,7 @@ def _write(rows, out, path, scenario, network, seed, args, argv) -> int:
     """Write ``bench_training.json`` and ``bench_training.md`` (:func:`markdown` of it)."""
     info = {"scenario": str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path),
             "name": path.stem, "beta": scenario.beta, "beta_relaxed": scenario.beta_relaxed,
-            "weights": network.n_weights, "machine": platform.platform(),
-            "python": platform.python_version(), "versions": versions("torch"),
+            "weights": network.n_weights, "versions": versions("torch"),
             "settings": {"verify_boxes": args.verify_boxes, "workers": args.workers,
                          "time_budget": args.time_budget, "peer_threads": args.peer_threads,
                          "repeat": args.repeat},
