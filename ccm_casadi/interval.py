@@ -26,9 +26,11 @@ Why the bounds are sound
    bound holds for every order of summation and with or without fused
    multiply–add, so BLAS may compute the products as it likes.
 4. Anything that is not finite (an overflow, a division by an interval that
-   contains zero, a logarithm of a non-positive number) becomes the interval
-   ``[−inf, inf]`` or NaN, which :mod:`ccm_casadi.verify` treats as "not
-   proved", never as a proof.
+   contains zero, a logarithm of a non-positive number) becomes an interval
+   with an infinite end, ``[−inf, inf]`` or NaN, which :mod:`ccm_casadi.verify`
+   treats as "not proved", never as a proof. An overflow keeps its near end
+   finite (the largest double, :func:`round_down`), so that a later operation
+   such as ``1/x`` still encloses the exact value.
 
 The same operations exist for affine forms in :mod:`ccm_casadi.affine`, and
 :mod:`ccm_casadi.graph` applies either kind to a CasADi graph.

@@ -50,7 +50,8 @@ Why the bound is sound, step by step
 4. **Positive definite metrics.** A symmetric matrix is positive definite
    when all pivots of its LDLᵀ factorisation are positive. The factorisation
    is carried out in affine arithmetic on the whole family of ``M(x)`` over
-   the box, and on that of ``M(x+)``, after a congruence ``P M_c Pᵀ ≈ I``
+   the box, and on that of ``M(x+)`` (their symmetric parts ``(M + Mᵀ)/2``,
+   the part a quadratic form sees), after a congruence ``P M_c Pᵀ ≈ I``
    (any invertible ``P`` keeps definiteness, so ``P`` is an ordinary float
    computation). Only when every pivot's lower bound is positive is a rate
    claimed for the box. The learned metric ``M = m I + L Lᵀ`` with ``m > 0``
