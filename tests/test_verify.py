@@ -11,11 +11,11 @@ from ccm_casadi.network import MetricNetwork
 from ccm_casadi.verify import box_bounds, centre_rates, rate_problem, verify
 
 
-def _linear_plant(a=0.9):
+def _linear_plant(a=0.9, u_max=0.5):
     def dynamics(x, r):
         f = ca.vertcat(a * r[0] * x[0] + 0.1 * x[1], 0.7 * x[1])
         return f, ca.vertcat(0, 1)
-    return Model(dynamics=dynamics, state_box=[[-1, 1], [-1, 1]], input_box=[[-0.5, 0.5]],
+    return Model(dynamics=dynamics, state_box=[[-1, 1], [-1, 1]], input_box=[[-u_max, u_max]],
                  parameter_box=[[0.8, 1.1]], dt=1.0, name="linear")
 
 
@@ -280,7 +280,6 @@ def test_a_metric_given_unsymmetric_is_bounded_by_its_symmetric_part():
     assert np.isfinite(a[0]) and b[0] == pytest.approx(a[0], abs=1e-9)
 
 
-
 def _skew_metric(c, k2):
     """``M = [[1, 2c x₂], [0, 1]]``, ``K = [[0, k2]]``: (M + Mᵀ)/2 is indefinite at |x₂| > 1/c."""
     x, r = ca.SX.sym("x", 2), ca.SX.sym("r", 1)
@@ -296,11 +295,7 @@ def test_an_unsymmetric_metric_indefinite_at_the_successor_gets_no_bound():
     ``M(x+)`` has the eigenvalue 1 − 2.4·0.93/2 < 0 (rate −inf at every point);
     the box was given the bound 0.0538 before.
     """
-    model = Model(dynamics=lambda x, r: (ca.vertcat(0.9 * r[0] * x[0] + 0.1 * x[1], 0.7 * x[1]),
-                                         ca.vertcat(0, 1)),
-                  state_box=[[-1, 1], [-1, 1]], input_box=[[-1.0, 1.0]],
-                  parameter_box=[[0.8, 1.1]], dt=1.0, name="linear")
-    problem = rate_problem(model, _skew_metric(1.2, -0.4))
+    problem = rate_problem(_linear_plant(u_max=1.0), _skew_metric(1.2, -0.4))
     lo, hi = np.array([[0.0, -0.1, -0.93, 0.9]]), np.array([[0.01, 0.1, 0.93, 0.91]])
     z = np.array([[0.005, 0.05, 0.9, 0.905]])  # in the box, x+ = (0.009, 0.935) ∈ X
     assert centre_rates(problem, z)[0] == -np.inf
@@ -317,6 +312,7 @@ def test_an_unsymmetric_metric_indefinite_only_at_successors_is_never_proved():
     res = verify(rate_problem(model, _skew_metric(1.05, -1.9)), target=0.3, max_boxes=20_000,
                  initial_split=1)  # one initial box: no centre happens to land on a bad point
     assert not res.proved and res.verified_beta < 0.3
+
 
 def test_share_of_the_successor_hull_inside_the_state_box():
     from ccm_casadi.affine import Affine
