@@ -90,6 +90,10 @@ Solver
     pivoting, scaling or reordering (``_DEFINITE_MUMPS``), on the OpenBLAS
     that CasADi bundles: a generic CORE2 build, whose ``dgemm`` ran at 16
     GFLOPS where NumPy's ran at 41 (measured on the 2-core AVX2 host).
+    IPOPT's SPRAL, also linked into CasADi's IPOPT, gave the same weights to
+    1e-10 but took 5.7× MUMPS's time in IPOPT's own work (paper example,
+    seed 0, idle host: 6.4 s against 1.1 s in round 1, 11 s against 1.4 s in
+    round 2).
     An iteration callback stops the solve as soon as
     every training point is satisfied (``λ_min(Ω) ≥ ε``), or when the loss fell by
     less than 10 % over the last 25 iterations (a few points the network cannot
