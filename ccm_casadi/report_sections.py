@@ -594,8 +594,8 @@ def lemma(ctx: ReportContext) -> list:
             "form, with ‖g‖‖u* − û*‖, presumes matched uncertainty (an input that makes the same "
             "reference state feasible for the true plant); " + why
             + "the general form is evaluated instead: the reference's model mismatch "
-            f"w_k = x*_(k+1) − f(r, x*_k) − g(r, x*_k) û*_k, the robust rate β_ℓ = "
-            f"{lb['beta_robust']:.4f} and α₂ from M over a state grid. It ends at "
+            f"w_k = x*_(k+1) − f(r, x*_k) − g(r, x*_k) û*_k, the verified robust rate β_ℓ ≥ "
+            f"{lower_text(lb['beta_robust'])} and α₂ from M over a state grid. It ends at "
             f"{lb['final']:.2e} against a distance of {lb['final_distance']:.2e} and it "
             f"{'holds' if lb['held'] else 'does NOT hold'} at every step"
             + (" (measurement noise is not part of the bound)" if "noise" in s else "") + ".\n"]

@@ -187,3 +187,15 @@ def test_verified_table_rounds_bounds_down_and_worst_points_and_gaps_up():
     # to nearest these would read 0.2624, 0.2674 and 0.0050
     assert "| nominal (r̂ = r) | **0.2623** | 0.2675 at x = [1.1, -0.1] | 0.0051 |" in text
     assert "rounded down, worst points and gaps rounded up" in text
+
+
+@pytest.mark.parametrize("unmatched", [0.0, 0.71])
+def test_lemma_paragraph_writes_the_verified_robust_rate_rounded_down(unmatched):
+    lb = {"run": "estimator off", "beta_robust": 0.2124804398, "beta_robust_is": "verified",
+          "final": 0.0863, "final_distance": 0.0307, "held": True}
+    ctx = SimpleNamespace(summary={"lemma1_bound": lb,
+                                   "plant_at_setpoint": {"unmatched": unmatched}})
+    text = "".join(sections.lemma(ctx))
+    # to nearest this would read 0.2125, above the proved bound
+    assert "the verified robust rate β_ℓ ≥ 0.2124 and" in text
+    assert "0.2125" not in text
