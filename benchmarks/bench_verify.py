@@ -38,7 +38,7 @@ from ccm_casadi.certificate import certify, robust_rate
 from ccm_casadi.continuous_certificate import VerificationSettings, falsifier_starts
 from ccm_casadi.engine import dask_client
 from ccm_casadi.falsify import Falsifier
-from ccm_casadi.interval import lower_text
+from ccm_casadi.interval import lower_text, upper_text
 from ccm_casadi.network import MetricNetwork
 from ccm_casadi.report import versions, versions_text
 from ccm_casadi.run import grid_starts, heldout_counts, training_settings
@@ -177,15 +177,16 @@ def markdown(rows: list, info: dict) -> str:
     table = []
     for r in rows:
         delta = f"{r['delta']:.4f} (*given*)" if r["kind"] else f"{r['delta']}"
-        table.append(f"| {r['domain']} | {r['falsified_worst']:.4f} | {delta} | "
-                     f"{r['level']:.4f} | {r['boxes'] if r['proved'] else '—'} | "
+        # a level the bound reaches is written rounded down, the worst rate found rounded up
+        table.append(f"| {r['domain']} | {upper_text(r['falsified_worst'])} | {delta} | "
+                     f"{lower_text(r['level'])} | {r['boxes'] if r['proved'] else '—'} | "
                      f"{_fmt(r['seconds'])} | {r['boxes_per_second']:.0f} |\n")
     summaries = []
     for dom in dict.fromkeys(r["domain"] for r in rows):
         r = next(v for v in rows if v["domain"] == dom)
         summaries.append(f"\n{dom}: {r['run_boxes']} boxes in {r['run_seconds']:.0f} s, proved "
                          f"β ≥ {lower_text(r['run_verified_beta'])} (stopped: {r['stopped']}); "
-                         f"the falsifier's worst rate {r['falsifier_worst']:.4f}.\n")
+                         f"the falsifier's worst rate {upper_text(r['falsifier_worst'])}.\n")
     template = (Path(__file__).parent / "bench_verify.md.in").read_text(encoding="utf-8")
     return template.format(table="".join(table), summaries="".join(summaries), **info)
 

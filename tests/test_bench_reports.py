@@ -101,3 +101,18 @@ def test_a_study_where_no_seed_finished_leaves_its_sections_empty(bench_seeds):
     # an empty section adds no line: one blank line between a table's rule and the next heading
     assert "|---|---|---|---|---|---|---|\n\n## Findings\n\n- Did not finish: seed " in text
     assert text.endswith("(*polish*):\n\n")
+
+
+def test_bench_verify_writes_levels_rounded_down_and_worst_rates_up():
+    bench_verify = _benchmark("bench_verify")
+    row = {"domain": "robust", "falsifier_worst": 0.2174804, "falsified_worst": 0.2174804,
+           "delta": 0.005, "level": 0.2124804, "kind": "", "proved": True, "boxes": 6466032,
+           "seconds": 784.4, "run_boxes": 6466032, "run_seconds": 784.4,
+           "run_verified_beta": 0.2124804, "stopped": "tolerance", "boxes_per_second": 8243.0}
+    info = dict(folder="paper_example", command="c", workers=2, platform="p", cores=2,
+                total="1", load_start="0", load_end="0", batch=1, chunk=1, as_run="", tol=0.005,
+                budget=1, versions="v")
+    text = bench_verify.markdown([row], info)
+    # to nearest the level would read 0.2125, above the bound that reached it
+    assert "| robust | 0.2175 | 0.005 | 0.2124 | 6466032 |" in text
+    assert "proved β ≥ 0.2124" in text and "worst rate 0.2175." in text
