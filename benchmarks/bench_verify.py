@@ -177,9 +177,11 @@ def markdown(rows: list, info: dict) -> str:
     table = []
     for r in rows:
         delta = f"{r['delta']:.4f} (*given*)" if r["kind"] else f"{r['delta']}"
-        # a level the bound reaches is written rounded down, the worst rate found rounded up
+        # a given level as given; a level β* − δ the bound reaches rounded down, and the
+        # worst rate found rounded up
+        level = f"{r['level']:g}" if r["kind"] else lower_text(r["level"])
         table.append(f"| {r['domain']} | {upper_text(r['falsified_worst'])} | {delta} | "
-                     f"{lower_text(r['level'])} | {r['boxes'] if r['proved'] else '—'} | "
+                     f"{level} | {r['boxes'] if r['proved'] else '—'} | "
                      f"{_fmt(r['seconds'])} | {r['boxes_per_second']:.0f} |\n")
     summaries = []
     for dom in dict.fromkeys(r["domain"] for r in rows):

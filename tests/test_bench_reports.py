@@ -112,7 +112,10 @@ def test_bench_verify_writes_levels_rounded_down_and_worst_rates_up():
     info = dict(folder="paper_example", command="c", workers=2, platform="p", cores=2,
                 total="1", load_start="0", load_end="0", batch=1, chunk=1, as_run="", tol=0.005,
                 budget=1, versions="v")
-    text = bench_verify.markdown([row], info)
+    given = dict(row, kind="given", level=0.21, delta=0.2174804 - 0.21, boxes=5877446)
+    text = bench_verify.markdown([row, given], info)
     # to nearest the level would read 0.2125, above the bound that reached it
     assert "| robust | 0.2175 | 0.005 | 0.2124 | 6466032 |" in text
+    # the double nearest 0.21 lies below it: rounded down it would read 0.2099
+    assert "| robust | 0.2175 | 0.0075 (*given*) | 0.21 | 5877446 |" in text
     assert "proved β ≥ 0.2124" in text and "worst rate 0.2175." in text
