@@ -244,7 +244,7 @@ def torch_train(model, network, settings, method: str, progress=print, max_steps
 
 
 def judge(model, network, weights, scenario, settings, verify_boxes: int = 0,
-          client=None) -> dict:
+          client=None, robust_boxes: int = 0) -> dict:
     """Held-out grid, robust rate, the falsifier and (with a budget) the verifier for one pair.
 
     Parameters
@@ -265,14 +265,21 @@ def judge(model, network, weights, scenario, settings, verify_boxes: int = 0,
         refuted); 0: not run.
     client : dask.distributed.Client, optional
         Where the verifier's boxes run (this process when None).
+    robust_boxes : int
+        Box budget of the verifier on the robust domain (Proposition 1, target
+        ``β_ℓ``: it stops once that rate is proved or refuted); 0: not run. It
+        is not run either when the falsifier found a point below ``β_ℓ``: that
+        point refutes the rate.
 
     Returns
     -------
     dict
         ``heldout_fraction``, ``heldout_worst``, ``robust_beta`` (sampled grids),
         ``falsified_nominal``, ``falsified_robust`` (worst points found on the
-        continuous domain), ``verified_beta``, ``verified_seconds`` and
-        ``design_proved`` (None without a budget).
+        continuous domain), ``verified_beta``, ``verified_seconds``,
+        ``design_proved``, and on the robust domain ``robust_verified_beta``,
+        ``robust_verified_seconds`` and ``robust_design_proved`` (None when not
+        run; ``robust_design_proved`` is False when the falsifier refuted it).
     """
     batch = network.batch(weights)
     factor = int(scenario.training.get("certify_factor", 3))
@@ -283,18 +290,31 @@ def judge(model, network, weights, scenario, settings, verify_boxes: int = 0,
     out = {"heldout_fraction": cert.fraction, "heldout_worst": cert.worst_rate,
            "robust_beta": rob.beta_robust, "falsified_nominal": found["nominal"],
            "falsified_robust": found["robust"], "verified_beta": None,
-           "verified_seconds": None, "design_proved": None}
+           "verified_seconds": None, "design_proved": None, "robust_verified_beta": None,
+           "robust_verified_seconds": None, "robust_design_proved": None}
     if verify_boxes:
-        from ccm_casadi.verify import rate_problem, verify
-
-        problem = rate_problem(model, network.casadi_function(weights), network=network,
-                               weights=weights)
-        res = verify(problem, target=scenario.beta, tol=0.005, max_boxes=int(verify_boxes),
-                     client=client)
+        res = _verified(model, network, weights, False, scenario.beta, verify_boxes, client)
         out.update(verified_beta=res.verified_beta, verified_boxes=res.boxes,
                    verified_seconds=res.seconds, verified_stopped=res.stopped,
                    design_proved=bool(res.proved))
+    if robust_boxes and found["robust"] < scenario.beta_relaxed:
+        out["robust_design_proved"] = False   # refuted at the falsifier's point
+    elif robust_boxes:
+        res = _verified(model, network, weights, True, scenario.beta_relaxed, robust_boxes,
+                        client)
+        out.update(robust_verified_beta=res.verified_beta, robust_verified_boxes=res.boxes,
+                   robust_verified_seconds=res.seconds, robust_verified_stopped=res.stopped,
+                   robust_design_proved=bool(res.proved))
     return out
+
+
+def _verified(model, network, weights, robust: bool, target: float, boxes: int, client):
+    """The verifier on one domain of a pair, stopped once ``target`` is proved or refuted."""
+    from ccm_casadi.verify import rate_problem, verify
+
+    problem = rate_problem(model, network.casadi_function(weights), robust=robust,
+                           network=network, weights=weights)
+    return verify(problem, target=target, tol=0.005, max_boxes=int(boxes), client=client)
 
 
 def main(argv=None) -> int:
@@ -326,6 +346,10 @@ def main(argv=None) -> int:
                              "rate is proved (default 0: not run)")
     parser.add_argument("--workers", type=int, default=2,
                         help="Dask workers of the verifier (default 2; 0: this process)")
+    parser.add_argument("--verify-robust-boxes", type=int, default=0,
+                        help="box budget of the verifier on the robust domain per pair, which "
+                        "stops once the design rate β_ℓ is proved or refuted (default 0: not "
+                        "run)")
     parser.add_argument("--keep-weights", action="store_true",
                         help="also save each method's weights next to the table")
     parser.add_argument("--repeat", type=int, default=1,
@@ -348,7 +372,8 @@ def main(argv=None) -> int:
     resolved = settings.resolved(model)
     with contextlib.ExitStack() as stack:
         client = (stack.enter_context(dask_client(None, args.workers))
-                  if args.verify_boxes and args.workers > 0 else None)
+                  if (args.verify_boxes or args.verify_robust_boxes) and args.workers > 0
+                  else None)
         methods = args.methods.split(",")
         # interleaved: a change in the host's speed during the run falls on every method
         runs = {method: [] for method in methods}
@@ -394,7 +419,7 @@ def _judge_method(method, runs, model, network, resolved, scenario, args, out,
     if not same:
         print(f"  {method}: the runs gave different weights; the median run's pair is judged")
     verdict = judge(model, network, run["weights"], scenario, resolved, args.verify_boxes,
-                    client)
+                    client, args.verify_robust_boxes)
     row = {"method": method, "seconds": run["seconds"],
            "all_seconds": [r["seconds"] for r in runs], "same_pair": same,
            "rounds": run["rounds"], "converged": run["converged"], "points": run["points"],
@@ -403,6 +428,10 @@ def _judge_method(method, runs, model, network, resolved, scenario, args, out,
     # training and then verifying the design rate, the time a user waits for a proved pair
     row["to_verified_design"] = (run["seconds"] + verdict["verified_seconds"]
                                  if verdict["design_proved"] else None)
+    # and then the robust design rate too (Proposition 1): a pair that meets the whole design
+    row["to_verified_both"] = (row["to_verified_design"] + verdict["robust_verified_seconds"]
+                               if verdict["design_proved"] and verdict["robust_design_proved"]
+                               else None)
     if args.keep_weights:
         np.save(out / f".bench_weights_{method}.npy", run["weights"])
     print("  ", {k: v for k, v in row.items()}, flush=True)
@@ -474,7 +503,8 @@ def _write(rows, out, path, scenario, network, seed, args, argv) -> int:
     info = {"scenario": str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path),
             "name": path.stem, "beta": scenario.beta, "beta_relaxed": scenario.beta_relaxed,
             "weights": network.n_weights, "versions": versions("torch"),
-            "settings": {"verify_boxes": args.verify_boxes, "workers": args.workers,
+            "settings": {"verify_boxes": args.verify_boxes,
+                         "verify_robust_boxes": args.verify_robust_boxes, "workers": args.workers,
                          "time_budget": args.time_budget, "peer_threads": args.peer_threads,
                          "repeat": args.repeat},
             "load_end": os.getloadavg()[0], "rows": rows}
@@ -495,8 +525,9 @@ def markdown(info: dict) -> str:
     info : dict
         What :func:`main` writes: ``name``, ``beta``, ``beta_relaxed``,
         ``weights``, ``seed``, ``command``, ``versions``, ``settings``
-        (``verify_boxes``, ``workers``, ``time_budget``, ``peer_threads``,
-        ``repeat``), ``load_end`` and ``rows``.
+        (``verify_boxes``, ``verify_robust_boxes``, ``workers``,
+        ``time_budget``, ``peer_threads``, ``repeat``), ``load_end`` and
+        ``rows``.
 
     Returns
     -------
@@ -514,16 +545,23 @@ def markdown(info: dict) -> str:
     for r in rows:
         ratio = r["seconds"] / min(peers) if peers else None
         vb = "—" if r["verified_beta"] is None else lower_text(r["verified_beta"])
+        if r.get("robust_verified_beta") is not None:
+            vr = lower_text(r["robust_verified_beta"])
+        else:
+            vr = "refuted" if r.get("robust_design_proved") is False else "—"
         table.append(f"| {r['method']} | {r['seconds']:.1f} | {fmt(ratio, '.2f')} | "
                      f"{r['rounds']} | {r['converged']} | "
                      f"{r['fraction_satisfied']:.4f} | {r['heldout_fraction']:.5f} | "
                      f"{r['heldout_worst']:.4f} | {r['robust_beta']:.4f} | "
                      f"{r['falsified_nominal']:.4f} | {r['falsified_robust']:.4f} | "
                      f"{vb} | {fmt(r['verified_seconds'], '.1f')} | "
-                     f"{fmt(r['to_verified_design'], '.1f')} |")
+                     f"{fmt(r['to_verified_design'], '.1f')} | {vr} | "
+                     f"{fmt(r.get('robust_verified_seconds'), '.1f')} | "
+                     f"{fmt(r.get('to_verified_both'), '.1f')} |")
     return template.format(
         name=info["name"], beta=info["beta"], beta_relaxed=info["beta_relaxed"],
-        weights=info["weights"], boxes=st["verify_boxes"], workers=st["workers"],
+        weights=info["weights"], boxes=st["verify_boxes"],
+        robust_boxes=st.get("verify_robust_boxes", 0), workers=st["workers"],
         seed=info["seed"], command=info["command"], versions=versions_text(info["versions"]),
         budget=f"{st['time_budget']:.0f}", threads=st["peer_threads"],
         load=f"{info['load_end']:.1f}", table="\n".join(table), split=_split_text(rows),
