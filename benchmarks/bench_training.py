@@ -10,14 +10,15 @@ loss, initial weights and counterexample-guided refinement, this runs
 * ``torch-adam``: PyTorch full-batch Adam,
 
 and judges each pair with :func:`ccm_casadi.certificate.certify` on the
-held-out grid, :func:`ccm_casadi.certificate.robust_rate` and, when the
-package has it, ``ccm_casadi.verify.verify_nominal``. It writes a markdown
-table and a json next to the scenario's report.
+held-out grid, :func:`ccm_casadi.certificate.robust_rate`, the falsifier and,
+with box budgets, :func:`ccm_casadi.verify.verify` on the nominal domain (β)
+and on the robust domain (β_ℓ, Proposition 1). It writes a markdown table and
+a json into ``reports/benchmarks/NAME/``.
 
 Usage::
 
     python benchmarks/bench_training.py [scenario] [--out reports/benchmarks/paper_example]
-        [--repeat 3] [--verify-boxes 600000]
+        [--repeat 3] [--verify-boxes 600000] [--verify-robust-boxes 6500000]
 
 With ``--repeat N`` every method is trained ``N`` times, interleaved, and the
 table gives each method's median run, every run's wall time and, run by run,

@@ -119,3 +119,28 @@ def test_bench_verify_writes_levels_rounded_down_and_worst_rates_up():
     # the double nearest 0.21 lies below it: rounded down it would read 0.2099
     assert "| robust | 0.2175 | 0.0075 (*given*) | 0.21 | 5877446 |" in text
     assert "proved β ≥ 0.2124" in text and "worst rate 0.2175." in text
+
+
+def test_bench_training_writes_the_robust_verdicts_and_the_time_to_the_whole_design():
+    bench_training = _benchmark("bench_training")
+    info = _study(ROOT / "reports" / "benchmarks" / "paper_example" / "bench_training.json")
+    info["settings"]["verify_robust_boxes"] = 6500000
+    proved, refuted, old = (copy.deepcopy(info["rows"][0]) for _ in range(3))
+    proved.update(method="a", robust_verified_beta=0.2124804, robust_verified_seconds=700.04,
+                  robust_design_proved=True, design_proved=True, to_verified_design=40.0,
+                  to_verified_both=740.04)
+    refuted.update(method="b", robust_verified_beta=None, robust_verified_seconds=None,
+                   robust_design_proved=False, to_verified_both=None)
+    for key in ("robust_verified_beta", "robust_verified_seconds", "robust_design_proved",
+                "to_verified_both"):
+        old.pop(key, None)   # a row written before the robust verdicts existed
+    info["rows"] = [proved, refuted, dict(old, method="c")]
+    text = bench_training.markdown(info)
+    assert "with at most 6500000 boxes, stopped as soon as β_ℓ = 0.21 is proved" in text
+    assert "| 40.0 | 0.2124 | 700.0 | 740.0 |\n" in text
+    rows = {}   # the first table's rows (the time split's rows follow)
+    for line in text.splitlines():
+        if line.startswith("| "):
+            rows.setdefault(line.split(" | ")[0], line)
+    assert rows["| b"].endswith(" | refuted | — | — |")
+    assert rows["| c"].endswith(" | — | — | — |")
