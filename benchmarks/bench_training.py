@@ -245,7 +245,7 @@ def torch_train(model, network, settings, method: str, progress=print, max_steps
 
 
 def judge(model, network, weights, scenario, settings, verify_boxes: int = 0,
-          client=None, robust_boxes: int = 0) -> dict:
+          client=None, robust_boxes: int = 0, gap_boxes: int = 0) -> dict:
     """Held-out grid, robust rate, the falsifier and (with a budget) the verifier for one pair.
 
     Parameters
@@ -271,6 +271,8 @@ def judge(model, network, weights, scenario, settings, verify_boxes: int = 0,
         ``β_ℓ``: it stops once that rate is proved or refuted); 0: not run. It
         is not run either when the falsifier found a point below ``β_ℓ``: that
         point refutes the rate.
+    gap_boxes : int
+        Random boxes per domain for :func:`bound_gaps`; 0: not run.
 
     Returns
     -------
@@ -280,7 +282,9 @@ def judge(model, network, weights, scenario, settings, verify_boxes: int = 0,
         continuous domain), ``verified_beta``, ``verified_seconds``,
         ``design_proved``, and on the robust domain ``robust_verified_beta``,
         ``robust_verified_seconds`` and ``robust_design_proved`` (None when not
-        run; ``robust_design_proved`` is False when the falsifier refuted it).
+        run; ``robust_design_proved`` is False when the falsifier refuted it),
+        ``gap_nominal`` and ``gap_robust`` (:func:`bound_gaps`, None when not
+        run).
     """
     batch = network.batch(weights)
     factor = int(scenario.training.get("certify_factor", 3))
@@ -292,7 +296,11 @@ def judge(model, network, weights, scenario, settings, verify_boxes: int = 0,
            "robust_beta": rob.beta_robust, "falsified_nominal": found["nominal"],
            "falsified_robust": found["robust"], "verified_beta": None,
            "verified_seconds": None, "design_proved": None, "robust_verified_beta": None,
-           "robust_verified_seconds": None, "robust_design_proved": None}
+           "robust_verified_seconds": None, "robust_design_proved": None,
+           "gap_nominal": None, "gap_robust": None}
+    if gap_boxes:
+        gaps = bound_gaps(model, network, weights, gap_boxes, seed=scenario.seed)
+        out.update(gap_nominal=gaps["nominal"], gap_robust=gaps["robust"])
     if verify_boxes:
         res = _verified(model, network, weights, False, scenario.beta, verify_boxes, client)
         out.update(verified_beta=res.verified_beta, verified_boxes=res.boxes,
@@ -306,6 +314,64 @@ def judge(model, network, weights, scenario, settings, verify_boxes: int = 0,
         out.update(robust_verified_beta=res.verified_beta, robust_verified_boxes=res.boxes,
                    robust_verified_seconds=res.seconds, robust_verified_stopped=res.stopped,
                    robust_design_proved=bool(res.proved))
+    return out
+
+
+def bound_gaps(model, network, weights, boxes: int, width: float = 0.125, samples: int = 64,
+               seed: int = 0) -> dict:
+    """How loose the verifier's bound is on a pair: the median gap on random boxes.
+
+    On each domain (nominal, robust) the same ``boxes`` random boxes of
+    ``width`` times the domain in every coordinate are bounded with
+    :func:`ccm_casadi.verify.box_bounds`, and each box is sampled at
+    ``samples`` random points. A box's gap is the lowest sampled rate minus
+    its bound (``inf`` where nothing is proved). The verifier's boxes to a
+    given level grow with this gap, which is second order in a box's width.
+
+    Parameters
+    ----------
+    model : Model
+        The plant.
+    network : MetricNetwork
+        Architecture.
+    weights : ndarray
+        Flat weights.
+    boxes : int
+        Random boxes per domain.
+    width : float
+        Side of a box relative to the domain's.
+    samples : int
+        Random points per box.
+    seed : int
+        Seed of the boxes and points (the robust domain uses ``seed + 1``).
+
+    Returns
+    -------
+    dict
+        ``{"nominal": float or None, "robust": float or None}``: the median
+        gap over the boxes with a domain point and a finite sampled rate
+        (None when there are none).
+    """
+    from ccm_casadi.verify import box_bounds, centre_rates, rate_problem
+
+    metric = network.casadi_function(weights)
+    out = {}
+    for robust in (False, True):
+        problem = rate_problem(model, metric, robust=robust, network=network, weights=weights)
+        D = problem.domain_box
+        span = D[:, 1] - D[:, 0]
+        rng = np.random.default_rng(seed + int(robust))
+        lo = D[:, 0] + rng.uniform(0.0, 1.0, (boxes, D.shape[0])) * span * (1.0 - width)
+        res = box_bounds(problem, lo, lo + width * span)
+        # the points inside the boxes as shrunk to their domain points
+        t = rng.uniform(0.0, 1.0, (boxes, samples, D.shape[0]))
+        Z = res["lo"][:, None, :] + t * (res["hi"] - res["lo"])[:, None, :]
+        rates = centre_rates(problem, Z.reshape(-1, D.shape[0])).reshape(boxes, samples)
+        keep = (res["lower"] < np.inf) & np.any(np.isfinite(rates), axis=1)
+        with np.errstate(invalid="ignore"):
+            gap = np.nanmin(np.where(np.isfinite(rates), rates, np.nan)[keep], axis=1)
+        gap = gap - res["lower"][keep]
+        out["robust" if robust else "nominal"] = float(np.median(gap)) if gap.size else None
     return out
 
 
@@ -351,6 +417,9 @@ def main(argv=None) -> int:
                         help="box budget of the verifier on the robust domain per pair, which "
                         "stops once the design rate β_ℓ is proved or refuted (default 0: not "
                         "run)")
+    parser.add_argument("--gap-boxes", type=int, default=0,
+                        help="random boxes per domain on which each pair's bound gap is "
+                        "measured (bound_gaps; default 0: not run)")
     parser.add_argument("--keep-weights", action="store_true",
                         help="also save each method's weights next to the table")
     parser.add_argument("--repeat", type=int, default=1,
@@ -420,7 +489,7 @@ def _judge_method(method, runs, model, network, resolved, scenario, args, out,
     if not same:
         print(f"  {method}: the runs gave different weights; the median run's pair is judged")
     verdict = judge(model, network, run["weights"], scenario, resolved, args.verify_boxes,
-                    client, args.verify_robust_boxes)
+                    client, args.verify_robust_boxes, args.gap_boxes)
     row = {"method": method, "seconds": run["seconds"],
            "all_seconds": [r["seconds"] for r in runs], "same_pair": same,
            "rounds": run["rounds"], "converged": run["converged"], "points": run["points"],
@@ -505,7 +574,8 @@ def _write(rows, out, path, scenario, network, seed, args, argv) -> int:
             "name": path.stem, "beta": scenario.beta, "beta_relaxed": scenario.beta_relaxed,
             "weights": network.n_weights, "versions": versions("torch"),
             "settings": {"verify_boxes": args.verify_boxes,
-                         "verify_robust_boxes": args.verify_robust_boxes, "workers": args.workers,
+                         "verify_robust_boxes": args.verify_robust_boxes,
+                         "gap_boxes": args.gap_boxes, "workers": args.workers,
                          "time_budget": args.time_budget, "peer_threads": args.peer_threads,
                          "repeat": args.repeat},
             "load_end": os.getloadavg()[0], "rows": rows}
@@ -526,7 +596,7 @@ def markdown(info: dict) -> str:
     info : dict
         What :func:`main` writes: ``name``, ``beta``, ``beta_relaxed``,
         ``weights``, ``seed``, ``command``, ``versions``, ``settings``
-        (``verify_boxes``, ``verify_robust_boxes``, ``workers``,
+        (``verify_boxes``, ``verify_robust_boxes``, ``gap_boxes``, ``workers``,
         ``time_budget``, ``peer_threads``, ``repeat``), ``load_end`` and
         ``rows``.
 
@@ -555,6 +625,7 @@ def markdown(info: dict) -> str:
                      f"{r['fraction_satisfied']:.4f} | {r['heldout_fraction']:.5f} | "
                      f"{r['heldout_worst']:.4f} | {r['robust_beta']:.4f} | "
                      f"{r['falsified_nominal']:.4f} | {r['falsified_robust']:.4f} | "
+                     f"{fmt(r.get('gap_nominal'), '.3f')} | {fmt(r.get('gap_robust'), '.3f')} | "
                      f"{vb} | {fmt(r['verified_seconds'], '.1f')} | "
                      f"{fmt(r['to_verified_design'], '.1f')} | {vr} | "
                      f"{fmt(r.get('robust_verified_seconds'), '.1f')} | "
@@ -562,7 +633,8 @@ def markdown(info: dict) -> str:
     return template.format(
         name=info["name"], beta=info["beta"], beta_relaxed=info["beta_relaxed"],
         weights=info["weights"], boxes=st["verify_boxes"],
-        robust_boxes=st.get("verify_robust_boxes", 0), workers=st["workers"],
+        robust_boxes=st.get("verify_robust_boxes", 0), gap_boxes=st.get("gap_boxes", 0),
+        workers=st["workers"],
         seed=info["seed"], command=info["command"], versions=versions_text(info["versions"]),
         budget=f"{st['time_budget']:.0f}", threads=st["peer_threads"],
         load=f"{info['load_end']:.1f}", table="\n".join(table), split=_split_text(rows),

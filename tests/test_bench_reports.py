@@ -14,6 +14,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from toy_problems import face_problem
+
+from ccm_casadi.network import MetricNetwork
 
 ROOT = Path(__file__).resolve().parent.parent
 STUDIES = sorted((ROOT / "reports" / "benchmarks").glob("*/seed_study*.json"))
@@ -144,3 +147,22 @@ def test_bench_training_writes_the_robust_verdicts_and_the_time_to_the_whole_des
             rows.setdefault(line.split(" | ")[0], line)
     assert rows["| b"].endswith(" | refuted | — | — |")
     assert rows["| c"].endswith(" | — | — | — |")
+
+
+def test_bound_gaps_are_sound_and_grow_with_the_metrics_curvature():
+    bench_training = _benchmark("bench_training")
+    model, _ = face_problem()
+    network = MetricNetwork.for_model(model, (4,))
+    flat = network.initial_weights(0)
+    a, b = network.sizes[-2:]
+    last = slice(flat.size - b - a * b, flat.size - b)     # the output layer's matrix
+    constant, curved = flat.copy(), flat.copy()
+    constant[last] = 0.0       # M = (0.05 + 1) I and K = 0 everywhere: ρ = 1 − 1.05/1.05 = 0
+    curved[last] *= 40.0
+    flat_gaps = bench_training.bound_gaps(model, network, constant, 40, samples=16)
+    curved_gaps = bench_training.bound_gaps(model, network, curved, 40, samples=16)
+    for gaps in (flat_gaps, curved_gaps):
+        assert gaps["nominal"] >= 0.0 and gaps["robust"] >= 0.0   # a bound below every rate
+    # a constant pair on x+ = x + u has the rate 0 everywhere: the bound is exact up to rounding
+    assert flat_gaps["nominal"] < 1e-9 and flat_gaps["robust"] < 1e-9
+    assert curved_gaps["nominal"] > 1e-3 and curved_gaps["robust"] > 1e-3
