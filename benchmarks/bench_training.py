@@ -331,11 +331,11 @@ def bound_gaps(model, network, weights, boxes: int, width: float = 0.125, sample
     Parameters
     ----------
     model : Model
-        The plant.
+        The plant whose rate is bounded.
     network : MetricNetwork
-        Architecture.
+        The pair's architecture.
     weights : ndarray
-        Flat weights.
+        The pair's flat weights.
     boxes : int
         Random boxes per domain.
     width : float
