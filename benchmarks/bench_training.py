@@ -12,13 +12,15 @@ loss, initial weights and counterexample-guided refinement, this runs
 and judges each pair with :func:`ccm_casadi.certificate.certify` on the
 held-out grid, :func:`ccm_casadi.certificate.robust_rate`, the falsifier and,
 with box budgets, :func:`ccm_casadi.verify.verify` on the nominal domain (β)
-and on the robust domain (β_ℓ, Proposition 1). It writes a markdown table and
+and on the robust domain (β_ℓ, Proposition 1), and how loose the verifier's
+bound is on it (:func:`bound_gaps`). It writes a markdown table and
 a json into ``reports/benchmarks/NAME/``.
 
 Usage::
 
     python benchmarks/bench_training.py [scenario] [--out reports/benchmarks/paper_example]
         [--repeat 3] [--verify-boxes 600000] [--verify-robust-boxes 6500000]
+        [--gap-boxes 2000]
 
 With ``--repeat N`` every method is trained ``N`` times, interleaved, and the
 table gives each method's median run, every run's wall time and, run by run,
@@ -246,7 +248,7 @@ def torch_train(model, network, settings, method: str, progress=print, max_steps
 
 def judge(model, network, weights, scenario, settings, verify_boxes: int = 0,
           client=None, robust_boxes: int = 0, gap_boxes: int = 0) -> dict:
-    """Held-out grid, robust rate, the falsifier and (with a budget) the verifier for one pair.
+    """Held-out grid, robust rate, falsifier and (with budgets) verifier and bound gaps of a pair.
 
     Parameters
     ----------
