@@ -68,7 +68,7 @@ IPOPT_METHODS = {"ipopt": "gauss-newton", "ipopt-lm": "limited-memory"}
 
 
 def torch_loss_factory(network: MetricNetwork, epsilon: float, diagonal_floor: float = 0.0,
-                       diagonal_weight: float = 1.0):
+                       diagonal_weight: float = 1.0, weight_decay: float = 0.0):
     """The package's loss (hinge at ``2ε`` on ``λ_min(Ω)``, n ≤ 2) in PyTorch.
 
     Parameters
@@ -80,6 +80,8 @@ def torch_loss_factory(network: MetricNetwork, epsilon: float, diagonal_floor: f
     diagonal_floor, diagonal_weight : float
         The hinge ``w·max(0, c − L_kk)`` on ``L``'s diagonal at every state and
         successor (``TrainingSettings.diagonal_floor``, ``diagonal_weight``).
+    weight_decay : float
+        ``λ`` of the ridge term ``½ λ ‖θ‖²`` (``TrainingSettings.weight_decay``).
 
     Returns
     -------
@@ -136,7 +138,8 @@ def torch_loss_factory(network: MetricNetwork, epsilon: float, diagonal_floor: f
             h = outputs(theta)
             r = torch.clamp(2 * epsilon - lam_min(theta, h), min=0.0)
             q = floor_scale * torch.clamp(diagonal_floor - h[:, diag], min=0.0)
-            return 0.5 * (r * r).sum() + (0.5 * (q * q).sum() if diagonal_floor > 0 else 0.0)
+            return (0.5 * (r * r).sum() + (0.5 * (q * q).sum() if diagonal_floor > 0 else 0.0)
+                    + (0.5 * weight_decay * (theta * theta).sum() if weight_decay else 0.0))
 
         def satisfied(theta):
             with torch.no_grad():
@@ -190,7 +193,8 @@ def torch_train(model, network, settings, method: str, progress=print, max_steps
     distinct = _check_distinct(check_sets)
     theta = torch.tensor(network.initial_weights(s.seed), dtype=torch.float64,
                          requires_grad=True)
-    make = torch_loss_factory(network, s.epsilon, s.diagonal_floor, s.diagonal_weight)
+    make = torch_loss_factory(network, s.epsilon, s.diagonal_floor, s.diagonal_weight,
+                              s.weight_decay or 0.0)
     converged, k = False, 0
 
     def out_of_time():

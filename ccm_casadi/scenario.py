@@ -196,7 +196,8 @@ _SCHEMA = {
                  "check_points": (int, False), "add_per_round": (int, False),
                  "certify_factor": (int, False), "beta_margin": (float, False),
                  "diagonal_floor": (float, False), "diagonal_weight": (float, False),
-                 "verifier_boxes": (int, False), "screen_check": (bool, False)},
+                 "weight_decay": (float, False), "verifier_boxes": (int, False),
+                 "screen_check": (bool, False)},
     "verification": {"tol": (float, False), "max_boxes": (int, False),
                      "robust_max_boxes": (int, False), "falsifier_starts": (int, False),
                      "robust": (bool, False)},
@@ -204,7 +205,7 @@ _SCHEMA = {
 }
 _OPTIONAL_SECTIONS = {"reference", "noise", "training", "verification", "report"}
 #: ``[training]`` keys for which 0 is allowed (0 switches the term off).
-_MAY_BE_ZERO = {"diagonal_floor", "beta_margin", "verifier_boxes"}
+_MAY_BE_ZERO = {"diagonal_floor", "beta_margin", "verifier_boxes", "weight_decay"}
 
 
 def _fail(path, key, expected, got=None):

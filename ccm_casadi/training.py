@@ -31,7 +31,14 @@ Loss
     ``L ↦ L Lᵀ`` vanishes there, so a metric that has collapsed onto its floor
     ``m I`` in some region stays there (on the paper example this took the
     falsified worst rates of seeds 0/1/2 from 0.20/0.27/0.18 to
-    0.27/0.27/0.27). The loss is half the sum of squared residuals. A point counts
+    0.27/0.27/0.27). The loss is half the sum of squared residuals, plus an
+    optional ridge term ``½ λ ‖θ‖²`` on the flat weights (``weight_decay`` λ;
+    its part of the Gauss–Newton Hessian is ``λ I``). The ridge keeps the
+    weights, and with them the network's curvature, small, which is what the
+    verifier's bound per box loses most on: a box's affine bound is exact to
+    first order, and on the paper example a constant metric's median bound gap
+    on boxes an eighth of the domain wide is 0.03 against 0.21–0.27 for the
+    trained pairs. A point counts
     as *satisfied* when ``λ_min(Ω) ≥ ε``: the hinge aims at twice the margin
     that is checked, so a solve ends with every point a margin ``ε`` inside
     (not on the rounding-level edge of the hinge).
@@ -72,7 +79,7 @@ Evaluation
 Solver
     One IPOPT solve per round (``hessian="gauss-newton"``, the default)
     minimises the loss over the flat weight vector. Its Hessian is the
-    Gauss–Newton matrix ``σ (J_aᵀ J_a + μ I)`` of the active residuals (upper
+    Gauss–Newton matrix ``σ (J_aᵀ J_a + (μ + λ) I)`` of the active residuals (upper
     triangle by BLAS ``dsyrk``, handed over as the nonzeros of CasADi's
     upper-triangular sparsity with one copy). ``μ`` is a Levenberg–Marquardt
     damping updated inside the Hessian callback from the ratio of actual to
@@ -95,7 +102,8 @@ Solver
     seed 0, idle host: 6.4 s against 1.1 s in round 1, 11 s against 1.4 s in
     round 2).
     An iteration callback stops the solve as soon as
-    every training point is satisfied (``λ_min(Ω) ≥ ε``), or when the loss fell by
+    every training point is satisfied (``λ_min(Ω) ≥ ε``), or when the hinges'
+    part of the loss (without the ridge term, which does not fall to 0) fell by
     less than 10 % over the last 25 iterations (a few points the network cannot
     satisfy yet: the refinement goes on instead of spending the budget on
     them), and keeps the best iterate. (Until ``run.TRAINING_FORMAT`` 4 the
@@ -284,6 +292,14 @@ class TrainingSettings:
         point).
     diagonal_weight : float
         ``w > 0`` of that hinge.
+    weight_decay : float or None
+        ``λ ≥ 0`` of a ridge term ``½ λ ‖θ‖²`` on the flat weights ``θ``, added
+        to the loss (its Gauss–Newton Hessian gains ``λ I``). ``None`` or 0:
+        none. It keeps the network's weights, and with them its curvature, small,
+        and the verifier's bound on a box is then tighter: on the paper example,
+        ``λ = 1e-4`` halved the median bound gap of each of seeds 0–2 and every
+        seed's pair met ``β_ℓ`` at the falsifier's worst point, where without
+        it two of the three missed it (``benchmarks/bench_training.py``).
     verifier_boxes : int or None
         Box budget of the branch and bound asked, each time training has
         converged on its points, whether the design rate ``β`` is proved over
@@ -324,6 +340,7 @@ class TrainingSettings:
     hessian: str = "gauss-newton"
     diagonal_floor: float = 0.1
     diagonal_weight: float = 1.0
+    weight_decay: float | None = None
     verifier_boxes: int | None = None
     screen_check: bool | None = None
     seed: int = 0
@@ -358,6 +375,10 @@ class TrainingSettings:
         if not (_is_number(self.diagonal_weight) and self.diagonal_weight > 0):
             raise ConfigError("diagonal_weight must be a positive number, got "
                               f"{self.diagonal_weight!r}")
+        if self.weight_decay is not None and not (
+                _is_number(self.weight_decay) and self.weight_decay >= 0):
+            raise ConfigError("weight_decay must be a number ≥ 0 or None, got "
+                              f"{self.weight_decay!r}")
         if not (_is_number(self.damping) and self.damping > 0):
             raise ConfigError(f"damping must be a positive number, got {self.damping!r}")
         if self.hessian not in _HESSIANS:
@@ -695,8 +716,9 @@ class _BatchLoss:
 
     def __init__(self, network: MetricNetwork, data: TrainingData, epsilon: float,
                  flag: _InterruptFlag | None = None, diagonal_floor: float = 0.0,
-                 diagonal_weight: float = 1.0):
+                 diagonal_weight: float = 1.0, weight_decay: float = 0.0):
         self.flag = flag or _InterruptFlag()
+        self.decay = float(weight_decay)  # λ of the ridge term ½ λ ‖θ‖²
         self.net = network
         self.n, self.m = network.n, network.m
         self.floor, self.floor_weight = float(diagonal_floor), float(diagonal_weight)
@@ -804,10 +826,14 @@ class _BatchLoss:
         return self._evaluate(theta)["res"]
 
     def loss(self, theta) -> float:
-        """``½‖r‖²`` over the contraction and the diagonal hinges."""
+        """``½‖r‖²`` over the contraction and the diagonal hinges, plus ``½ λ ‖θ‖²``."""
         ev = self._evaluate(theta)
         r, q = ev["res"].ravel(), ev["floor"].ravel()
-        return 0.5 * float(r @ r) + 0.5 * float(q @ q)
+        return 0.5 * float(r @ r) + 0.5 * float(q @ q) + self.ridge(theta)
+
+    def ridge(self, theta) -> float:
+        """The ridge term ``½ λ ‖θ‖²`` (0 without weight decay)."""
+        return 0.5 * self.decay * float(theta @ theta) if self.decay else 0.0
 
     def satisfied(self, theta) -> np.ndarray:
         """Mask of the points with ``λ_min(Ω) ≥ ε``."""
@@ -896,6 +922,11 @@ class _BatchLoss:
         return r_a, J
 
     def gradient(self, theta) -> np.ndarray:
+        """``∇ (½‖r‖² + ½ λ ‖θ‖²) = J_aᵀ r_a + λ θ``."""
+        g = self._hinge_gradient(theta)
+        return g + self.decay * theta if self.decay else g
+
+    def _hinge_gradient(self, theta) -> np.ndarray:
         """``∇ ½‖r‖² = J_aᵀ r_a`` by one backward pass (no Jacobian formed)."""
         ev = self._evaluate(theta)
         if "J" in ev:
@@ -1041,7 +1072,7 @@ class _GaussNewtonHessian(_OracleCallback):
 
 
 class _Hessian(_GaussNewtonHessian):
-    """Gauss–Newton Hessian ``σ (J_aᵀ J_a + μ I)`` with a Levenberg–Marquardt ``μ``."""
+    """Gauss–Newton Hessian ``σ (J_aᵀ J_a + (μ + λ) I)`` (``μ``: Levenberg–Marquardt)."""
 
     def __init__(self, oracle, P, damping):
         super().__init__(oracle, P, 0)
@@ -1051,22 +1082,25 @@ class _Hessian(_GaussNewtonHessian):
 
     def _eval(self, args):
         theta, sigma = args[0], float(args[2][0])
-        r, J = self.oracle.jacobian(theta)
-        f = 0.5 * float(r @ r)
+        oracle = self.oracle
+        r, J = oracle.jacobian(theta)
+        f = 0.5 * float(r @ r) + oracle.ridge(theta)
         trials = self.oracle.evaluations - self.evaluations
         self.evaluations = self.oracle.evaluations
         if self.last is not None:
             theta0, f0, g0, J0 = self.last
             d = theta - theta0
             Jd = J0 @ d
-            predicted = -(float(g0 @ d) + 0.5 * float(Jd @ Jd))
+            predicted = -(float(g0 @ d) + 0.5 * float(Jd @ Jd)
+                          + (0.5 * oracle.decay * float(d @ d) if oracle.decay else 0.0))
             rho = (f0 - f) / predicted if predicted > 0 else 0.0
             if trials >= 3 or rho < 0.25:  # IPOPT had to cut the step back: damp more
                 self.mu = min(self.mu * 4.0, 1e6)
             elif trials <= 1 and rho > 0.75:  # the full step was good: damp less
                 self.mu = max(self.mu / 3.0, 1e-10)
-        self.last = (theta, f, J.T @ r, J)
-        return [self._upper(J, self.mu, sigma)]
+        g = J.T @ r + oracle.decay * theta if oracle.decay else J.T @ r
+        self.last = (theta, f, g, J)
+        return [self._upper(J, self.mu + oracle.decay, sigma)]
 
 
 class _ProxGradient(_OracleCallback):
@@ -1085,14 +1119,14 @@ class _ProxGradient(_OracleCallback):
 
 
 class _ProxHessian(_GaussNewtonHessian):
-    """Gauss–Newton Hessian ``σ (J_aᵀ J_a + μ I)`` of the proximal loss."""
+    """Gauss–Newton Hessian ``σ (J_aᵀ J_a + (μ + λ) I)`` of the proximal loss (``λ``: the ridge)."""
 
     def __init__(self, oracle, P):
         super().__init__(oracle, P, P + 1)
 
     def _eval(self, args):
         _, J = self.oracle.jacobian(args[0])
-        return [self._upper(J, float(args[1][-1]), float(args[2][0]))]
+        return [self._upper(J, float(args[1][-1]) + self.oracle.decay, float(args[2][0]))]
 
 
 class _Iteration(ca.Callback):
@@ -1134,9 +1168,10 @@ class _Iteration(ca.Callback):
             if np.isfinite(f) and (self.oracle.best is None or f < self.oracle.best[0]):
                 self.oracle.best = (f, theta.copy())
             self.monitor(f, sat)
-            self.history.append(f)
+            # the hinges' part: the ridge term (weight decay) does not fall to 0, the hinges do
+            self.history.append(f - self.oracle.ridge(theta))
             w = _STALL_WINDOW
-            stalled = len(self.history) > w and f > 0.9 * self.history[-1 - w]
+            stalled = len(self.history) > w and self.history[-1] > 0.9 * self.history[-1 - w]
             if stalled:
                 self.stalled = True
             return [1 if self.oracle.done(theta) or stalled else 0]
@@ -1859,7 +1894,7 @@ class _Trainer:
         s, k = self.s, self.k
         t_round = time.perf_counter()
         oracle = _BatchLoss(self.network, self.data, s.epsilon, self.flag,
-                            s.diagonal_floor, s.diagonal_weight)
+                            s.diagonal_floor, s.diagonal_weight, s.weight_decay or 0.0)
         oracle_data = self.data
         t_solve = time.perf_counter()
         iterations, status, calls = self._solve(oracle)

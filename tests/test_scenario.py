@@ -159,6 +159,9 @@ CASES = {
     "zero diagonal weight": (
         "hidden_layers = [15, 15, 15]\n", "hidden_layers = [15, 15, 15]\n[training]\n"
         "diagonal_weight = 0.0\n", "training.diagonal_weight"),
+    "negative weight decay": (
+        "hidden_layers = [15, 15, 15]\n", "hidden_layers = [15, 15, 15]\n[training]\n"
+        "weight_decay = -1e-5\n", "training.weight_decay"),
     "negative verifier budget": (
         "hidden_layers = [15, 15, 15]\n", "hidden_layers = [15, 15, 15]\n[training]\n"
         "verifier_boxes = -1\n", "training.verifier_boxes"),
@@ -175,6 +178,15 @@ def test_a_zero_diagonal_floor_switches_the_hinge_off(folder):
     path = write(folder, edited("hidden_layers = [15, 15, 15]\n",
                                 "hidden_layers = [15, 15, 15]\n[training]\ndiagonal_floor = 0.0\n"))
     assert load_scenario(path).training == {"diagonal_floor": 0.0}
+
+
+def test_weight_decay_is_a_training_setting(folder):
+    path = write(folder, edited("hidden_layers = [15, 15, 15]\n",
+                                "hidden_layers = [15, 15, 15]\n[training]\nweight_decay = 3e-5\n"))
+    assert load_scenario(path).training == {"weight_decay": 3e-5}
+    path = write(folder, edited("hidden_layers = [15, 15, 15]\n",
+                                "hidden_layers = [15, 15, 15]\n[training]\nweight_decay = 0.0\n"))
+    assert load_scenario(path).training == {"weight_decay": 0.0}
 
 
 def test_a_zero_verifier_budget_switches_the_verifier_off(folder):

@@ -351,6 +351,60 @@ def test_ipopt_callbacks_write_the_oracle_values_into_casadi_buffers(cstr):
     np.testing.assert_allclose(np.array(prox), np.triu(dense), rtol=1e-12, atol=1e-12)
 
 
+def test_weight_decay_adds_the_ridge_term_to_loss_gradient_and_hessian(cstr):
+    # ½ λ ‖θ‖² joins the loss, λ θ its gradient and λ I the Gauss–Newton Hessian, on top of
+    # the hinges (whose values the plain oracle gives); λ = 0 is the plain oracle, bit for bit
+    net = MetricNetwork.for_model(cstr, hidden_layers=(5, 4))
+    data, _ = grid_data(cstr, TrainingSettings(beta=0.2, x_count=2, u_count=2, r_count=2))
+    theta = net.initial_weights(1) + 0.3 * np.random.default_rng(0).normal(size=net.n_weights)
+    P, lam = net.n_weights, 0.03
+    plain = _BatchLoss(net, data, 1e-3, diagonal_floor=0.6)
+    ridge = _BatchLoss(net, data, 1e-3, diagonal_floor=0.6, weight_decay=lam)
+    zero = _BatchLoss(net, data, 1e-3, diagonal_floor=0.6, weight_decay=0.0)
+    assert ridge.loss(theta) == pytest.approx(plain.loss(theta) + 0.5 * lam * theta @ theta,
+                                              rel=1e-14)
+    np.testing.assert_allclose(ridge.gradient(theta), plain.gradient(theta) + lam * theta,
+                               rtol=1e-13, atol=1e-15)
+    assert zero.loss(theta) == plain.loss(theta)
+    np.testing.assert_array_equal(zero.gradient(theta), plain.gradient(theta))
+    # the gradient is the loss's: central differences along a random direction
+    d = np.random.default_rng(1).normal(size=P)
+    h = 1e-6
+    slope = (ridge.loss(theta + h * d) - ridge.loss(theta - h * d)) / (2 * h)
+    assert slope == pytest.approx(ridge.gradient(theta) @ d, rel=1e-5)
+    _, J = ridge.jacobian(theta)
+    dense = 0.5 * (J.T @ J + (0.25 + lam) * np.eye(P))
+    H = np.array(_Hessian(ridge, P, 0.25)(theta, ca.DM.zeros(0, 1), 0.5, ca.DM.zeros(0, 1)))
+    np.testing.assert_allclose(H, np.triu(dense), rtol=1e-12, atol=1e-12)
+    prox = _ProxHessian(ridge, P)(theta, np.concatenate([theta, [0.25]]), 0.5,
+                                  ca.DM.zeros(0, 1))
+    np.testing.assert_allclose(np.array(prox), np.triu(dense), rtol=1e-12, atol=1e-12)
+    f, g = _Gradient(ridge, P)(theta, ca.DM.zeros(0, 1))
+    assert float(f) == ridge.loss(theta)
+    np.testing.assert_array_equal(np.array(g).ravel(), ridge.gradient(theta))
+
+
+
+
+
+
+
+
+def test_weight_decay_keeps_the_weights_smaller(cstr):
+    # the same small training with and without the ridge term: both satisfy their points,
+    # and the decayed pair's weights are shorter; a ridge too strong for 44 points leaves
+    # some unsatisfied (its solve stalls on the hinges' part of the loss)
+    s = TrainingSettings(beta=0.2, x_count=3, u_count=2, r_count=2, rounds=2, max_iter=300,
+                         check_points=200, verifier_boxes=0)
+    net = MetricNetwork.for_model(cstr, hidden_layers=(5, 4))
+    plain = train(cstr, net, s)
+    decayed = train(cstr, net, replace(s, weight_decay=1e-5))
+    assert plain.rounds[0].fraction_satisfied == decayed.rounds[0].fraction_satisfied == 1.0
+    strong = train(cstr, net, replace(s, weight_decay=1e-4))
+    assert strong.rounds[0].status == "Stalled" and strong.rounds[0].fraction_satisfied < 1.0
+    assert np.linalg.norm(decayed.weights) < 0.9 * np.linalg.norm(plain.weights)
+
+
 def test_small_training_reaches_zero_loss(cstr, trained):
     result, lines, states = trained
     last = result.rounds[-1]
@@ -623,7 +677,9 @@ def test_closed_form_rates_match_the_eigenvalue_certificate(cstr, network):
     ({"seed": -1}, "seed"), ({"face_points": "yes"}, "face_points"),
     ({"diagonal_floor": -0.1}, "diagonal_floor"),
     ({"diagonal_weight": float("inf")}, "diagonal_weight"),
-    ({"diagonal_weight": 0.0}, "diagonal_weight"), ({"screen_check": 1}, "screen_check")])
+    ({"diagonal_weight": 0.0}, "diagonal_weight"), ({"screen_check": 1}, "screen_check"),
+    ({"weight_decay": -1e-4}, "weight_decay"), ({"weight_decay": float("nan")}, "weight_decay"),
+    ({"weight_decay": "1e-4"}, "weight_decay")])
 def test_settings_refuse_bad_values(bad, field):
     kw = {"beta": 0.2, **bad}
     with pytest.raises(ConfigError, match=field):
