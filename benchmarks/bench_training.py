@@ -584,6 +584,7 @@ def _write(rows, out, path, scenario, network, seed, args, argv) -> int:
                          "gap_boxes": args.gap_boxes, "workers": args.workers,
                          "time_budget": args.time_budget, "peer_threads": args.peer_threads,
                          "repeat": args.repeat},
+            "weight_decay": scenario.training.get("weight_decay") or 0.0,
             "load_end": os.getloadavg()[0], "rows": rows}
     info["seed"], info["command"] = seed, "python benchmarks/bench_training.py " + " ".join(
         argv if argv is not None else sys.argv[1:])
@@ -592,6 +593,14 @@ def _write(rows, out, path, scenario, network, seed, args, argv) -> int:
     storage.write_text(out / "bench_training.md", text)
     print(text)
     return 0
+
+
+def _decay_text(decay: float) -> str:
+    """The loss's ridge term, as the table's notes give it."""
+    if not decay:
+        return "no ridge term on the weights"
+    return (f"the ridge term ½λ‖θ‖² on the weights with the scenario's weight decay "
+            f"λ = {decay:g}")
 
 
 def markdown(info: dict) -> str:
@@ -644,6 +653,7 @@ def markdown(info: dict) -> str:
         seed=info["seed"], command=info["command"], versions=versions_text(info["versions"]),
         budget=f"{st['time_budget']:.0f}", threads=st["peer_threads"],
         load=f"{info['load_end']:.1f}", table="\n".join(table), split=_split_text(rows),
+        decay=_decay_text(info.get("weight_decay", 0.0)),
         repeats=_repeat_text(rows, st["repeat"]))
 
 

@@ -149,6 +149,15 @@ def test_bench_training_writes_the_robust_verdicts_and_the_time_to_the_whole_des
     assert rows["| c"].endswith(" | — | — | — |")
 
 
+def test_bench_training_names_the_ridge_term_of_the_loss():
+    bench_training = _benchmark("bench_training")
+    info = _study(ROOT / "reports" / "benchmarks" / "paper_example" / "bench_training.json")
+    info["weight_decay"] = 3e-5
+    assert "the scenario's weight decay λ = 3e-05." in bench_training.markdown(info)
+    info.pop("weight_decay")   # a table written before the setting existed
+    assert "with no ridge term on the weights." in bench_training.markdown(info)
+
+
 def test_bound_gaps_are_sound_and_grow_with_the_metrics_curvature():
     bench_training = _benchmark("bench_training")
     model, _ = face_problem()
