@@ -296,10 +296,13 @@ class TrainingSettings:
         ``λ ≥ 0`` of a ridge term ``½ λ ‖θ‖²`` on the flat weights ``θ``, added
         to the loss (its Gauss–Newton Hessian gains ``λ I``). ``None`` or 0:
         none. It keeps the network's weights, and with them its curvature, small,
-        and the verifier's bound on a box is then tighter: on the paper example,
-        ``λ = 1e-4`` halved the median bound gap of each of seeds 0–2 and every
-        seed's pair met ``β_ℓ`` at the falsifier's worst point, where without
-        it two of the three missed it (``benchmarks/bench_training.py``).
+        and the verifier's bound on a box is then tighter: on the paper example
+        (training alone, seeds 0–2), ``λ = 3e-5`` took the median robust bound
+        gap from 0.25–0.28 to 0.13–0.15 (``benchmarks/bench_training.py``,
+        ``bound_gaps``) and every seed's pair was proved at ``β`` and ``β_ℓ``,
+        where without it two of the three missed ``β_ℓ``. Its scale belongs to
+        the plant (a larger ``λ`` costs rate margin: with 1e-4, seed 0 missed
+        ``β``), so it is off by default; the README gives the measurements.
     verifier_boxes : int or None
         Box budget of the branch and bound asked, each time training has
         converged on its points, whether the design rate ``β`` is proved over
