@@ -56,6 +56,7 @@ from ccm_casadi.training import (
     _check_distinct,
     _check_sets,
     _distinct_rows,
+    _rates,
     _refine,
     face_data,
     grid_data,
@@ -150,9 +151,35 @@ def torch_loss_factory(network: MetricNetwork, epsilon: float, diagonal_floor: f
     return make
 
 
+#: A peer's solve of a round ends, as the package's does (``training._STALL_WINDOW``), when
+#: the hinges' part of the loss fell by less than 10 % over this many of its checks: two
+#: L-BFGS steps of 20 iterations (40 ≥ the package's 25 IPOPT iterations), and for Adam,
+#: checked every 50 steps, 250 steps.
+PEER_STALL = {"lbfgs": 2, "adam": 5}
+
+
+def _hinge_part(loss, theta, decay: float) -> float:
+    """The loss without its ridge term ``½ λ ‖θ‖²`` (what the stall test watches)."""
+    import torch
+
+    with torch.no_grad():
+        f = float(loss(theta))
+        return f - 0.5 * decay * float(theta @ theta) if decay else f
+
+
+def _stalled(history, window: int) -> bool:
+    """Whether the last value is above 90 % of the one ``window`` checks before it."""
+    return len(history) > window and history[-1] > 0.9 * history[-1 - window]
+
+
 def torch_train(model, network, settings, method: str, progress=print, max_steps=None,
                 time_budget=None, threads: int = 1):
     """Counterexample-guided training with a PyTorch optimiser on the package's data.
+
+    As in the package's training, a round's solve ends once every training
+    point has ``λ_min(Ω) ≥ ε`` or when the hinges' part of the loss stalls
+    (:data:`PEER_STALL`), and the training has converged when no check point
+    and no training point has a rate below ``β + beta_margin/2``.
 
     Parameters
     ----------
@@ -193,8 +220,8 @@ def torch_train(model, network, settings, method: str, progress=print, max_steps
     distinct = _check_distinct(check_sets)
     theta = torch.tensor(network.initial_weights(s.seed), dtype=torch.float64,
                          requires_grad=True)
-    make = torch_loss_factory(network, s.epsilon, s.diagonal_floor, s.diagonal_weight,
-                              s.weight_decay or 0.0)
+    decay = s.weight_decay or 0.0
+    make = torch_loss_factory(network, s.epsilon, s.diagonal_floor, s.diagonal_weight, decay)
     converged, k = False, 0
 
     def out_of_time():
@@ -215,15 +242,24 @@ def torch_train(model, network, settings, method: str, progress=print, max_steps
                 f.backward()
                 return f
 
+            hinges = []
             while steps < budget and not satisfied(theta) and not out_of_time():
                 opt.step(closure)
                 steps += 20
+                hinges.append(_hinge_part(loss, theta, decay))
+                if _stalled(hinges, PEER_STALL["lbfgs"]):
+                    break
         else:
             opt = torch.optim.Adam([theta], lr=1e-3)
             budget = max_steps or 20_000
+            hinges = []
             while steps < budget:
-                if steps % 50 == 0 and (satisfied(theta) or out_of_time()):
-                    break
+                if steps % 50 == 0:
+                    if satisfied(theta) or out_of_time():
+                        break
+                    hinges.append(_hinge_part(loss, theta, decay))
+                    if _stalled(hinges, PEER_STALL["adam"]):
+                        break
                 opt.zero_grad()
                 f = loss(theta)
                 f.backward()
@@ -237,7 +273,9 @@ def torch_train(model, network, settings, method: str, progress=print, max_steps
         progress(f"  {method} round {k}: {steps} steps, satisfied={satisfied(theta)}, "
                  f"check {violations}/{checked} (worst {worst:+.4f}), "
                  f"{time.perf_counter() - t0:.1f} s")
-        if violations == 0 and satisfied(theta):
+        # the package's test: no check violation and no training point below β + margin/2
+        slack = _rates(network.batch(w), last_data) - last_data.beta
+        if violations == 0 and not np.any(slack <= -0.5 * s.beta_margin):
             converged = True
             break
         if out_of_time():
