@@ -398,6 +398,9 @@ def test_weight_decay_keeps_the_weights_smaller(cstr):
                          check_points=200, verifier_boxes=0)
     net = MetricNetwork.for_model(cstr, hidden_layers=(5, 4))
     plain = train(cstr, net, s)
+    # 0 trains exactly as no ridge term at all (the default, None), bit for bit
+    np.testing.assert_array_equal(train(cstr, net, replace(s, weight_decay=0.0)).weights,
+                                  plain.weights)
     decayed = train(cstr, net, replace(s, weight_decay=1e-5))
     assert plain.rounds[0].fraction_satisfied == decayed.rounds[0].fraction_satisfied == 1.0
     strong = train(cstr, net, replace(s, weight_decay=1e-4))
