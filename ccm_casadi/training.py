@@ -37,8 +37,9 @@ Loss
     weights, and with them the network's curvature, small, which is what the
     verifier's bound per box loses most on: a box's affine bound is exact to
     first order, and on the paper example a constant metric's median bound gap
-    on boxes an eighth of the domain wide is 0.03 against 0.21–0.27 for the
-    trained pairs. A point counts
+    on boxes an eighth of the domain wide is 0.03 against 0.21–0.27 for
+    pairs trained without the ridge term and 0.11–0.15 with ``λ = 3e-5``. A
+    point counts
     as *satisfied* when ``λ_min(Ω) ≥ ε``: the hinge aims at twice the margin
     that is checked, so a solve ends with every point a margin ``ε`` inside
     (not on the rounding-level edge of the hinge).
@@ -89,7 +90,7 @@ Solver
     seeds 0–2 it took 65 / 111 / 59 IPOPT iterations instead of 172 / 93 /
     261, but the run's kept pair then proved β = 0.26 in 474 k boxes instead
     of 147 k and its robust bound was 0.0866 after 3.8 M of the 4 M boxes,
-    where the committed pair's reaches 0.1975. Adding the inactive hinges
+    where the pair then committed reached 0.1975. Adding the inactive hinges
     within ``ε`` of becoming active to ``J_a`` with residual 0 did the same:
     69 / 76 / 147 iterations, β = 0.26 proved in 468 k and 659 k boxes instead
     of 146 k and 140 k on seeds 0 and 1, robust bounds below 0 after 1 M.)
@@ -1198,7 +1199,7 @@ class RoundLog:
     seconds : float
         Wall time of the round (solve and check).
     loss : float
-        Final loss.
+        Final loss (the ridge term of ``weight_decay`` included).
     fraction_satisfied : float
         Fraction of training points with ``λ_min(Ω) ≥ ε``.
     status : str

@@ -28,6 +28,7 @@ from ccm_casadi.training import (
     _distinct_rows,
     _Gradient,
     _Hessian,
+    _Iteration,
     _margins,
     _ProxHessian,
     _rates,
@@ -384,10 +385,37 @@ def test_weight_decay_adds_the_ridge_term_to_loss_gradient_and_hessian(cstr):
     np.testing.assert_array_equal(np.array(g).ravel(), ridge.gradient(theta))
 
 
+def test_the_damping_model_holds_the_ridge_term(cstr):
+    # with a ridge that dominates the loss, the loss is the Gauss–Newton model's quadratic
+    # to within the hinges, so a long step has a ratio of actual to predicted decrease
+    # near 1 and the damping falls (μ / 3); a model without λθ in its gradient would see no
+    # decrease predicted (μ × 4), one without ½ λ ‖d‖² would predict 5/3 of it (μ kept)
+    net = MetricNetwork.for_model(cstr, hidden_layers=(5, 4))
+    data, _ = grid_data(cstr, TrainingSettings(beta=0.2, x_count=2, u_count=2, r_count=2))
+    theta = net.initial_weights(1) + 0.3 * np.random.default_rng(0).normal(size=net.n_weights)
+    ridge = _BatchLoss(net, data, 1e-3, weight_decay=1e4)
+    H, none = _Hessian(ridge, net.n_weights, 0.25), ca.DM.zeros(0, 1)
+    H(theta, none, 1.0, none)
+    H(0.2 * theta, none, 1.0, none)   # without ½ λ ‖d‖² the ratio would be 0.6: μ kept
+    assert H.mu == pytest.approx(0.25 / 3.0)
 
 
-
-
+def test_the_stall_test_watches_the_hinges_not_the_ridge(cstr):
+    # a solve whose hinges keep falling is not stalled even when the whole loss, most of it
+    # the ridge term, falls by less than 10 % over the window
+    net = MetricNetwork.for_model(cstr, hidden_layers=(5, 4))
+    data, _ = grid_data(cstr, TrainingSettings(beta=0.2, x_count=2, u_count=2, r_count=2))
+    theta = net.initial_weights(1)
+    oracle = _BatchLoss(net, data, 1e-3, weight_decay=1.0)
+    assert not oracle.done(theta)
+    ridge = oracle.ridge(theta)
+    falling = _Iteration(oracle, net.n_weights, lambda f, sat: None)
+    flat = _Iteration(oracle, net.n_weights, lambda f, sat: None)
+    for k in range(40):
+        hinges = 1e-3 * 0.8 ** k
+        falling.eval([ca.DM(theta), ca.DM(ridge + hinges)] + [ca.DM()] * 4)
+        flat.eval([ca.DM(theta), ca.DM(ridge + 1e-3)] + [ca.DM()] * 4)
+    assert ridge > 10 * 1e-3 and not falling.stalled and flat.stalled
 
 
 def test_weight_decay_keeps_the_weights_smaller(cstr):
