@@ -213,7 +213,7 @@ _DEFINITE_MUMPS = {"mumps_pivtol": 0.0, "mumps_permuting_scaling": 0, "mumps_sca
 _HESSIANS = ("gauss-newton", "limited-memory", "proximal")
 #: The verifier's box budget when ``verifier_boxes`` is None: the committed pairs of the
 #: paper example, the chemostat and the defaults scenario prove their design rate in
-#: 141 000, 319 000 and 488 000 boxes (measured with the target β).
+#: 30 000, 232 000 and 710 000 boxes (their reports' training verifier, target β).
 VERIFIER_BOXES = 1_000_000
 
 
