@@ -58,6 +58,7 @@ from ccm_casadi.training import (
     _distinct_rows,
     _rates,
     _refine,
+    _stalled,
     face_data,
     grid_data,
     train,
@@ -151,7 +152,8 @@ def torch_loss_factory(network: MetricNetwork, epsilon: float, diagonal_floor: f
     return make
 
 
-#: A peer's solve of a round ends, as the package's does (``training._STALL_WINDOW``), when
+#: A peer's solve of a round ends, as the package's does (``training._stalled`` over
+#: ``training._STALL_WINDOW``), when
 #: the hinges' part of the loss fell by less than 10 % over this many of its checks: two
 #: L-BFGS steps of 20 iterations (40 ≥ the package's 25 IPOPT iterations), and for Adam,
 #: checked every 50 steps, 250 steps.
@@ -165,11 +167,6 @@ def _hinge_part(loss, theta, decay: float) -> float:
     with torch.no_grad():
         f = float(loss(theta))
         return f - 0.5 * decay * float(theta @ theta) if decay else f
-
-
-def _stalled(history, window: int) -> bool:
-    """Whether the last value is above 90 % of the one ``window`` checks before it."""
-    return len(history) > window and history[-1] > 0.9 * history[-1 - window]
 
 
 def torch_train(model, network, settings, method: str, progress=print, max_steps=None,

@@ -1089,8 +1089,8 @@ class _Hessian(_GaussNewtonHessian):
         oracle = self.oracle
         r, J = oracle.jacobian(theta)
         f = 0.5 * float(r @ r) + oracle.ridge(theta)
-        trials = self.oracle.evaluations - self.evaluations
-        self.evaluations = self.oracle.evaluations
+        trials = oracle.evaluations - self.evaluations
+        self.evaluations = oracle.evaluations
         if self.last is not None:
             theta0, f0, g0, J0 = self.last
             d = theta - theta0
@@ -1102,8 +1102,7 @@ class _Hessian(_GaussNewtonHessian):
                 self.mu = min(self.mu * 4.0, 1e6)
             elif trials <= 1 and rho > 0.75:  # the full step was good: damp less
                 self.mu = max(self.mu / 3.0, 1e-10)
-        g = J.T @ r + oracle.decay * theta if oracle.decay else J.T @ r
-        self.last = (theta, f, g, J)
+        self.last = (theta, f, oracle.gradient(theta), J)
         return [self._upper(J, self.mu + oracle.decay, sigma)]
 
 
@@ -1131,6 +1130,11 @@ class _ProxHessian(_GaussNewtonHessian):
     def _eval(self, args):
         _, J = self.oracle.jacobian(args[0])
         return [self._upper(J, float(args[1][-1]) + self.oracle.decay, float(args[2][0]))]
+
+
+def _stalled(history, window: int) -> bool:
+    """Whether the last value is above 90 % of the one ``window`` entries before it."""
+    return len(history) > window and history[-1] > 0.9 * history[-1 - window]
 
 
 class _Iteration(ca.Callback):
@@ -1174,8 +1178,7 @@ class _Iteration(ca.Callback):
             self.monitor(f, sat)
             # the hinges' part: the ridge term (weight decay) does not fall to 0, the hinges do
             self.history.append(f - self.oracle.ridge(theta))
-            w = _STALL_WINDOW
-            stalled = len(self.history) > w and self.history[-1] > 0.9 * self.history[-1 - w]
+            stalled = _stalled(self.history, _STALL_WINDOW)
             if stalled:
                 self.stalled = True
             return [1 if self.oracle.done(theta) or stalled else 0]
