@@ -186,8 +186,13 @@ class Affine:
         return _lift(other, self) + (-self)
 
     def twice(self):
-        """``2 x̂`` (exact)."""
-        return Affine(2.0 * self.c, 2.0 * self.G, 2.0 * self.e)
+        """``2 x̂``: exact, or NaN where a centre, coefficient or error overflows."""
+        with np.errstate(over="ignore"):
+            c, G, e = 2.0 * self.c, 2.0 * self.G, 2.0 * self.e
+        if not (np.isfinite(c).all() and np.isfinite(e).all() and np.isfinite(G).all()):
+            finite = np.isfinite(c) & np.isfinite(e) & np.isfinite(G).all(axis=-1)
+            c = np.where(finite, c, np.nan)  # not proved (the module docstring)
+        return Affine(c, G, e)
 
     def scale(self, s):
         """``s x̂`` for point values ``s`` (broadcast to the centres).

@@ -10,8 +10,10 @@ So every bound is computed from the very expressions the model and the
 network are written in, Jacobians included (they are CasADi's exact ones).
 
 An operation without a rigorous rule raises
-:class:`~ccm_casadi.errors.VerificationError` when the program is built,
-before any bound is claimed. Constants are exact doubles; an operation on two
+:class:`~ccm_casadi.errors.VerificationError` when the program is built, and
+a power whose exponent is not a constant integer when it is first evaluated
+(the exponent is a value of the graph): either way before any bound is
+claimed. Constants are exact doubles; an operation on two
 constants left in the instruction list is done in interval arithmetic (rounded
 outward). What is bounded is the graph as CasADi holds it: CasADi already
 folds constant subexpressions when the expressions are built (rounded to

@@ -346,8 +346,15 @@ class Interval:
         return Interval(np.maximum(lo, lower), np.minimum(hi, upper))
 
     def twice(self):
-        """``2 [lo, hi]`` (exact)."""
-        return Interval(2.0 * self.lo, 2.0 * self.hi)
+        """``2 [lo, hi]``: exact, but a bound that overflows is kept finite on its side.
+
+        A lower bound whose double overflows to ``+inf`` (an exact value above
+        the largest double) becomes the largest double, as in :func:`round_down`,
+        and an upper bound that overflows to ``−inf`` its negative: otherwise a
+        later operation would read ``+inf`` as a bound (``1/[inf, inf] = [0, 0]``).
+        """
+        with np.errstate(over="ignore"):
+            return Interval(np.minimum(2.0 * self.lo, _MAX), np.maximum(2.0 * self.hi, -_MAX))
 
     def exp(self):
         """``exp`` of the interval."""

@@ -170,3 +170,19 @@ def test_products_that_underflow_keep_their_error_in_the_remainder():
     product = a * b.shift(2.0 ** -400)
     exact = k * Fraction(2) ** -600 * (k * Fraction(2) ** -700 + Fraction(2) ** -400)
     assert _contains(product, eps, exact)
+
+
+def test_twice_that_overflows_is_not_proved():
+    """Found by an audit: ``2 x̂`` overflowed its centre to inf, and the hull [MAX, inf]
+    missed the values of the form below the largest double."""
+    big = np.nextafter(np.finfo(float).max / 2, np.inf)
+    a = Affine.from_box(np.array([[big - 1e300]]), np.array([[big + 1e300]]), [0], 1)[0]
+    with np.errstate(over="ignore", invalid="ignore"):
+        hull = a.twice().interval()
+    lowest = 2 * (Fraction(big) - Fraction(1e300))
+    assert np.isnan(hull.lo[0]) or Fraction(float(hull.lo[0])) <= lowest
+    # a batch keeps the entries that did not overflow exact
+    b = Affine(np.array([1.5, big]), np.array([[0.25], [0.0]]), np.array([0.0, 0.0]))
+    with np.errstate(over="ignore"):
+        out = b.twice()
+    assert out.c[0] == 3.0 and out.G[0, 0] == 0.5 and np.isnan(out.c[1])

@@ -166,6 +166,8 @@ def test_an_overflowed_bound_never_turns_into_a_finite_wrong_one():
 
     with np.errstate(over="ignore", divide="ignore"):
         cases = [(point(1e155).sq().reciprocal(), Fraction(1, 10 ** 310)),
+                 # found by a second audit: 2·MAX overflowed to [inf, inf] in `twice`
+                 (point(1e155).sq().twice().reciprocal(), Fraction(1, 2 * 10 ** 310)),
                  (point(1e-320).reciprocal().reciprocal(), Fraction(1e-320)),
                  (point(1e200).sq().sqrt().reciprocal(), Fraction(1, 10 ** 200))]
     for out, exact in cases:
