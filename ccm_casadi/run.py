@@ -19,9 +19,11 @@ output. Errors in the input give one line on stderr and exit status 2.
 Files (see :mod:`ccm_casadi.storage`): an existing output folder is replaced
 only if it is a report folder this package wrote and holds nothing else, and
 that is checked before any work; a lock file beside it refuses a second run
-on it; cached files are written atomically and an unreadable one is skipped
-with a warning; Ctrl-C and SIGTERM keep the training checkpoint (the whole
-training state), remove the temporary folder and exit with 130 and 143.
+on it, and a file at the lock's or the checkpoint's path that is not the
+package's is refused, never replaced; cached files are written atomically
+and an unreadable one is skipped with a warning; Ctrl-C and SIGTERM keep the
+training checkpoint (the whole training state), remove the temporary folder
+and exit with 130 and 143.
 """
 
 from __future__ import annotations
@@ -235,6 +237,10 @@ def _find_pair(out: Path, key: str, network: MetricNetwork, warn, shipped=()):
     return None, None, None
 
 
+#: Entries (and their dtype kinds) every training checkpoint holds.
+_CHECKPOINT_ENTRIES = {"key": "U", "weights_sha256": "U", "state.weights": "f"}
+
+
 def _checkpoint_path(out: Path) -> Path:
     return out.parent / f".{out.name}.checkpoint.npz"
 
@@ -255,7 +261,7 @@ def _write_checkpoint(path: Path, key: str, state: dict) -> None:
 
 def _read_checkpoint(path: Path, key: str):
     """The training state saved in ``path`` for ``key``; None for another key."""
-    z = storage.read_npz(path, {"key": "U", "weights_sha256": "U", "state.weights": "f"})
+    z = storage.read_npz(path, _CHECKPOINT_ENTRIES)
     if str(z["key"]) != key:
         return None
     state = {}
@@ -513,12 +519,36 @@ def _start(scenario, out, progress, warn):
     try:
         storage.remove_stale_temporaries(out, lock.acquired, warn)
         storage.check_output(out)  # again, now that no other run of ours can change it
+        _check_checkpoint_owner(out)
         _check_dynamics(scenario, tset)
         tmp = storage.make_temporary(out)
     except BaseException:
         lock.release()
         raise
     return _Run(scenario, out, tmp, tset, network, key, progress, warn), lock
+
+
+def _check_checkpoint_owner(out: Path) -> None:
+    """Refuse a file at the checkpoint's path that is not a checkpoint this package wrote.
+
+    The checkpoint beside the output folder is read to resume, replaced while
+    training and removed once the report is in place; a file there that is not
+    a readable checkpoint (its key, its weights and their SHA-256) may be the
+    user's, so the run stops before any work instead of replacing it.
+    """
+    ck = _checkpoint_path(out)
+    if not os.path.lexists(ck):
+        return
+    reason = "it is not a regular file" if ck.is_symlink() or not ck.is_file() else None
+    if reason is None:
+        try:
+            storage.read_npz(ck, _CHECKPOINT_ENTRIES)
+        except CacheError as exc:
+            reason = " ".join(str(exc).split())
+    if reason is not None:
+        raise storage.OutputError(
+            f"--out {out}: {ck} beside it is not a training checkpoint of ccm_casadi "
+            f"({reason}); refusing to replace or remove it: move it away to run")
 
 
 def _resume_state(run: _Run, ck: Path):

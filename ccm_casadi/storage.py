@@ -622,6 +622,16 @@ def remove_stale_temporaries(out, before: float, warn=None) -> list:
     return removed
 
 
+#: What a lock file holds (``{pid}``: the holder's process id).
+_LOCK_TEXT = "ccm_casadi output lock, process {pid}\n"
+_LOCK_PATTERN = re.compile(rb"(ccm_casadi output lock, process )?[0-9]*\n?")
+
+
+def _is_lock_text(data: bytes) -> bool:
+    """Whether ``data`` is what a lock file of the package holds (also empty, or a bare pid)."""
+    return _LOCK_PATTERN.fullmatch(data) is not None
+
+
 def lock_path(out) -> Path:
     """The lock file of an output folder: ``.NAME.lock`` beside it.
 
@@ -643,7 +653,10 @@ class OutputLock:
 
     A second run that targets the same folder is refused at once with
     :class:`OutputError` instead of waiting. The lock file is removed on
-    release.
+    release. A file at the lock's path that is not one of the package's lock
+    files (a symbolic link, a folder, or a file holding anything but
+    :data:`_LOCK_TEXT` or the bare process id older versions wrote) is
+    refused, never opened for writing, truncated or removed.
 
     Parameters
     ----------
@@ -682,7 +695,7 @@ class OutputLock:
             If another process holds it.
         """
         for _ in range(100):
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+            fd = self._open()
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError as exc:
@@ -698,12 +711,37 @@ class OutputLock:
                 same = False
             if same:  # not a lock file its previous holder removed meanwhile
                 os.ftruncate(fd, 0)
-                os.write(fd, f"{os.getpid()}\n".encode())
+                os.write(fd, _LOCK_TEXT.format(pid=os.getpid()).encode())
                 self._fd = fd
                 self.acquired = time.time()
                 return self
             os.close(fd)
         raise OutputError(f"--out {self.out}: cannot take the lock {self.path}")  # pragma: no cover
+
+    def _open(self) -> int:
+        """A descriptor of the lock file: created, or an existing lock file of the package."""
+        mode = 0o666 & ~_umask()
+        try:
+            return os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, mode)
+        except FileExistsError:
+            pass
+        refuse = (f"--out {self.out}: {self.path} beside it is not a lock file of "
+                  f"{_PACKAGE}; refusing to touch it (move it away or choose another folder)")
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_NOFOLLOW | os.O_NONBLOCK)
+        except FileNotFoundError:  # removed meanwhile: create it again
+            return self._open()
+        except OSError as exc:  # a symbolic link (ELOOP), a folder (EISDIR), ...
+            raise OutputError(f"{refuse} ({_one_line(exc)})") from None
+        try:
+            data = os.pread(fd, 257, 0)
+            ok = stat.S_ISREG(os.fstat(fd).st_mode) and len(data) <= 256 and _is_lock_text(data)
+        except OSError:
+            ok = False
+        if not ok:
+            os.close(fd)
+            raise OutputError(refuse)
+        return fd
 
     def release(self) -> None:
         """Remove the lock file and release the lock (nothing if not held)."""

@@ -385,17 +385,35 @@ def test_second_run_on_the_same_out_is_refused_cleanly(trained, tmp_path, capsys
         lock_file = storage.lock_path(out).read_text()
     err = capsys.readouterr().err
     assert len(err.splitlines()) == 1 and "another run" in err
-    assert lock_file.strip() == str(os.getpid())
+    assert lock_file == f"ccm_casadi output lock, process {os.getpid()}\n"
     assert _tree(tmp_path) == before
 
 
-def test_corrupt_checkpoint_is_ignored_and_retrain_always_works(trained, tmp_path, capsys):
+@pytest.mark.parametrize("content", [b"PK\x03\x04" + bytes(range(64)), b"my notes\n", None],
+                         ids=["torn zip", "text", "symlink"])
+def test_a_file_at_the_checkpoint_path_that_is_not_a_checkpoint_is_refused(
+        trained, tmp_path, capsys, content):
+    """Not a readable checkpoint (torn, the user's own file, a symbolic link): it may be the
+    user's, so the run stops with one line and leaves it (and everything else) as it was."""
     path, out = _copy(trained, tmp_path)
     ck = tmp_path / ".out.checkpoint.npz"
-    ck.write_bytes(b"PK\x03\x04" + os.urandom(64))      # torn, as by np.savez writing in place
-    assert main([str(path), "--out", str(out), "--retrain", "--quiet", *FLAGS]) == 0
+    if content is None:
+        (tmp_path / "precious.txt").write_text("precious\n")
+        ck.symlink_to(tmp_path / "precious.txt")
+    else:
+        ck.write_bytes(content)
+    before = _tree(tmp_path)
+    assert main([str(path), "--out", str(out), "--retrain", "--quiet", *FLAGS]) == 2
     err = capsys.readouterr().err
-    assert err.count("warning:") == 1 and str(ck) in err
+    assert len(err.splitlines()) == 1 and "not a training checkpoint" in err and str(ck) in err
+    assert _tree(tmp_path) == before and os.path.lexists(ck)
+
+
+def test_a_checkpoint_of_another_design_is_replaced(trained, tmp_path, capsys):
+    path, out = _copy(trained, tmp_path)
+    ck = tmp_path / ".out.checkpoint.npz"
+    run_module._write_checkpoint(ck, "another design", {"weights": np.zeros(3)})
+    assert main([str(path), "--out", str(out), "--retrain", "--quiet", *FLAGS]) == 0
     assert not ck.exists()
     assert json.loads((out / "summary.json").read_text())["training"]["reused"] is False
     assert _hidden(tmp_path) == []

@@ -189,6 +189,38 @@ def test_output_lock_refuses_a_second_holder_and_cleans_up(tmp_path):
         pass
 
 
+@pytest.mark.parametrize("kind", ["file", "long digits", "symlink", "folder"])
+def test_output_lock_never_touches_a_file_that_is_not_a_lock(tmp_path, kind):
+    """Found by a review: a user's ``.out.lock`` was overwritten with the pid and removed,
+    and through a symbolic link the pid went into the link's target."""
+    out = tmp_path / "out"
+    lock, target = storage.lock_path(out), tmp_path / "precious.txt"
+    target.write_text("precious\n")
+    if kind == "file":
+        lock.write_text("my notes\n")
+    elif kind == "long digits":
+        lock.write_text("7" * 300)
+    elif kind == "symlink":
+        lock.symlink_to(target)
+    else:
+        lock.mkdir()
+    before = {p.name: (p.read_bytes() if p.is_file() else None) for p in tmp_path.iterdir()}
+    with pytest.raises(OutputError, match="not a lock file"):
+        storage.OutputLock(out).acquire()
+    after = {p.name: (p.read_bytes() if p.is_file() else None) for p in tmp_path.iterdir()}
+    assert after == before and os.path.lexists(lock)
+
+
+@pytest.mark.parametrize("stale", ["", "12345\n", "ccm_casadi output lock, process 12345\n"])
+def test_output_lock_takes_over_a_stale_lock_of_the_package(tmp_path, stale):
+    out = tmp_path / "out"
+    storage.lock_path(out).write_text(stale)   # left by a run that was killed
+    with storage.OutputLock(out):
+        assert storage.lock_path(out).read_text() == (
+            f"ccm_casadi output lock, process {os.getpid()}\n")
+    assert not storage.lock_path(out).exists()
+
+
 def test_stale_temporaries_are_removed_but_nothing_else(tmp_path):
     out = tmp_path / "out"
     stale = storage.make_temporary(out)
