@@ -133,25 +133,32 @@ class _ForeignPair(CacheError):
     """A readable pair trained for another problem or design."""
 
 
-# what report.py reads from a training log (key -> accepted types)
-_LOG_KEYS = {"rounds": list, "seconds": (int, float), "points": int, "dropped": int,
+# what report.py reads from a training log (key -> accepted types; storage.check_fields)
+_LOG_KEYS = {"rounds": list, "seconds": float, "points": int, "dropped": int,
              "converged": bool, "solver_status": str, "settings": dict}
-_ROUND_KEYS = ("round", "points", "iterations", "seconds", "loss", "fraction_satisfied",
-               "status", "check_points", "violations", "worst_check_rate", "added")
+# tables a log holds when training asked the verifier or trained several seeds
+_LOG_TABLES = {"verifier": (list, type(None)), "candidates": (list, type(None))}
+_ROUND_KEYS = {"round": int, "points": int, "iterations": int, "seconds": float, "loss": float,
+               "fraction_satisfied": float, "status": str, "check_points": int,
+               "violations": int, "worst_check_rate": float, "added": int}
+_VERIFIER_KEYS = {"round": int, "proved": bool, "verified_beta": float,
+                  "falsified_worst": float, "boxes": int, "added": int, "seconds": float}
+_CANDIDATE_KEYS = {"seed": int, "rounds": int, "converged": bool, "falsified_nominal": float,
+                   "falsified_robust": float, "seconds": float}
 _SETTINGS_KEYS = ("epsilon", "beta_margin", "x_count", "u_count", "r_count")
 
 
 def _read_training_log(path: Path) -> dict:
     """The training log saved with a pair; CacheError unless it has what the report needs."""
     log = storage.read_json(path)
-    for k, kind in _LOG_KEYS.items():
-        if k not in log:
-            raise CacheError(f"{path} has no {k!r}")
-        if not isinstance(log[k], kind) or (kind is int and isinstance(log[k], bool)):
-            raise CacheError(f"{path}: {k!r} is a {type(log[k]).__name__}")
-    for i, r in enumerate(log["rounds"]):
-        if not isinstance(r, dict) or any(k not in r for k in _ROUND_KEYS):
-            raise CacheError(f"{path}: rounds[{i}] lacks the keys {list(_ROUND_KEYS)}")
+    storage.check_fields(log, _LOG_KEYS, str(path))
+    storage.check_fields(log, {k: v for k, v in _LOG_TABLES.items() if k in log}, str(path))
+    for name, fields in (("rounds", _ROUND_KEYS), ("verifier", _VERIFIER_KEYS),
+                         ("candidates", _CANDIDATE_KEYS)):
+        for i, row in enumerate(log.get(name) or []):
+            storage.check_fields(row, fields, f"{path}: {name}[{i}]")
+            if name == "candidates" and "proved" in row:
+                storage.check_fields(row, {"proved": bool}, f"{path}: {name}[{i}]")
     if not log["rounds"] or any(k not in log["settings"] for k in _SETTINGS_KEYS):
         raise CacheError(f"{path}: no rounds, or settings lack the keys {list(_SETTINGS_KEYS)}")
     return log
@@ -738,7 +745,8 @@ def _verify_and_save(run: _Run, pair: dict, grid: dict, common, options: dict):
             grid["robust"], common, options["scheduler"], options["workers"], run.progress,
             saved=_saved_verifications(folders, run.warn))
         storage.write_json(run.tmp / "verification.json",
-                           {"format": VERIFICATION_FORMAT, "entries": verification["entries"]})
+                           {"format": VERIFICATION_FORMAT,
+                            "entries": _sealed(verification["entries"])})
     run.timings["verification_s"] = time.perf_counter() - t0
     return verification
 
@@ -939,20 +947,73 @@ def _verification_key(metric, model, settings) -> str:
 
 
 def _saved_verifications(folders, warn) -> dict:
-    """Entries of ``verification.json`` in the given report folders (unreadable: skipped)."""
-    entries = {}
+    """Entries of ``verification.json`` in the given report folders (unreadable: skipped).
+
+    A file of another format, or an entry that is not what the report needs
+    (:func:`_check_entry`: its fields and their types, each domain's sound bound
+    at most its sampled worst rate, and the SHA-256 sealed with it), is skipped
+    with one warning and verified again. Each file is read once.
+    """
+    entries, seen = {}, set()
     for folder in folders:
-        path = None if folder is None else Path(folder) / "verification.json"
-        if path is None or not path.is_file():
+        path = None if folder is None else Path(os.path.abspath(folder)) / "verification.json"
+        if path is None or path in seen or not path.is_file():
             continue
+        seen.add(path)
         try:
             data = storage.read_json(path)
-            if data.get("format") == VERIFICATION_FORMAT and isinstance(data.get("entries"),
-                                                                         dict):
-                entries.update(data["entries"])
+            if data.get("format") != VERIFICATION_FORMAT:
+                raise CacheError(f"{path} has format {data.get('format')!r}, not "
+                                 f"{VERIFICATION_FORMAT}")
+            storage.check_fields(data, {"entries": dict}, str(path))
         except CacheError as exc:
             warn(f"{exc}; not reused")
+            continue
+        for key, block in data["entries"].items():
+            try:
+                entries[key] = _check_entry(block, f"{path}: entry {key[:16]}…")
+            except CacheError as exc:
+                warn(f"{exc}; not reused")
     return entries
+
+
+# what the report reads from a saved verification entry and from each of its domains
+_ENTRY_KEYS = {"verified_beta": float, "falsified_worst": float,
+               "verified_beta_relaxed": float, "falsified_worst_relaxed": float,
+               "nominal": dict, "robust": (dict, type(None)), "falsified_point": dict,
+               "boxes": int, "consistent": bool}
+_DOMAIN_KEYS = {"verified_beta": float, "falsified_worst": float, "gap": float, "boxes": int,
+                "seconds": float, "stopped": str, "proved": (bool, type(None))}
+
+
+def _entry_digest(block: dict) -> str:
+    """SHA-256 of an entry's canonical JSON text (its own ``sha256`` left out)."""
+    text = storage.json_text({k: v for k, v in block.items() if k != "sha256"}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _sealed(entries: dict) -> dict:
+    """The entries with the SHA-256 of each (checked when they are read again)."""
+    return {key: dict(block, sha256=_entry_digest(block)) for key, block in entries.items()}
+
+
+def _check_entry(block, where: str) -> dict:
+    """A saved verification entry without its seal; CacheError unless it is sound to reuse."""
+    storage.check_fields(block, _ENTRY_KEYS, where)
+    if "sha256" in block and block["sha256"] != _entry_digest(block):
+        raise CacheError(f"{where} does not match the SHA-256 sealed with it (edited or corrupt)")
+    pairs = [("nominal", "verified_beta", "falsified_worst")]
+    if block["robust"] is not None:
+        pairs.append(("robust", "verified_beta_relaxed", "falsified_worst_relaxed"))
+    for name, bound, worst in pairs:
+        d = block[name]
+        storage.check_fields(d, _DOMAIN_KEYS, f"{where}: {name}")
+        if d["verified_beta"] != block[bound] or d["falsified_worst"] != block[worst]:
+            raise CacheError(f"{where}: {bound!r} or {worst!r} differs from its {name} domain's")
+        if not d["verified_beta"] <= d["falsified_worst"]:  # NaN fails too
+            raise CacheError(f"{where}: the {name} bound {d['verified_beta']} is above the "
+                             f"worst rate found there, {d['falsified_worst']}: not a sound bound")
+    return {k: v for k, v in block.items() if k != "sha256"}
 
 
 def grid_starts(cert, robust) -> tuple:

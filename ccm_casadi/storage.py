@@ -39,7 +39,7 @@ from .errors import CacheError, CcmError
 
 __all__ = ["OutputError", "REPORT_MARKER", "MARKER_SCHEMA", "SUMMARY_KEYS", "write_bytes",
            "write_text", "write_json", "json_text", "write_npz", "read_json", "read_npz",
-           "weights_digest", "check_output", "is_report_folder", "make_temporary",
+           "weights_digest", "check_fields", "check_output", "is_report_folder", "make_temporary",
            "write_report_marker", "install_report", "remove_report_folder",
            "remove_stale_temporaries", "OutputLock", "lock_path"]
 
@@ -115,7 +115,7 @@ def write_json(path, obj, indent: int | None = 1) -> None:
     write_text(path, json_text(obj, indent))
 
 
-def json_text(obj, indent: int | None = None) -> str:
+def json_text(obj, indent: int | None = None, sort_keys: bool = False) -> str:
     """``obj`` as JSON text, numpy scalars and arrays converted to plain values.
 
     Parameters
@@ -124,12 +124,14 @@ def json_text(obj, indent: int | None = None) -> str:
         The data.
     indent : int or None
         Indentation of the JSON text.
+    sort_keys : bool
+        Write every table's keys in sorted order (a canonical text, e.g. to hash).
 
     Returns
     -------
     str
     """
-    return json.dumps(obj, indent=indent, default=_json_default)
+    return json.dumps(obj, indent=indent, default=_json_default, sort_keys=sort_keys)
 
 
 def write_npz(path, **arrays) -> None:
@@ -229,6 +231,41 @@ def read_json(path, kind: type = dict):
         raise CacheError(f"{path} holds a JSON {type(value).__name__}, expected a "
                          f"{kind.__name__}")
     return value
+
+
+def check_fields(table, fields: dict, where: str) -> None:
+    """Raise :class:`CacheError` unless ``table`` is a dict with ``fields`` of their types.
+
+    Parameters
+    ----------
+    table : object
+        A value read from a file.
+    fields : dict
+        Key -> type or tuple of types (``int`` never accepts a bool, ``float``
+        accepts an int; ``type(None)`` allows null). Other keys are not checked.
+    where : str
+        What ``table`` is, for the message (e.g. ``"FILE: rounds[2]"``).
+
+    Raises
+    ------
+    CacheError
+        If ``table`` is not a dict, lacks a key or holds a value of another type.
+    """
+    if not isinstance(table, dict):
+        raise CacheError(f"{where} is a {type(table).__name__}, not a table")
+    for key, kind in fields.items():
+        if key not in table:
+            raise CacheError(f"{where} has no {key!r}")
+        if not _of_kind(table[key], kind if isinstance(kind, tuple) else (kind,)):
+            raise CacheError(f"{where}: {key!r} is a {type(table[key]).__name__}")
+
+
+def _of_kind(value, kinds: tuple) -> bool:
+    if isinstance(value, bool):
+        return bool in kinds
+    if isinstance(value, int) and float in kinds:
+        return True
+    return isinstance(value, kinds)
 
 
 def read_npz(path, required: dict | None = None) -> dict:
