@@ -206,6 +206,11 @@ _SCHEMA = {
 _OPTIONAL_SECTIONS = {"reference", "noise", "training", "verification", "report"}
 #: ``[training]`` keys for which 0 is allowed (0 switches the term off).
 _MAY_BE_ZERO = {"diagonal_floor", "beta_margin", "verifier_boxes", "weight_decay"}
+#: Largest ``simulation.steps`` (longer runs are better split into scenarios).
+MAX_STEPS = 1_000_000
+#: Largest number of points any ``[training]`` grid may have (10⁷ points of a grid, each
+#: with its Jacobians, take gigabytes).
+MAX_GRID_POINTS = 10_000_000
 
 
 def _fail(path, key, expected, got=None):
@@ -408,11 +413,10 @@ def _scenario_points(path, v, model):
 def _scenario_numbers(path, v, model) -> dict:
     """Steps, horizon, rates, weights, noise, ``[training]``, ``[verification]``, ``m_floor``."""
     steps = v["simulation.steps"]
-    if steps < 1:
-        _fail(path, "simulation.steps", "a positive integer", steps)
+    if not 1 <= steps <= MAX_STEPS:
+        _fail(path, "simulation.steps", f"an integer from 1 to {MAX_STEPS}", steps)
+    _check_steps(path, v, steps)
     horizon = v["estimator.horizon"]
-    if horizon < 1:
-        _fail(path, "estimator.horizon", "a positive integer", horizon)
     beta, beta_l = v["design.beta"], v["design.beta_relaxed"]
     if not 0 < beta < 1:
         _fail(path, "design.beta", "a number in (0, 1)", beta)
@@ -433,6 +437,7 @@ def _scenario_numbers(path, v, model) -> dict:
             _fail(path, f"training.{k}", "a number ≥ 0", val)
         elif k not in _MAY_BE_ZERO and val <= 0:
             _fail(path, f"training.{k}", "a positive number", val)
+    _check_grid_sizes(path, training, model)
     verification = {k.split(".", 1)[1]: val for k, val in v.items()
                     if k.startswith("verification.")}
     for k, val in verification.items():
@@ -447,6 +452,48 @@ def _scenario_numbers(path, v, model) -> dict:
     return {"steps": steps, "horizon": horizon, "beta": beta, "beta_l": beta_l,
             "weights": weights, "noise": noise, "training": training,
             "verification": verification, "m_floor": m_floor}
+
+
+def _check_steps(path, v, steps) -> None:
+    """The horizon, the estimator's start, the paper steps and the setpoints fit ``steps``."""
+    horizon = v["estimator.horizon"]
+    if not 1 <= horizon <= steps:
+        _fail(path, "estimator.horizon", f"an integer from 1 to simulation.steps = {steps}",
+              horizon)
+    start = v["estimator.start_step"]
+    if start is not None and start >= steps:
+        _fail(path, "estimator.start_step", f"a step below simulation.steps = {steps} (or false "
+              "to switch the estimator off)", start)
+    paper = v.get("simulation.paper_steps")
+    if paper is not None and not 1 <= paper <= steps:
+        _fail(path, "simulation.paper_steps", f"an integer from 1 to simulation.steps = {steps}",
+              paper)
+    for i, sp in enumerate(v["simulation.setpoints"]):
+        if sp.step >= steps:
+            _fail(path, f"simulation.setpoints[{i}].step",
+                  f"a step below simulation.steps = {steps}", sp.step)
+
+
+# the [training] grids: their counts, with the exponent of each (n, m, l: the model's sizes)
+_GRIDS = {"initial grid points": (("x_count", "n"), ("u_count", "m"), ("r_count", "l")),
+          "robust pairs": (("robust_x_count", "n"), ("robust_r_count", "2l")),
+          "robust lattice states": (("robust_check_x_count", "n"),),
+          "random check points": (("check_points", "1"),)}
+
+
+def _check_grid_sizes(path, training, model) -> None:
+    """Refuse ``[training]`` counts whose grids would not fit in memory (before any work).
+
+    A count left out is taken as 1 here (its default is set from the model, small).
+    """
+    power = {"n": model.n, "m": model.m, "l": model.l, "2l": 2 * model.l, "1": 1}
+    for grid, counts in _GRIDS.items():
+        size = math.prod(training.get(k, 1) ** power[e] for k, e in counts)
+        given = [k for k, _ in counts if k in training]
+        if size > MAX_GRID_POINTS:
+            formula = " × ".join(f"{k}^{e}" if e != "1" else k for k, e in counts)
+            _fail(path, f"training.{given[0]}", f"counts giving at most {MAX_GRID_POINTS} "
+                  f"{grid} ({formula} = {size:.3g} here)", training[given[0]])
 
 
 def _check_setpoints_feasible(path, v, model, order, setpoints, weights) -> None:

@@ -168,6 +168,24 @@ CASES = {
     "screen switch that is not a boolean": (
         "hidden_layers = [15, 15, 15]\n", "hidden_layers = [15, 15, 15]\n[training]\n"
         "screen_check = 0\n", "training.screen_check"),
+    # found by a user-facing review: accepted, then a traceback or a wrong report
+    "setpoint after the last step": ("{ step = 6, x = [0.940, 0.3] }",
+                                     "{ step = 500, x = [0.940, 0.3] }",
+                                     "simulation.setpoints[1].step"),
+    "steps beyond the limit": ("steps = 80", "steps = 10000000000", "simulation.steps"),
+    "estimator starting after the last step": ("start_step = 2", "start_step = 999",
+                                               "estimator.start_step"),
+    "horizon longer than the run": ("horizon = 10", "horizon = 5000", "estimator.horizon"),
+    "negative paper steps": ("steps = 80\n", "steps = 80\npaper_steps = -3\n",
+                             "simulation.paper_steps"),
+    "paper steps beyond the run": ("steps = 80\n", "steps = 80\npaper_steps = 500\n",
+                                   "simulation.paper_steps"),
+    "a training grid that cannot fit in memory": (
+        "hidden_layers = [15, 15, 15]\n", "hidden_layers = [15, 15, 15]\n[training]\n"
+        "x_count = 100000\n", "training.x_count"),
+    "a robust grid that cannot fit in memory": (
+        "hidden_layers = [15, 15, 15]\n", "hidden_layers = [15, 15, 15]\n[training]\n"
+        "robust_r_count = 100\n", "training.robust_r_count"),
     "noise realisations without noise": (
         "hidden_layers = [15, 15, 15]\n", "hidden_layers = [15, 15, 15]\n[noise]\n"
         "measurement_std = [0.0, 0.0]\nrealisations = 3\n", "noise.realisations"),
