@@ -1212,6 +1212,7 @@ def main(argv=None) -> int:
     parser.add_argument("--quiet", action="store_true", help="print only errors")
     args = parser.parse_args(argv)
     out = None
+    started = time.time()
     _SIGNALLED.clear()
     handlers = {}
     if threading.current_thread() is threading.main_thread():
@@ -1233,10 +1234,11 @@ def main(argv=None) -> int:
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:   # training's own handler records which signal it was
-        return _interrupted(out, list(_SIGNALLED) or [getattr(exc, "signum", signal.SIGINT)])
+        return _interrupted(out, list(_SIGNALLED) or [getattr(exc, "signum", signal.SIGINT)],
+                            started)
     except Exception:
         if _SIGNALLED:  # a solver turned the interrupt into its own error
-            return _interrupted(out, list(_SIGNALLED))
+            return _interrupted(out, list(_SIGNALLED), started)
         raise
     finally:
         for s, handler in handlers.items():
@@ -1251,13 +1253,20 @@ def main(argv=None) -> int:
     return 0
 
 
-def _interrupted(out, signals) -> int:
-    """One line on stderr after SIGINT or SIGTERM; the exit status."""
+def _interrupted(out, signals, started: float = math.inf) -> int:
+    """One line on stderr after SIGINT or SIGTERM; the exit status.
+
+    A signal that arrives once the report folder is in place (its marker
+    written since ``started``) says so: the folder is complete.
+    """
     if threading.current_thread() is threading.main_thread():
         for s in (signal.SIGINT, signal.SIGTERM):  # a second Ctrl-C must not cut the line
             signal.signal(s, signal.SIG_IGN)
     signum = signals[0] if signals else signal.SIGINT
     what = "interrupted" if signum == signal.SIGINT else "terminated"
+    if out is not None and storage.written_since(out, started):
+        print(f"{what} after the report was written: {out}/ is complete", file=sys.stderr)
+        return 128 + int(signum)
     line = f"{what}: nothing written" + (f" to {out}" if out is not None else "")
     if out is not None:
         ck = _checkpoint_path(Path(os.path.abspath(out)))

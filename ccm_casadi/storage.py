@@ -40,7 +40,7 @@ from .errors import CacheError, CcmError
 __all__ = ["OutputError", "REPORT_MARKER", "MARKER_SCHEMA", "SUMMARY_KEYS", "write_bytes",
            "write_text", "write_json", "json_text", "write_npz", "read_json", "read_npz",
            "weights_digest", "check_fields", "check_output", "is_report_folder", "make_temporary",
-           "write_report_marker", "install_report", "remove_report_folder",
+           "write_report_marker", "written_since", "install_report", "remove_report_folder",
            "remove_stale_temporaries", "OutputLock", "lock_path"]
 
 #: Name of the marker file in every folder the package writes.
@@ -350,6 +350,25 @@ def _marker(folder: Path):
     if m.get("package") != _PACKAGE or not isinstance(m.get("schema"), int):
         return None
     return m
+
+
+def written_since(folder, since: float) -> bool:
+    """Whether ``folder`` is a report folder whose marker was written at ``since`` or later.
+
+    Parameters
+    ----------
+    folder : str or Path
+        A folder.
+    since : float
+        A ``time.time()``.
+
+    Returns
+    -------
+    bool
+    """
+    marker = _marker(Path(folder))
+    written = None if marker is None else marker.get("written")
+    return isinstance(written, (int, float)) and written >= since
 
 
 def _legacy_summary(folder: Path) -> bool:

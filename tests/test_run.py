@@ -419,6 +419,24 @@ def test_a_checkpoint_of_another_design_is_replaced(trained, tmp_path, capsys):
     assert _hidden(tmp_path) == []
 
 
+@pytest.mark.parametrize("installed", [True, False])
+def test_ctrl_c_says_whether_the_report_was_written(trained, tmp_path, monkeypatch, capsys,
+                                                     installed):
+    """Found by a review: a Ctrl-C once the report was in place said "nothing written"."""
+    path, out = _copy(trained, tmp_path)
+
+    def interrupted_run(scenario, out, **kwargs):
+        if installed:   # the signal came in the last moments, after the folder was moved in
+            storage.write_report_marker(out, "test")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(run_module, "run_scenario", interrupted_run)
+    assert main([str(path), "--out", str(out), *FLAGS]) == 130
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert ("is complete" in err) == installed and ("nothing written" in err) != installed
+
+
 def test_checkpoint_holds_the_whole_training_state(trained, tmp_path, monkeypatch):
     path, _ = _copy(trained, tmp_path, out=False)
     key, network = _pair_args(trained)
