@@ -14,7 +14,7 @@ import os
 
 import numpy as np
 
-__all__ = ["dask_client", "share", "map_chunks", "WORKER_MALLOC"]
+__all__ = ["dask_client", "share", "map_chunks", "dask_setup", "WORKER_MALLOC"]
 
 # glibc's allocator in the local cluster's workers. Dask's default sets only
 # MALLOC_TRIM_THRESHOLD_ = 64 KiB, and setting it switches glibc's adaptive mmap
@@ -56,11 +56,34 @@ def dask_client(scheduler: str | None = None, workers: int | None = None):
 
     n = workers or os.cpu_count() or 1
     environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}), **WORKER_MALLOC)
-    with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+    preload = [*dask.config.get("distributed.worker.preload", []), __name__]  # dask_setup
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": environ,
+                          "distributed.worker.preload": preload}):
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                dashboard_address=":0", silence_logs=40)
     with cluster, Client(cluster) as client:
         yield client
+
+
+def dask_setup(worker) -> None:
+    """Preload of the local cluster's workers: they ignore SIGINT.
+
+    A Ctrl-C at the terminal goes to the whole process group; each worker then
+    printed its own ``KeyboardInterrupt`` traceback (dozens of lines) before
+    the run's one line. The run's process handles the signal and closes the
+    cluster, which stops the workers. Dask calls this in the worker's main
+    thread when it starts.
+
+    Parameters
+    ----------
+    worker : dask.distributed.Worker
+        The starting worker (unused).
+    """
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def share(obj, client=None):

@@ -1,6 +1,8 @@
 """The Dask engine: fixed chunks, and the local cluster's workers' allocator settings."""
 
 import os
+import signal
+import time
 
 import numpy as np
 
@@ -22,9 +24,15 @@ def _environ():
     return {k: os.environ.get(k) for k in WORKER_MALLOC}
 
 
-def test_local_workers_keep_large_arrays_on_the_heap():
+def test_local_workers_keep_large_arrays_on_the_heap_and_ignore_sigint():
+    """A terminal's Ctrl-C reaches every process of its group: a worker must not die of it
+    (each printed a KeyboardInterrupt traceback); the run's own process handles it."""
     with dask_client(workers=1) as client:
         seen = list(client.run(_environ).values())
+        pid = next(iter(client.run(os.getpid).values()))
+        os.kill(pid, signal.SIGINT)
+        time.sleep(1.0)
+        assert list(client.run(os.getpid).values()) == [pid]   # the same worker, alive
         lo = np.arange(10.0).reshape(5, 2)
         out = map_chunks(_rows, 1.0, lo, lo + 1, chunk=2, client=client)
     assert seen == [{k: str(v) for k, v in WORKER_MALLOC.items()}]
