@@ -177,7 +177,7 @@ def _load_pair(folder: Path, key: str, network: MetricNetwork):
     if saved != key:
         raise _ForeignPair(
             f"{path} holds a metric trained for another problem or design (its key "
-            f"{saved[:12]}… ≠ this design's key {key[:12]}…); rerun with --retrain to replace it")
+            f"{saved} ≠ this design's key {key}); rerun with --retrain to replace it")
     weights = z["weights"]
     if weights.shape != (network.n_weights,):
         raise CacheError(f"{path} holds {weights.size} weights (shape {weights.shape}) but the "

@@ -594,7 +594,7 @@ def install_report(tmp, out, warn=None) -> None:
 
     The previous report is first renamed aside (so ``out`` is never missing
     its files and a user's file is never removed), checked again, then
-    removed file by file.
+    removed file by file. The new folder takes the previous one's permissions.
 
     Parameters
     ----------
@@ -616,6 +616,7 @@ def install_report(tmp, out, warn=None) -> None:
         os.replace(tmp, out)
         return
     check_output(out)
+    os.chmod(tmp, stat.S_IMODE(os.stat(out).st_mode))  # the folder keeps its permissions
     old = out.parent / f".{out.name}.tmp-old-{secrets.token_hex(4)}"
     os.rename(out, old)
     try:

@@ -162,8 +162,10 @@ def test_install_report_replaces_only_package_files(tmp_path):
     assert tmp.stat().st_mode & 0o777 == 0o777 & ~_umask()
     (tmp / "report.md").write_text("new\n")
     storage.write_report_marker(tmp, "0")
+    out.chmod(0o750)   # the user's choice of permissions is kept (found by a review)
     storage.install_report(tmp, out)
     assert (out / "report.md").read_text() == "new\n" and not tmp.exists()
+    assert out.stat().st_mode & 0o777 == 0o750
     assert not (out / "c").exists()
     assert [p.name for p in tmp_path.iterdir()] == ["out"]
     # a report folder a user has put a file into since is not replaced
