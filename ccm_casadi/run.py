@@ -446,6 +446,22 @@ def _on_signal(signum, frame):
     raise KeyboardInterrupt
 
 
+def _signal_in_finaliser_hook(previous):
+    """``sys.unraisablehook`` that drops the KeyboardInterrupt of a signal in a finaliser.
+
+    A signal that lands while Python runs a finaliser or a weak reference's
+    callback raises there, where the exception cannot propagate: Python prints
+    it as "Exception ignored in …" with a traceback. The signal is recorded in
+    ``_SIGNALLED`` and the run stops at its next check, so the print is noise.
+    Anything else goes to ``previous``.
+    """
+    def hook(unraisable):
+        if isinstance(unraisable.exc_value, KeyboardInterrupt) and _SIGNALLED:
+            return
+        previous(unraisable)
+    return hook
+
+
 def _raise_if_signalled():
     """Stop if a signal arrived whose KeyboardInterrupt something swallowed."""
     if _SIGNALLED:
@@ -1214,9 +1230,10 @@ def main(argv=None) -> int:
     out = None
     started = time.time()
     _SIGNALLED.clear()
-    handlers = {}
+    handlers, unraisable = {}, sys.unraisablehook
     if threading.current_thread() is threading.main_thread():
         handlers = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        sys.unraisablehook = _signal_in_finaliser_hook(unraisable)
     try:
         path = resolve_scenario(args.scenario)
         out = Path(args.out) if args.out else Path("reports") / path.stem
@@ -1243,6 +1260,7 @@ def main(argv=None) -> int:
     finally:
         for s, handler in handlers.items():
             signal.signal(s, handler)
+        sys.unraisablehook = unraisable
         _SIGNALLED.clear()
     if not args.quiet:
         vb = (summary.get("certificate") or {}).get("verified_beta")

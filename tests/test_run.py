@@ -437,6 +437,28 @@ def test_ctrl_c_says_whether_the_report_was_written(trained, tmp_path, monkeypat
     assert ("is complete" in err) == installed and ("nothing written" in err) != installed
 
 
+def test_a_signal_inside_a_finaliser_prints_no_traceback(trained, tmp_path, monkeypatch,
+                                                        capsys):
+    """Found by a review: once in six Ctrl-Cs, "Exception ignored in: <function WeakSet…>"
+    and a traceback came before the run's line (the signal landed in a weakref callback)."""
+    path, out = _copy(trained, tmp_path)
+    seen = []
+    monkeypatch.setattr(sys, "unraisablehook", seen.append)
+
+    class Finalised:
+        def __del__(self):
+            run_module._on_signal(signal.SIGINT, None)   # the signal arrives here
+
+    def interrupted_run(scenario, out, **kwargs):
+        Finalised()   # collected at once: its KeyboardInterrupt cannot propagate
+        run_module._raise_if_signalled()
+
+    monkeypatch.setattr(run_module, "run_scenario", interrupted_run)
+    assert main([str(path), "--out", str(out), *FLAGS]) == 130
+    assert seen == [] and len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert sys.unraisablehook == seen.append   # restored
+
+
 def test_checkpoint_holds_the_whole_training_state(trained, tmp_path, monkeypatch):
     path, _ = _copy(trained, tmp_path, out=False)
     key, network = _pair_args(trained)
