@@ -285,6 +285,47 @@ def test_command_line_with_scenario(metric, tmp_path, monkeypatch, capsys):
     assert main(["no_such_scenario", "--out", str(out)]) == 2
 
 
+def test_command_line_never_overwrites_a_users_file(metric, tmp_path, capsys):
+    """Found by a review: a user's Makefile in --out was replaced, an existing file as --out
+    gave a traceback, and a failed export left the header of one export with the source of
+    another."""
+    metric_file = tmp_path / "metric.casadi"
+    metric.save(str(metric_file))
+    args = [str(PAPER), "--metric", str(metric_file), "--out"]
+    mine = tmp_path / "project"
+    mine.mkdir()
+    (mine / "Makefile").write_text("my makefile\n")
+    afile = tmp_path / "afile"
+    afile.write_text("mine\n")
+    for out in (mine, afile, afile / "sub"):
+        capsys.readouterr()
+        assert main([*args, str(out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and err.startswith("error: --out"), err
+    assert (mine / "Makefile").read_text() == "my makefile\n" and afile.read_text() == "mine\n"
+    assert sorted(p.name for p in mine.iterdir()) == ["Makefile"]
+    # a previous export is replaced as a whole, and nothing is left beside it
+    out = tmp_path / "c"
+    assert main([*args, str(out)]) == 0
+    assert main([*args, str(out), "--degree", "5", "--nodes", "6"]) == 0
+    assert "a degree-5 Chebyshev" in (out / "ccm_controller.h").read_text()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "c", "metric.casadi",
+                                                          "project"]
+
+
+@pytest.mark.parametrize("option", [["--max-newton-steps", "99999999999999999999"],
+                                    ["--degree", "1000", "--nodes", "1000"]])
+def test_command_line_refuses_settings_the_c_kernel_cannot_run(metric, tmp_path, capsys,
+                                                               option):
+    """Found by a review: a Newton cap beyond a C int never ended the loop, and a degree of
+    1 000 wrote a kernel that overflowed the stack at its first call."""
+    metric_file = tmp_path / "metric.casadi"
+    metric.save(str(metric_file))
+    out = tmp_path / "c"
+    assert main([str(PAPER), "--metric", str(metric_file), "--out", str(out), *option]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1 and not out.exists()
+
+
 def _outside_boxes(model, row):
     """Whether x, x_ref (state box) or r_hat (parameter box) of an input row leaves its box."""
     n, m = model.n, model.m

@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import os
+import shutil
 import sys
 from pathlib import Path
 
 import casadi as ca
 
+from .. import __version__, storage
 from ..curves import GeodesicSettings
 from ..errors import CacheError, CcmError, ScenarioError
 from ..model import Model, load_model
-from .settings import ExportSettings
+from .settings import ExportedController, ExportSettings
 from .sources import _check_metric, export_controller
 
 __all__ = ["main", "load_metric"]
@@ -64,7 +67,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("scenario", nargs="?", default=None,
                         help="a scenario name (problems/NAME.toml) or a .toml path; gives the "
                              "plant and the default metric reports/NAME/metric.casadi")
-    parser.add_argument("--out", required=True, help="output folder (created if missing)")
+    parser.add_argument("--out", required=True,
+                        help="output folder: created, or replaced when it is empty or holds "
+                             "only a previous export (any other folder is refused)")
     parser.add_argument("--metric", default=None,
                         help="metric (x, r) -> (M, K) saved with casadi.Function.save "
                              "(default with a scenario: reports/NAME/metric.casadi; "
@@ -122,6 +127,30 @@ def _plant_and_metric(args) -> tuple[Model, Path]:
     return scenario.model, metric_path
 
 
+def _export_into(out: Path, model, metric, settings) -> ExportedController:
+    """Write the controller into a new folder beside ``out``, then move it into place.
+
+    As a run's report folder (:mod:`ccm_casadi.storage`): ``out`` is replaced
+    only when it is empty or a folder the package wrote that holds nothing
+    else (checked by :func:`~ccm_casadi.storage.check_output` before any work),
+    and a failure leaves it as it was, never half of one export and half of
+    another.
+    """
+    out = Path(os.path.abspath(out))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = storage.make_temporary(out)
+    try:
+        export_controller(model, metric, settings, tmp)
+        storage.write_report_marker(tmp, __version__)
+        storage.install_report(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return ExportedController(directory=out, source=out / "ccm_controller.c",
+                              header=out / "ccm_controller.h",
+                              example=out / "example_main.c", makefile=out / "Makefile")
+
+
 def main(argv=None) -> int:
     """Command line: ``python -m ccm_casadi.codegen SCENARIO --out DIR``.
 
@@ -144,6 +173,7 @@ def main(argv=None) -> int:
     """
     args = _parser().parse_args(argv)
     try:
+        storage.check_output(args.out)  # before any work: never overwrite a user's file
         model, metric_path = _plant_and_metric(args)
         metric = load_metric(metric_path, model)
         settings = ExportSettings(
@@ -151,9 +181,12 @@ def main(argv=None) -> int:
                                       quadrature=args.quadrature),
             max_newton_steps=args.max_newton_steps, fast_tanh=not args.libm_tanh,
             check_boxes=not args.no_box_check)
-        paths = export_controller(model, metric, settings, args.out)
+        paths = _export_into(Path(args.out), model, metric, settings)
     except (CcmError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # e.g. a read-only file system, found only when writing
+        print(f"error: --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
         return 2
     print(f"wrote {paths.source}, {paths.header}, {paths.example}, {paths.makefile}")
     return 0

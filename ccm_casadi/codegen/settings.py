@@ -75,17 +75,28 @@ class ExportSettings:
     check_boxes: bool = True
 
     def __post_init__(self):
-        if int(self.max_newton_steps) != self.max_newton_steps or self.max_newton_steps < 1:
-            raise ValueError(f"max_newton_steps must be a positive integer, "
-                             f"got {self.max_newton_steps}")
+        if (int(self.max_newton_steps) != self.max_newton_steps
+                or not 1 <= self.max_newton_steps <= MAX_NEWTON_STEPS):
+            raise ValueError(f"max_newton_steps must be an integer from 1 to "
+                             f"{MAX_NEWTON_STEPS}, got {self.max_newton_steps}")
         if not (self.solution_tol > 0 and self.chord_tol >= 0 and self.grad_tol >= 0):
             raise ValueError("solution_tol must be positive, chord_tol and grad_tol "
                              "non-negative")
-        if int(self.max_backtracks) != self.max_backtracks or self.max_backtracks < 0:
-            raise ValueError(f"max_backtracks must be a non-negative integer, "
-                             f"got {self.max_backtracks}")
+        if (int(self.max_backtracks) != self.max_backtracks
+                or not 0 <= self.max_backtracks <= MAX_NEWTON_STEPS):
+            raise ValueError(f"max_backtracks must be an integer from 0 to "
+                             f"{MAX_NEWTON_STEPS}, got {self.max_backtracks}")
         if not (0 < self.armijo < 0.5):
             raise ValueError(f"armijo must lie in (0, 0.5), got {self.armijo}")
+
+
+#: Largest ``max_newton_steps`` and ``max_backtracks``: a C ``int`` counts them, and a
+#: larger cap would never end a geodesic in real time.
+MAX_NEWTON_STEPS = 10_000
+#: Largest number of the geodesic's unknowns ``n (degree − 1)`` the C kernel takes: it keeps
+#: two ``nz × nz`` matrices of doubles on the stack (256 KiB at 128; a degree of 1 000 on a
+#: two-state plant overflowed the stack at its first call).
+MAX_UNKNOWNS = 128
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,7 @@ import numpy as np
 from ..curves import GeodesicSettings, curve_basis, quadrature_rule
 from ..model import Model
 from .kernels import node_kernels, work_sizes
-from .settings import ExportedController, ExportSettings, as_export_settings
+from .settings import MAX_UNKNOWNS, ExportedController, ExportSettings, as_export_settings
 
 __all__ = ["generate_sources", "export_controller", "fill_template", "FILE_NAMES"]
 
@@ -166,12 +166,18 @@ def generate_sources(model: Model, metric: ca.Function,
     Raises
     ------
     ValueError
-        If the metric's signature does not match the model, or a constant to
-        write is not finite.
+        If the metric's signature does not match the model, a constant to
+        write is not finite, or the geodesic has more than
+        :data:`~ccm_casadi.codegen.settings.MAX_UNKNOWNS` unknowns.
     """
     settings = as_export_settings(settings)
     _check_metric(model, metric)
     nz = model.n * (settings.geodesic.degree - 1)
+    if nz > MAX_UNKNOWNS:
+        raise ValueError(f"the geodesic of degree {settings.geodesic.degree} has {nz} unknowns "
+                         f"on this {model.n}-state plant; the C kernel takes at most "
+                         f"{MAX_UNKNOWNS} (two {nz} × {nz} matrices on the stack): lower "
+                         "--degree")
     if metric.is_a("MXFunction"):
         metric = metric.expand()
     funs, kernel_code = node_kernels(metric, model.n, model.l)
