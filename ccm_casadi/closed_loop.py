@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import ConfigError
 from .mhe import HeldEstimate, MheSettings, MovingHorizonEstimator
 from .model import Model
 from .reference import ReferenceGenerator
@@ -276,7 +277,14 @@ def simulate(model: Model, controller, estimator, reference, x0, setpoints, true
     Returns
     -------
     ClosedLoopResult
+
+    Raises
+    ------
+    ConfigError
+        If ``steps`` or ``estimator_start`` is not a valid step count, or a
+        vector argument has the wrong size or a non-finite entry.
     """
+    _check_run(model, x0, true_parameter, steps, initial_estimate, estimator_start, noise_std)
     n, K = model.n, int(steps)
     estimator = HeldEstimate(model) if estimator is None else estimator
     parts = (_verb(controller, "controller", "control"),
@@ -304,6 +312,33 @@ def simulate(model: Model, controller, estimator, reference, x0, setpoints, true
     log.y[K] = log.x[K] + noise * rng.standard_normal(n)
     held = isinstance(estimator, HeldEstimate) or estimator_start is None
     return log.result(r_true, estimator_on=not held)
+
+
+def _integer(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def _check_run(model, x0, true_parameter, steps, initial_estimate, estimator_start,
+               noise_std) -> None:
+    """:func:`simulate`'s arguments, each named when it is wrong (nothing is broadcast)."""
+    if not (_integer(steps) and steps >= 1):
+        raise ConfigError(f"steps must be an integer ≥ 1, got {steps!r}")
+    if estimator_start is not None and not (_integer(estimator_start) and estimator_start >= 0):
+        raise ConfigError(f"estimator_start must be an integer ≥ 0 or None, got "
+                          f"{estimator_start!r}")
+    vectors = [("x0", x0, model.n), ("true_parameter", true_parameter, model.l),
+               ("initial_estimate", initial_estimate, model.l), ("noise_std", noise_std, model.n)]
+    for name, value, size in vectors:
+        if value is None and name in ("initial_estimate", "noise_std"):
+            continue
+        try:
+            v = np.asarray(value, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{name} must be {size} numbers, got {value!r}") from None
+        if v.shape != (size,) or not np.all(np.isfinite(v)):
+            raise ConfigError(f"{name} must be {size} finite numbers, got {v.tolist()}")
+        if name == "noise_std" and np.any(v < 0):
+            raise ConfigError(f"noise_std must be non-negative, got {v.tolist()}")
 
 
 def _step(model, parts, log, k, r_hat, last_ref, x_sp, run_estimator):

@@ -577,7 +577,9 @@ class HeldEstimate:
         Returns
         -------
         EstimateResult
-            ``previous_estimate``, ``success=True``, status ``"held"``.
+            ``previous_estimate``, ``success=True``, status ``"held"``; a
+            non-finite estimate is held with ``success=False``, status
+            ``"non-finite estimate"``.
 
         Raises
         ------
@@ -588,8 +590,10 @@ class HeldEstimate:
         if self.model is not None and prev.shape != (self.model.l,):
             raise ModelError(f"previous estimate has {prev.size} entries, expected "
                              f"{self.model.l}")
-        return EstimateResult(prev, True, 0, 0.0, "held", float("nan"), 0,
-                              SolverStats("none", True, "held", 0, 0.0))
+        ok = bool(np.all(np.isfinite(prev)))
+        status = "held" if ok else "non-finite estimate"
+        return EstimateResult(prev, ok, 0, 0.0, status, float("nan"), 0,
+                              SolverStats("none", ok, status, 0, 0.0))
 
 
 def cramer_rao_bound(model: Model, x_first, inputs, parameter, measurement_std) -> np.ndarray:

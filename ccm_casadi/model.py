@@ -278,8 +278,13 @@ def load_model(path) -> Model:
         The model, with ``source_hash`` set to the SHA-256 of the file.
     """
     path = Path(path)
+    if path.is_dir():
+        raise ModelError(f"model file {path} is a folder, not a Python file")
     if not path.is_file():
         raise ModelError(f"model file {path} does not exist")
+    if path.suffix != ".py":
+        raise ModelError(f"model file {path} is not a Python file (a .py file defining "
+                         "`model = Model(...)`)")
     spec = importlib.util.spec_from_file_location(f"ccm_problem_{path.stem}", path)
     module = importlib.util.module_from_spec(spec)
     try:

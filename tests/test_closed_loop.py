@@ -12,10 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ccm_casadi.closed_loop import simulate_scenario
+from ccm_casadi.closed_loop import simulate, simulate_scenario
 from ccm_casadi.common_metric import CommonMetricSettings, common_metric, state_line
+from ccm_casadi.errors import ConfigError
 from ccm_casadi.geodesic import GeodesicController, GeodesicSettings
-from ccm_casadi.mhe import MheSettings
+from ccm_casadi.mhe import HeldEstimate, MheSettings
 from ccm_casadi.reference import ReferenceGenerator, ReferenceResult
 from ccm_casadi.scenario import load_scenario
 
@@ -232,3 +233,26 @@ def test_wrong_estimate_stays_within_the_lemma1_bound(scenario, controller, cons
     assert np.all(result.distance <= bound * (1 + 1e-9) + 1e-12)
     # the offset is real, so the bound is not trivially met by a vanishing distance
     assert result.distance[-1] > 1e-3
+
+
+@pytest.mark.parametrize("name, value", [
+    ("x0", [0.6]), ("x0", [np.nan, 0.01]), ("true_parameter", [1.25]),
+    ("true_parameter", [np.nan, 1.0]), ("steps", 2.5), ("steps", "3"), ("steps", 0),
+    ("estimator_start", -1), ("estimator_start", np.nan), ("initial_estimate", [1.0, 2.0, 3.0]),
+    ("noise_std", [-0.1, 0.0])])
+def test_a_wrong_argument_is_named_not_broadcast(scenario, controller, name, value):
+    """Found by a review: x0 = [0.6] was broadcast to both states, a one-entry parameter and
+    steps = 2.5 or "3" were accepted, and NaN inputs ran the whole loop on NaN."""
+    s = scenario
+    args = dict(x0=s.x0, true_parameter=s.true_parameter, steps=5, estimator_start=None)
+    args[name] = value
+    with pytest.raises(ConfigError, match=name):
+        simulate(s.model, controller, None, ReferenceGenerator(s.model, weights=[0.0, 1.0]),
+                 args.pop("x0"), s.setpoints, args.pop("true_parameter"), args.pop("steps"),
+                 **args)
+
+
+def test_a_held_estimate_that_is_not_finite_is_not_a_success(model):
+    held = HeldEstimate(model).step(None, None, [np.nan, 1.0])
+    assert not held.success and held.status == "non-finite estimate"
+    assert HeldEstimate(model).step(None, None, [1.25, 1.375]).success

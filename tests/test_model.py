@@ -77,6 +77,16 @@ def test_missing_file_is_refused(tmp_path):
     assert str(path) in str(info.value)
 
 
+def test_a_folder_or_a_file_that_is_not_python_is_refused(tmp_path):
+    """Found by a review: README.md gave an AttributeError, a folder "does not exist"."""
+    text = tmp_path / "plant.txt"
+    text.write_text("model = 3\n")
+    for path, words in ((text, "not a Python file"), (tmp_path, "is a folder")):
+        with pytest.raises(ModelError, match=words) as info:
+            load_model(path)
+        assert str(path) in str(info.value)
+
+
 def test_file_without_model_is_refused(tmp_path):
     path = tmp_path / "plant.py"
     path.write_text("plant = 3\n")
