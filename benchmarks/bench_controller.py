@@ -24,6 +24,7 @@ import casadi as ca
 
 from ccm_casadi import storage
 from ccm_casadi.benchmark import benchmark_controller
+from ccm_casadi.errors import command_status
 from ccm_casadi.model import load_model
 from ccm_casadi.scenario import bundled_problems
 
@@ -68,7 +69,7 @@ def main(argv=None) -> int:
     parser.add_argument("--near", type=float, default=None,
                         help="draw x within +-NEAR of x* (default: anywhere in the box)")
     args = parser.parse_args(argv)
-
+    storage.check_replaceable(args.json, keys=("c_step_us_median", "speedup"))
     model = load_model(args.model or bundled_problems() / "cstr.py")
     metric = ca.Function.load(args.metric) if args.metric else None
     summary = benchmark_controller(model, metric, points=args.points,
@@ -82,4 +83,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(command_status(main))

@@ -61,6 +61,7 @@ from ccm_casadi import storage
 from ccm_casadi.certificate import certify, robust_rate
 from ccm_casadi.continuous_certificate import VerificationSettings
 from ccm_casadi.engine import dask_client
+from ccm_casadi.errors import command_status
 from ccm_casadi.falsify import Falsifier
 from ccm_casadi.interval import lower_text
 from ccm_casadi.network import MetricNetwork
@@ -867,6 +868,9 @@ def main(argv=None) -> int:
         else args.scenario
     scenario = load_scenario(Path(path))
     out_dir = args.out or ROOT / "reports" / "benchmarks" / scenario.name
+    stem = "seed_study" + (f"_{args.hessian}" if args.hessian else "")
+    storage.check_replaceable(out_dir / f"{stem}.md", title="# Seed study")
+    storage.check_replaceable(out_dir / f"{stem}.json", keys=("scenario", "seed_list"))
     out_dir.mkdir(parents=True, exist_ok=True)
     command = "python " + " ".join(shlex.quote(a) for a in [
         os.path.relpath(sys.argv[0]) if argv is None else "benchmarks/bench_seeds.py",
@@ -900,7 +904,6 @@ def main(argv=None) -> int:
            "seeds": [records[s] for s in seeds], "committed": committed}
     doc["hessian"] = args.hessian or training_settings(scenario).hessian
     doc["findings"] = findings(doc)
-    stem = "seed_study" + (f"_{args.hessian}" if args.hessian else "")
     storage.write_json(out_dir / f"{stem}.json", doc)
     storage.write_text(out_dir / f"{stem}.md", markdown(doc))
     print(f"wrote {out_dir / stem}.md and {stem}.json ({wall:.0f} s)", flush=True)
@@ -908,4 +911,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(command_status(main))

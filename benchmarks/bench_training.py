@@ -45,6 +45,7 @@ import numpy as np
 from ccm_casadi import storage
 from ccm_casadi.certificate import certify, heldout_axis, robust_rate
 from ccm_casadi.engine import dask_client
+from ccm_casadi.errors import command_status
 from ccm_casadi.interval import lower_text
 from ccm_casadi.network import MetricNetwork
 from ccm_casadi.report import versions, versions_text
@@ -477,6 +478,8 @@ def main(argv=None) -> int:
     model = scenario.model
     # not the run's report folder: that one holds only what the run command writes
     out = Path(args.out) if args.out else ROOT / "reports" / "benchmarks" / path.stem
+    storage.check_replaceable(out / "bench_training.md", title="# Training benchmark")
+    storage.check_replaceable(out / "bench_training.json", keys=("scenario", "settings"))
     out.mkdir(parents=True, exist_ok=True)
     network = MetricNetwork.for_model(model, scenario.hidden_layers)
     settings = training_settings(scenario)
@@ -693,4 +696,4 @@ def markdown(info: dict) -> str:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(command_status(main))

@@ -32,6 +32,7 @@ import numpy as np
 from ccm_casadi import storage
 from ccm_casadi.continuous_certificate import VerificationSettings, VerifierCounterexamples
 from ccm_casadi.engine import dask_client
+from ccm_casadi.errors import command_status
 from ccm_casadi.falsify import FalsifierCounterexamples
 from ccm_casadi.interval import lower_text
 from ccm_casadi.model import load_model
@@ -81,6 +82,9 @@ def _parse(argv):
 
 def main(argv=None) -> int:
     args = _parse(argv)
+    storage.check_replaceable(args.out / "verifier_feedback.md",
+                              title="# Training with the verifier's feedback")
+    storage.check_replaceable(args.out / "verifier_feedback.json", keys=("settings", "asked"))
     model = load_model(ROOT / "problems" / "cstr.py")
     network = MetricNetwork.for_model(model, tuple(int(h) for h in args.hidden.split(",")))
     settings = TrainingSettings(beta=args.beta, beta_margin=args.margin, x_count=5, u_count=3,
@@ -126,4 +130,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(command_status(main))

@@ -37,6 +37,7 @@ from ccm_casadi import storage
 from ccm_casadi.certificate import certify, robust_rate
 from ccm_casadi.continuous_certificate import VerificationSettings, falsifier_starts
 from ccm_casadi.engine import dask_client
+from ccm_casadi.errors import command_status
 from ccm_casadi.falsify import Falsifier
 from ccm_casadi.interval import lower_text, upper_text
 from ccm_casadi.network import MetricNetwork
@@ -125,6 +126,10 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=None,
                     help="boxes split per round (default: the run's)")
     args = ap.parse_args(argv)
+    # beside, not inside, the run's report folder (that one holds only what the run writes)
+    out = Path(__file__).resolve().parents[1] / "reports" / "benchmarks" / args.folder.name
+    storage.check_replaceable(out / "bench_verify.md", title="# Verifier benchmark")
+    storage.check_replaceable(out / "bench_verify.json", keys=("domain", "level"))
     scenario, network, weights = _pair(args.folder)
     model = scenario.model
     metric = network.casadi_function(weights)
@@ -158,8 +163,6 @@ def main(argv=None) -> int:
             "chunk": settings.chunk, "as_run": "" if args.batch is not None else ", as the run",
             "tol": args.tol, "budget": args.budget,
             "versions": versions_text(versions("dask"))}
-    # beside, not inside, the run's report folder (that one holds only what the run writes)
-    out = Path(__file__).resolve().parents[1] / "reports" / "benchmarks" / args.folder.name
     out.mkdir(parents=True, exist_ok=True)
     storage.write_text(out / "bench_verify.md", markdown(rows, info))
     storage.write_json(out / "bench_verify.json", rows)
@@ -198,4 +201,4 @@ def _fmt(v) -> str:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(command_status(main))

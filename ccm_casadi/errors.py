@@ -36,3 +36,31 @@ class BuildError(CcmError, RuntimeError):
 
 class ConfigError(CcmError, ValueError):
     """A settings object was given a value it cannot work with."""
+
+
+def command_status(main, argv=None) -> int:
+    """Run a command line's ``main(argv)``: a :class:`CcmError` is one line on stderr, status 2.
+
+    For the benchmarks' commands (the package's own commands catch their errors
+    themselves), so that a wrong argument or an output that must not be
+    replaced gives one line, not a traceback.
+
+    Parameters
+    ----------
+    main : callable
+        ``main(argv) -> int``.
+    argv : list of str, optional
+        Arguments (default ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        ``main``'s status, or 2 after a :class:`CcmError`.
+    """
+    import sys
+
+    try:
+        return main(argv)
+    except CcmError as exc:
+        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2

@@ -39,9 +39,10 @@ from .errors import CacheError, CcmError
 
 __all__ = ["OutputError", "REPORT_MARKER", "MARKER_SCHEMA", "SUMMARY_KEYS", "write_bytes",
            "write_text", "write_json", "json_text", "write_npz", "read_json", "read_npz",
-           "weights_digest", "check_fields", "check_output", "is_report_folder", "make_temporary",
-           "write_report_marker", "written_since", "install_report", "remove_report_folder",
-           "remove_stale_temporaries", "OutputLock", "lock_path"]
+           "weights_digest", "check_fields", "check_output", "check_replaceable",
+           "is_report_folder", "make_temporary", "write_report_marker", "written_since",
+           "install_report", "remove_report_folder", "remove_stale_temporaries", "OutputLock",
+           "lock_path"]
 
 #: Name of the marker file in every folder the package writes.
 REPORT_MARKER = ".ccm_casadi_report"
@@ -504,6 +505,52 @@ def check_output(out) -> None:
                 else "holds files ccm_casadi did not write")
         raise OutputError(f"--out {given} {what} (it holds {foreign}); refusing to replace "
                           "it: give a new or empty folder, or remove it yourself")
+
+
+def check_replaceable(path, *, title: str | None = None, keys=()) -> None:
+    """Refuse, before any work, to replace a file that is not an earlier output of its writer.
+
+    For the outputs of the benchmarks, which are files rather than report
+    folders. A missing ``path`` passes. Otherwise it must be a regular file
+    (not a folder or a symbolic link) and, with ``title``, a text whose first
+    line starts with it (a markdown table's heading), or else a JSON object
+    holding every key of ``keys`` (or a list whose first entry is one).
+
+    Parameters
+    ----------
+    path : str or Path
+        The output file.
+    title : str, optional
+        Start of the first line of a text output.
+    keys : sequence of str
+        Keys of a JSON output.
+
+    Raises
+    ------
+    OutputError
+        If ``path`` exists and is not such an output.
+    """
+    path = Path(path)
+    folder = next((a for a in path.parents if os.path.lexists(a)), None)
+    if folder is not None and not folder.is_dir():
+        raise OutputError(f"{path}: {folder} is a file, not a folder")
+    if not os.path.lexists(path):
+        return
+    ours = False
+    if path.is_file() and not path.is_symlink():
+        try:
+            if title is not None:
+                with open(path, encoding="utf-8") as fh:
+                    ours = fh.readline().startswith(title)
+            else:
+                data = json.loads(path.read_text(encoding="utf-8"))
+                row = data[0] if isinstance(data, list) and data else data
+                ours = isinstance(row, dict) and all(k in row for k in keys)
+        except (OSError, UnicodeDecodeError, ValueError):
+            ours = False
+    if not ours:
+        raise OutputError(f"{path} exists and is not an earlier output of this benchmark; "
+                          "refusing to replace it: give another path or remove it yourself")
 
 
 def make_temporary(out) -> Path:

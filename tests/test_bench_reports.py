@@ -175,3 +175,43 @@ def test_bound_gaps_are_sound_and_grow_with_the_metrics_curvature():
     # a constant pair on x+ = x + u has the rate 0 everywhere: the bound is exact up to rounding
     assert flat_gaps["nominal"] < 1e-9 and flat_gaps["robust"] < 1e-9
     assert curved_gaps["nominal"] > 1e-3 and curved_gaps["robust"] > 1e-3
+
+
+def test_every_committed_benchmark_output_counts_as_the_benchmarks_own():
+    """The committed outputs must pass the check that keeps a user's file from being
+    replaced, or the documented commands could not write them again."""
+    from ccm_casadi import storage
+
+    folder = ROOT / "reports" / "benchmarks" / "paper_example"
+    checks = {"bench_training.md": {"title": "# Training benchmark"},
+              "bench_training.json": {"keys": ("scenario", "settings")},
+              "bench_verify.md": {"title": "# Verifier benchmark"},
+              "bench_verify.json": {"keys": ("domain", "level")},
+              "seed_study.md": {"title": "# Seed study"},
+              "seed_study.json": {"keys": ("scenario", "seed_list")},
+              "verifier_feedback.md": {"title": "# Training with the verifier's feedback"},
+              "verifier_feedback.json": {"keys": ("settings", "asked")}}
+    for name, kw in checks.items():
+        storage.check_replaceable(folder / name, **kw)
+
+
+@pytest.mark.parametrize("name, args", [
+    ("bench_controller", ["{user}"]),
+    ("bench_training", ["paper_example", "--out", "{folder}"]),
+    ("bench_verifier_feedback", ["--out", "{folder}"]),
+    ("bench_seeds", ["--scenario", "paper_example", "--seeds", "0", "--out", "{folder}"])])
+def test_a_benchmark_never_replaces_a_users_file(tmp_path, capsys, name, args):
+    """Found by a review: a user's file at a benchmark's output path was overwritten."""
+    from ccm_casadi.errors import command_status
+
+    folder = tmp_path / "out"
+    folder.mkdir()
+    outputs = {"bench_controller": "user.json", "bench_training": "bench_training.md",
+               "bench_verifier_feedback": "verifier_feedback.md", "bench_seeds": "seed_study.md"}
+    user = folder / outputs[name]
+    user.write_text("USER DATA\n")
+    argv = [a.format(user=user, folder=folder) for a in args]
+    assert command_status(_benchmark(name).main, argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "refusing to replace it" in err, err
+    assert user.read_text() == "USER DATA\n" and sorted(folder.iterdir()) == [user]

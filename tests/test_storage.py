@@ -260,3 +260,24 @@ def test_a_report_written_before_the_marker_is_replaced(tmp_path):
     storage.install_report(tmp, out)
     assert sorted(p.name for p in out.iterdir()) == [storage.REPORT_MARKER, "report.md"]
     assert [p.name for p in tmp_path.iterdir()] == ["paper_example"]
+
+
+def test_check_replaceable_passes_only_an_earlier_output(tmp_path):
+    md, js = tmp_path / "table.md", tmp_path / "table.json"
+    storage.check_replaceable(md, title="# Table")          # missing: nothing to replace
+    md.write_text("# Table (paper_example)\n| a |\n")
+    js.write_text(json.dumps([{"domain": "nominal", "level": 0.26}]))
+    storage.check_replaceable(md, title="# Table")
+    storage.check_replaceable(js, keys=("domain", "level"))
+    link = tmp_path / "link.md"
+    link.symlink_to(md)
+    afile = tmp_path / "afile"
+    afile.write_text("mine\n")
+    for path, kw in ((md, {"title": "# Other"}), (js, {"keys": ("rows",)}),
+                     (link, {"title": "# Table"}), (tmp_path, {"title": "# Table"}),
+                     (afile / "table.md", {"title": "# Table"})):
+        with pytest.raises(OutputError):
+            storage.check_replaceable(path, **kw)
+    md.write_bytes(b"\xff\xfe not text")
+    with pytest.raises(OutputError, match="refusing to replace"):
+        storage.check_replaceable(md, title="# Table")
