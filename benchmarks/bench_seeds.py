@@ -789,9 +789,16 @@ def _arguments(argv) -> tuple:
     ap.add_argument("--no-committed", action="store_true",
                     help="do not judge the committed pair of the same design")
     args = ap.parse_args(argv)
-    seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    except ValueError:
+        seeds = []
     if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
         ap.error("--seeds must be distinct integers ≥ 0")
+    if args.workers < 1 and not args.scheduler:   # no worker would ever take a seed's task
+        ap.error(f"--workers must be at least 1, got {args.workers}")
+    if not args.timeout > 0:
+        ap.error(f"--timeout must be a positive number of seconds, got {args.timeout}")
     return args, seeds
 
 

@@ -470,6 +470,17 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.repeat < 1:
         parser.error(f"--repeat must be at least 1, got {args.repeat}")
+    unknown = set(args.methods.split(",")) - {*IPOPT_METHODS, "torch-lbfgs", "torch-adam"}
+    if unknown:
+        parser.error(f"--methods: unknown {', '.join(sorted(unknown))} (known: "
+                     f"{', '.join([*IPOPT_METHODS, 'torch-lbfgs', 'torch-adam'])})")
+    if not args.time_budget > 0:   # NaN too
+        parser.error(f"--time-budget must be a positive number of seconds, got "
+                     f"{args.time_budget}")
+    for name in ("verify_boxes", "verify_robust_boxes", "gap_boxes", "workers"):
+        if getattr(args, name) < 0:
+            parser.error(f"--{name.replace('_', '-')} must be at least 0, got "
+                         f"{getattr(args, name)}")
     path = resolve_scenario(args.scenario)
     scenario = load_scenario(path)
     seed = args.seed if args.seed is not None else (
