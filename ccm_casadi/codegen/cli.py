@@ -76,7 +76,7 @@ def _parser() -> argparse.ArgumentParser:
                              "required without one)")
     parser.add_argument("--model", default=None,
                         help="plant model file, for the form without a scenario "
-                             "(default: problems/cstr.py)")
+                             "(default: problems/cstr.py here, else the bundled one)")
     parser.add_argument("--degree", type=int, default=GeodesicSettings.degree,
                         help="Chebyshev degree of the geodesic "
                              f"(default: {GeodesicSettings.degree})")
@@ -104,13 +104,21 @@ def _resolve_scenario(name: str) -> Path:
     return resolve_scenario(name)
 
 
+def _default_model() -> Path:
+    """The paper's plant: ``problems/cstr.py`` in the working folder, else the bundled one."""
+    from ..scenario import bundled_problems
+
+    here, bundled = Path("problems/cstr.py"), bundled_problems()
+    return here if here.is_file() or bundled is None else bundled / "cstr.py"
+
+
 def _plant_and_metric(args) -> tuple[Model, Path]:
     """The plant and the metric file the arguments name."""
     if args.scenario is None:
         if args.metric is None:
             raise ScenarioError("give a SCENARIO, or --metric path/to/metric.casadi "
                                 "(and --model)")
-        model = load_model(args.model if args.model is not None else "problems/cstr.py")
+        model = load_model(args.model if args.model is not None else _default_model())
         return model, Path(args.metric)
     from ..scenario import load_scenario
 
