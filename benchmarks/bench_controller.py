@@ -20,10 +20,9 @@ import argparse
 import sys
 from pathlib import Path
 
-import casadi as ca
-
 from ccm_casadi import storage
 from ccm_casadi.benchmark import benchmark_controller
+from ccm_casadi.codegen import load_metric
 from ccm_casadi.errors import command_status
 from ccm_casadi.model import load_model
 from ccm_casadi.scenario import bundled_problems
@@ -69,9 +68,15 @@ def main(argv=None) -> int:
     parser.add_argument("--near", type=float, default=None,
                         help="draw x within +-NEAR of x* (default: anywhere in the box)")
     args = parser.parse_args(argv)
+    for name in ("points", "python_points", "rounds"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be at least 1, got "
+                         f"{getattr(args, name)}")
+    if args.near is not None and not args.near > 0:   # NaN too
+        parser.error(f"--near must be a positive number, got {args.near}")
     storage.check_replaceable(args.json, keys=("c_step_us_median", "speedup"))
     model = load_model(args.model or bundled_problems() / "cstr.py")
-    metric = ca.Function.load(args.metric) if args.metric else None
+    metric = load_metric(args.metric, model) if args.metric else None
     summary = benchmark_controller(model, metric, points=args.points,
                                    python_points=args.python_points, rounds=args.rounds,
                                    cflags=args.cflags, seed=args.seed, near=args.near,

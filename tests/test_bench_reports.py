@@ -215,3 +215,23 @@ def test_a_benchmark_never_replaces_a_users_file(tmp_path, capsys, name, args):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "refusing to replace it" in err, err
     assert user.read_text() == "USER DATA\n" and sorted(folder.iterdir()) == [user]
+
+
+@pytest.mark.parametrize("content", [None, "garbage\n"], ids=["missing", "garbage"])
+def test_bench_controller_refuses_a_bad_metric_in_one_line(tmp_path, capsys, content):
+    """Found by a review: a missing or corrupt metric gave a CasADi traceback."""
+    from ccm_casadi.errors import command_status
+
+    metric = tmp_path / "metric.casadi"
+    if content is not None:
+        metric.write_text(content)
+    argv = [str(tmp_path / "out.json"), "--metric", str(metric)]
+    assert command_status(_benchmark("bench_controller").main, argv) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert not (tmp_path / "out.json").exists()
+
+
+def test_bench_controller_refuses_counts_below_one(tmp_path):
+    with pytest.raises(SystemExit) as info:   # argparse: its usage and one line, status 2
+        _benchmark("bench_controller").main([str(tmp_path / "out.json"), "--points", "0"])
+    assert info.value.code == 2 and not (tmp_path / "out.json").exists()
