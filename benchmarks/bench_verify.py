@@ -126,6 +126,14 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=None,
                     help="boxes split per round (default: the run's)")
     args = ap.parse_args(argv)
+    try:
+        deltas = [float(v) for v in args.deltas.split(",")]
+        parts = None if args.levels is None else (args.levels.split(";") + [""])[:2]
+        given = None if parts is None else {r: [float(v) for v in part.split(",") if v]
+                                            for r, part in zip((False, True), parts, strict=True)}
+    except ValueError:
+        ap.error(f"--deltas and --levels must be comma-separated numbers (levels: "
+                 f"'nominal;robust'), got {args.deltas!r} and {args.levels!r}")
     # beside, not inside, the run's report folder (that one holds only what the run writes)
     out = Path(__file__).resolve().parents[1] / "reports" / "benchmarks" / args.folder.name
     storage.check_replaceable(out / "bench_verify.md", title="# Verifier benchmark")
@@ -133,13 +141,8 @@ def main(argv=None) -> int:
     scenario, network, weights = _pair(args.folder)
     model = scenario.model
     metric = network.casadi_function(weights)
-    deltas = [float(v) for v in args.deltas.split(",")]
-    if args.levels is None:
-        levels = {False: [scenario.beta], True: [scenario.beta_relaxed, 0.18]}
-    else:
-        parts = (args.levels.split(";") + [""])[:2]
-        levels = {r: [float(v) for v in part.split(",") if v] for r, part in
-                  zip((False, True), parts, strict=True)}
+    levels = given if given is not None else {
+        False: [scenario.beta], True: [scenario.beta_relaxed, 0.18]}
     # the run's verification settings (seed, falsifier starts, batch, chunk), this budget
     settings = VerificationSettings(**dict(dict(seed=scenario.seed, **scenario.verification),
                                            tol=args.tol, max_boxes=args.budget,
