@@ -86,7 +86,7 @@ def main(argv=None) -> int:
                               title="# Training with the verifier's feedback")
     storage.check_replaceable(args.out / "verifier_feedback.json", keys=("settings", "asked"))
     model = load_model(ROOT / "problems" / "cstr.py")
-    network = MetricNetwork.for_model(model, tuple(int(h) for h in args.hidden.split(",")))
+    network = MetricNetwork.for_model(model, args.hidden.split(","))
     settings = TrainingSettings(beta=args.beta, beta_margin=args.margin, x_count=5, u_count=3,
                                 r_count=3, rounds=12, seed=args.seed,
                                 verifier_boxes=args.verifier_boxes)

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from .errors import ConfigError
 from .model import Model
 
 __all__ = ["MetricNetwork"]
@@ -48,6 +49,17 @@ class MetricNetwork:
     hidden_layers: list = field(default_factory=lambda: [15, 15, 15])
     m_floor: float = 0.05
 
+    def __post_init__(self):
+        widths = list(self.hidden_layers)
+        if not widths or any(isinstance(h, (bool, np.bool_)) or not isinstance(
+                h, (int, np.integer)) or h < 1 for h in widths):
+            raise ConfigError(f"hidden_layers must be a non-empty list of positive integers, "
+                              f"got {self.hidden_layers!r}")
+        # 0 is allowed (M = L Lᵀ, not uniformly positive definite: the verifier proves nothing)
+        if not (isinstance(self.m_floor, (int, float)) and np.isfinite(self.m_floor)
+                and self.m_floor >= 0):
+            raise ConfigError(f"m_floor must be a number ≥ 0, got {self.m_floor!r}")
+
     @classmethod
     def for_model(cls, model: Model, hidden_layers=(15, 15, 15), m_floor: float = 0.05):
         """The network for a plant.
@@ -65,8 +77,14 @@ class MetricNetwork:
         -------
         MetricNetwork
         """
-        return cls(model.n, model.m, model.l, model.state_box, model.parameter_box,
-                   [int(h) for h in hidden_layers], float(m_floor))
+        try:
+            widths = [h if isinstance(h, (bool, np.bool_)) or float(h) != int(h) else int(h)
+                      for h in hidden_layers]
+        except (TypeError, ValueError):
+            raise ConfigError(f"hidden_layers must be a non-empty list of positive integers, "
+                              f"got {hidden_layers!r}") from None
+        return cls(model.n, model.m, model.l, model.state_box, model.parameter_box, widths,
+                   float(m_floor))
 
     @property
     def sizes(self) -> list:

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from ccm_casadi.certificate import casadi_metric_batch
+from ccm_casadi.errors import ConfigError
 from ccm_casadi.model import load_model
 from ccm_casadi.network import MetricNetwork
 
@@ -131,3 +132,16 @@ def test_saved_function_loads_with_the_same_values(cstr, tmp_path):
         for i in range(X.shape[0]):
             for a, b in zip(fn(X[i], R[i]), loaded(X[i], R[i]), strict=True):
                 np.testing.assert_array_equal(np.array(a), np.array(b))
+
+
+@pytest.mark.parametrize("widths", [[0], [], ["abc"], [2.5], [-1], [True]])
+def test_hidden_layers_that_are_not_positive_widths_are_refused(cstr, widths):
+    """Found by a review: a zero-width network was trained and reported."""
+    with pytest.raises(ConfigError, match="hidden_layers"):
+        MetricNetwork.for_model(cstr, widths)
+
+
+def test_m_floor_must_not_be_negative(cstr):
+    for floor in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ConfigError, match="m_floor"):
+            MetricNetwork.for_model(cstr, (4,), floor)
