@@ -151,14 +151,12 @@ _SETTINGS_KEYS = ("epsilon", "beta_margin", "x_count", "u_count", "r_count")
 def _read_training_log(path: Path) -> dict:
     """The training log saved with a pair; CacheError unless it has what the report needs."""
     log = storage.read_json(path)
-    storage.check_fields(log, _LOG_KEYS, str(path))
-    storage.check_fields(log, {k: v for k, v in _LOG_TABLES.items() if k in log}, str(path))
-    for name, fields in (("rounds", _ROUND_KEYS), ("verifier", _VERIFIER_KEYS),
-                         ("candidates", _CANDIDATE_KEYS)):
+    storage.check_fields(log, _LOG_KEYS, str(path), optional=_LOG_TABLES)
+    for name, fields, optional in (("rounds", _ROUND_KEYS, None),
+                                   ("verifier", _VERIFIER_KEYS, None),
+                                   ("candidates", _CANDIDATE_KEYS, {"proved": bool})):
         for i, row in enumerate(log.get(name) or []):
-            storage.check_fields(row, fields, f"{path}: {name}[{i}]")
-            if name == "candidates" and "proved" in row:
-                storage.check_fields(row, {"proved": bool}, f"{path}: {name}[{i}]")
+            storage.check_fields(row, fields, f"{path}: {name}[{i}]", optional)
     if not log["rounds"] or any(k not in log["settings"] for k in _SETTINGS_KEYS):
         raise CacheError(f"{path}: no rounds, or settings lack the keys {list(_SETTINGS_KEYS)}")
     return log

@@ -234,7 +234,7 @@ def read_json(path, kind: type = dict):
     return value
 
 
-def check_fields(table, fields: dict, where: str) -> None:
+def check_fields(table, fields: dict, where: str, optional: dict | None = None) -> None:
     """Raise :class:`CacheError` unless ``table`` is a dict with ``fields`` of their types.
 
     Parameters
@@ -246,6 +246,8 @@ def check_fields(table, fields: dict, where: str) -> None:
         accepts an int; ``type(None)`` allows null). Other keys are not checked.
     where : str
         What ``table`` is, for the message (e.g. ``"FILE: rounds[2]"``).
+    optional : dict, optional
+        Keys checked the same way where ``table`` holds them (it may lack them).
 
     Raises
     ------
@@ -254,7 +256,8 @@ def check_fields(table, fields: dict, where: str) -> None:
     """
     if not isinstance(table, dict):
         raise CacheError(f"{where} is a {type(table).__name__}, not a table")
-    for key, kind in fields.items():
+    present = {k: v for k, v in (optional or {}).items() if k in table}
+    for key, kind in {**fields, **present}.items():
         if key not in table:
             raise CacheError(f"{where} has no {key!r}")
         if not _of_kind(table[key], kind if isinstance(kind, tuple) else (kind,)):
