@@ -19,7 +19,7 @@ import numpy as np
 
 from .errors import ModelError
 
-__all__ = ["Model", "load_model"]
+__all__ = ["Model", "box_points", "load_model"]
 
 
 def _as_box(box, name: str) -> np.ndarray:
@@ -199,6 +199,65 @@ class Model:
                     f"{Xs[i].tolist()}, u = {Us[i].tolist()}, r = {Rs[i].tolist()}"
                     + (f" (point {s + i + 1} of {X.shape[0]} of {where})" if where else ""))
 
+    def fingerprint(self, count: int = 8) -> tuple[np.ndarray, np.ndarray]:
+        """Points of the boxes and the plant's successors there: what tells plants apart.
+
+        A saved pair keeps them (:class:`~ccm_casadi.pair.TrainedPair`), so that
+        it is not used with another plant of the same sizes.
+
+        Parameters
+        ----------
+        count : int
+            Number of points (:func:`box_points` of ``𝒳 × 𝒰 × ℛ``).
+
+        Returns
+        -------
+        points : ndarray, shape (count, n + m + l)
+            Columns ``x``, ``u``, ``r``.
+        successors : ndarray, shape (count, n)
+            ``x+ = f(r, x) + g(r, x) u`` at each point.
+        """
+        n, m = self.n, self.m
+        points = box_points(np.vstack([self.state_box, self.input_box, self.parameter_box]),
+                            count)
+        P = points.T
+        successors = np.array(self._step.map(count)(P[:n], P[n:n + m], P[n + m:])).T
+        return points, successors.reshape(count, n)
+
+    def fingerprint_mismatch(self, points, successors, rtol: float = 1e-9) -> str:
+        """Where this plant does not give ``successors`` at ``points`` ('' if it does).
+
+        Parameters
+        ----------
+        points, successors : array_like
+            As returned by :meth:`fingerprint` (of this plant or another).
+        rtol : float
+            Relative tolerance (of the larger of the two successors and 1).
+
+        Returns
+        -------
+        str
+            Empty when the plant matches; else the first point where it does
+            not, with both successors, or the sizes that differ.
+        """
+        points, successors = (np.atleast_2d(np.asarray(v, dtype=float))
+                              for v in (points, successors))
+        n, k = self.n, self.n + self.m + self.l
+        if points.shape[1:] != (k,) or successors.shape != (points.shape[0], n):
+            return (f"points of {points.shape[1:]} and successors of {successors.shape[1:]} "
+                    f"entries, for a plant of {n} states, {self.m} inputs, {self.l} parameters")
+        P = points.T
+        ours = np.array(self._step.map(points.shape[0])(P[:n], P[n:n + self.m],
+                                                          P[n + self.m:])).T.reshape(-1, n)
+        scale = np.maximum(np.maximum(np.abs(ours), np.abs(successors)), 1.0)
+        bad = np.flatnonzero(np.any(~(np.abs(ours - successors) <= rtol * scale), axis=1))
+        if not bad.size:
+            return ""
+        i = bad[0]
+        return (f"at x = {points[i, :n].tolist()}, u = {points[i, n:n + self.m].tolist()}, "
+                f"r = {points[i, n + self.m:].tolist()} this plant gives x+ = "
+                f"{ours[i].tolist()}, the saved one {successors[i].tolist()}")
+
     def contains_state(self, x, tol: float = 0.0) -> bool:
         """Whether ``x`` lies in the state box.
 
@@ -244,6 +303,29 @@ class Model:
         ndarray
         """
         return np.clip(np.asarray(u, dtype=float), self.input_box[:, 0], self.input_box[:, 1])
+
+
+def box_points(box, count: int) -> np.ndarray:
+    """Deterministic points spread over a box (Halton's sequence, unscrambled).
+
+    Parameters
+    ----------
+    box : array_like, shape (d, 2)
+        Lower and upper bound of each coordinate.
+    count : int
+        Number of points.
+
+    Returns
+    -------
+    ndarray, shape (count, d)
+        The points (the sequence's first point, the lower corner, skipped).
+    """
+    from scipy.stats import qmc  # 1.3 s to import: only when asked
+
+    box = np.asarray(box, dtype=float).reshape(-1, 2)
+    sampler = qmc.Halton(d=box.shape[0], scramble=False)
+    sampler.fast_forward(1)
+    return box[:, 0] + sampler.random(count) * (box[:, 1] - box[:, 0])
 
 
 def _inside(v, box, tol) -> bool:

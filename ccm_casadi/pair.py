@@ -8,7 +8,9 @@ keeps in a report folder:
     trained for), ``weights_sha256`` (:func:`~ccm_casadi.storage.weights_digest`
     of both), ``sizes`` and ``m_floor`` of the network; :meth:`TrainedPair.save`
     adds the normalisation boxes ``x_box`` and ``r_box``, so that a pair it
-    wrote loads without the model.
+    wrote loads without the model; ``plant_points`` and ``plant_successors``
+    (:meth:`~ccm_casadi.model.Model.fingerprint`) when the plant is known, so
+    that the pair is not loaded for another plant of the same sizes.
 ``metric.casadi``
     The CasADi Function ``(x, r) -> (M, K)`` (``casadi.Function.load``).
 ``training_log.json``
@@ -19,7 +21,8 @@ keeps in a report folder:
 Every file is written atomically (a reader sees the old file or the new one);
 :meth:`TrainedPair.load` refuses, with :class:`~ccm_casadi.errors.CacheError`,
 weights that are not finite, of the wrong size for the network, or that do
-not match the SHA-256 stored with their key.
+not match the SHA-256 stored with their key, and, given the model, a pair
+saved for another plant or other boxes.
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ from .errors import CacheError
 from .model import Model
 from .network import MetricNetwork
 
-__all__ = ["TrainedPair"]
+__all__ = ["TrainedPair", "check_plant", "plant_arrays"]
 
 
 @dataclass(frozen=True)
@@ -99,13 +102,16 @@ class TrainedPair:
         """
         return self.network.casadi_function(self.weights)
 
-    def save(self, directory) -> Path:
+    def save(self, directory, model: Model | None = None) -> Path:
         """Write the pair's files into ``directory`` (created if missing), atomically.
 
         Parameters
         ----------
         directory : str or Path
             The folder.
+        model : Model, optional
+            The plant the pair was trained for; its fingerprint is saved, and
+            :meth:`load` with another plant refuses the pair.
 
         Returns
         -------
@@ -115,10 +121,12 @@ class TrainedPair:
         folder = Path(directory)
         folder.mkdir(parents=True, exist_ok=True)
         net = self.network
+        plant = {} if model is None else plant_arrays(model)
         storage.write_npz(folder / "weights.npz", weights=self.weights, key=np.array(self.key),
                           weights_sha256=np.array(self.weights_sha256),
                           sizes=np.array(net.sizes), m_floor=np.array(net.m_floor),
-                          x_box=np.asarray(net.x_box, float), r_box=np.asarray(net.r_box, float))
+                          x_box=np.asarray(net.x_box, float), r_box=np.asarray(net.r_box, float),
+                          **plant)
         _save_function(self.metric_function(), folder / "metric.casadi")
         if self.training_log is not None:
             storage.write_json(folder / "training_log.json", self.training_log)
@@ -138,7 +146,8 @@ class TrainedPair:
         model : Model, optional
             The plant; gives the network's normalisation boxes. Needed for a
             folder written by ``run`` (its ``weights.npz`` has no boxes);
-            checked against the saved sizes when given.
+            checked, when given, against the saved sizes, boxes and plant
+            fingerprint (:func:`check_plant`).
 
         Returns
         -------
@@ -147,8 +156,9 @@ class TrainedPair:
         Raises
         ------
         CacheError
-            If a file is unreadable, the pair does not fit the model, the
-            weights are not finite or their SHA-256 does not match.
+            If a file is unreadable, the pair does not fit the model (sizes,
+            boxes, or another plant of the same sizes), the weights are not
+            finite or their SHA-256 does not match.
         """
         folder = Path(directory)
         path = folder / "weights.npz"
@@ -177,6 +187,7 @@ def _network(z: dict, model: Model | None, path: Path) -> MetricNetwork:
             raise CacheError(f"{path}: the pair's network {sizes} does not fit the model "
                              f"{model.name} (expected input {model.n + model.l} and output "
                              f"{network.sizes[-1]})")
+        check_plant(z, model, path)
         return network
     if "x_box" not in z or "r_box" not in z:
         raise CacheError(f"{path} has no normalisation boxes: pass the model to "
@@ -188,6 +199,63 @@ def _network(z: dict, model: Model | None, path: Path) -> MetricNetwork:
         raise CacheError(f"{path}: boxes of {n} states and {l} parameters do not fit the "
                          f"network {sizes}")
     return MetricNetwork(n, n_out // n, l, x_box, r_box, sizes[1:-1], float(z["m_floor"]))
+
+
+def plant_arrays(model: Model) -> dict:
+    """The arrays of ``weights.npz`` that identify the plant (:func:`check_plant`).
+
+    Parameters
+    ----------
+    model : Model
+        The plant the pair was trained for.
+
+    Returns
+    -------
+    dict
+        ``plant_points`` and ``plant_successors``
+        (:meth:`~ccm_casadi.model.Model.fingerprint`).
+    """
+    points, successors = model.fingerprint()
+    return {"plant_points": points, "plant_successors": successors}
+
+
+def check_plant(saved: dict, model: Model, path) -> None:
+    """Refuse a saved pair whose boxes or plant fingerprint are not ``model``'s.
+
+    Pairs saved before the fingerprint existed, or by hand without the model,
+    have none and pass on their sizes alone.
+
+    Parameters
+    ----------
+    saved : dict
+        The arrays of a ``weights.npz`` (:func:`~ccm_casadi.storage.read_npz`).
+    model : Model
+        The plant the pair is about to be used with.
+    path : str or Path
+        The file, for the message.
+
+    Raises
+    ------
+    CacheError
+        If the saved normalisation boxes differ from the model's state and
+        parameter boxes, or the model does not give the saved successors at
+        the saved points.
+    """
+    for name, box in (("x_box", model.state_box), ("r_box", model.parameter_box)):
+        if name in saved and not (np.shape(saved[name]) == box.shape
+                                  and np.asarray(saved[name]).dtype.kind in "fiu"
+                                  and np.array_equal(np.asarray(saved[name], float), box)):
+            raise CacheError(f"{path}: the pair was trained on the box {name} = "
+                             f"{np.asarray(saved[name]).tolist()}, not model {model.name!r}'s "
+                             f"{box.tolist()}")
+    if "plant_points" in saved and "plant_successors" in saved:
+        if any(np.asarray(saved[k]).dtype.kind not in "fiu"
+               for k in ("plant_points", "plant_successors")):
+            raise CacheError(f"{path}: plant_points and plant_successors must be numbers")
+        where = model.fingerprint_mismatch(saved["plant_points"], saved["plant_successors"])
+        if where:
+            raise CacheError(f"{path}: the pair was trained for another plant than model "
+                             f"{model.name!r}: {where}")
 
 
 def _save_function(function: ca.Function, path: Path) -> None:

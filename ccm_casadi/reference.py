@@ -161,6 +161,10 @@ class ReferenceResult:
     multipliers : ndarray or None
         Multipliers of the equilibrium equation at ``(x*, u*)`` (the warm
         start of the next Newton solve).
+    outside_box : bool
+        Whether a successful reference was computed for an estimate ``r̂``
+        outside the parameter box ℛ, where no pair is trained or certified
+        (the equilibrium is the model's, extrapolated).
     """
 
     x_ref: np.ndarray
@@ -173,6 +177,7 @@ class ReferenceResult:
     seconds: float = 0.0
     stats: SolverStats | None = None
     multipliers: np.ndarray | None = None
+    outside_box: bool = False
 
     @property
     def message(self) -> str:
@@ -284,7 +289,8 @@ class ReferenceGenerator:
 
         Never raises for numerical reasons: an infeasible setpoint, a solver
         failure or non-finite / wrongly sized input gives ``success=False``
-        with a message, and the warm start is kept.
+        with a message, and the warm start is kept. An estimate outside the
+        parameter box is solved for and flagged (``outside_box``).
 
         Parameters
         ----------
@@ -385,6 +391,11 @@ class ReferenceGenerator:
                              start), res.iterations, "")
 
     def _compute(self, x_sp, estimate, warm) -> ReferenceResult:
+        result = self._solve(x_sp, estimate, warm)
+        result.outside_box = result.success and not self.model.contains_parameter(estimate)
+        return result
+
+    def _solve(self, x_sp, estimate, warm) -> ReferenceResult:
         start = time.perf_counter()
         n, l = self.model.n, self.model.l
         sp = np.asarray(x_sp, dtype=float).reshape(-1)

@@ -53,6 +53,7 @@ from .errors import CacheError, CcmError, ModelError, SolverError
 from .geodesic import GeodesicController, GeodesicSettings
 from .interval import lower_text
 from .network import MetricNetwork
+from .pair import plant_arrays
 from .reference import ReferenceGenerator, ReferenceSettings
 from .scenario import (  # noqa: F401 (resolve_scenario: old import path)
     Scenario,
@@ -718,7 +719,8 @@ def _pair_stage(run: _Run, retrain: bool, shipped) -> tuple:
     metric.save(str(tmp / "metric.casadi"))
     storage.write_npz(tmp / "weights.npz", weights=weights, key=np.array(key),
                       weights_sha256=np.array(storage.weights_digest(weights, key)),
-                      sizes=np.array(network.sizes), m_floor=np.array(network.m_floor))
+                      sizes=np.array(network.sizes), m_floor=np.array(network.m_floor),
+                      **plant_arrays(run.scenario.model))
     storage.write_json(tmp / "training_log.json", training_log)
     return source, weights, training_log, metric
 

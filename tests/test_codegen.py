@@ -683,3 +683,49 @@ def test_module_commands(metric, tmp_path):
                          text=True, cwd=ROOT)
     assert run.returncode == 0, run.stderr
     assert (tmp_path / "c" / "ccm_controller.c").is_file()
+
+
+def _constant_metric(M, K):
+    x, r = ca.SX.sym("x", 2), ca.SX.sym("r", 2)
+    return ca.Function("metric", [x, r], [ca.DM(M) + 0 * x[0], ca.DM(K) + 0 * r[0]])
+
+
+@pytest.mark.parametrize("M, K, fault", [
+    ([[1.0, 0.0], [0.0, np.nan]], [[0.0, 0.0]], "M is not finite"),
+    ([[1.0, 2.0], [2.0, 1.0]], [[0.0, 0.0]], "M is not positive definite"),
+    ([[1.0, 0.5], [0.0, 1.0]], [[0.0, 0.0]], "M is not symmetric"),
+    ([[1.0, 0.0], [0.0, 1.0]], [[0.0, np.inf]], "K is not finite")])
+def test_a_metric_that_cannot_be_a_metric_is_not_exported(cstr, tmp_path, capsys, M, K, fault):
+    """Found by a review: a metric whose M was NaN or indefinite was exported with exit 0."""
+    with pytest.raises(ValueError, match=f"metric: {fault}.* at x = "):
+        generate_sources(cstr, _constant_metric(M, K))
+    metric_file = tmp_path / "metric.casadi"
+    _constant_metric(M, K).save(str(metric_file))
+    out = tmp_path / "c"
+    assert main([str(PAPER), "--metric", str(metric_file), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and fault in err and not out.exists()
+    generate_sources(cstr, _constant_metric(np.eye(2), [[0.0, 0.0]]))  # a valid one passes
+
+
+def test_a_report_folders_metric_is_not_exported_for_another_plant(cstr, metric, tmp_path,
+                                                                   capsys):
+    """Found by a review: the paper's metric exported for any plant of the same sizes."""
+    from ccm_casadi.network import MetricNetwork
+    from ccm_casadi.pair import TrainedPair
+
+    network = MetricNetwork.for_model(cstr, (4,))
+    TrainedPair(network, network.initial_weights(0), key="k").save(tmp_path / "report", cstr)
+    other = tmp_path / "other.py"
+    other.write_text((ROOT / "problems" / "cstr.py").read_text().replace("ALPHA = 0.8",
+                                                                         "ALPHA = 0.7"))
+    assert load_model(other).n == cstr.n  # same sizes, another plant
+    metric_file = tmp_path / "report" / "metric.casadi"
+    assert main(["--model", str(ROOT / "problems" / "cstr.py"), "--metric", str(metric_file),
+                 "--out", str(tmp_path / "c")]) == 0
+    capsys.readouterr()
+    assert main(["--model", str(other), "--metric", str(metric_file),
+                 "--out", str(tmp_path / "c2")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "another plant" in err and "weights.npz" in err
+    assert not (tmp_path / "c2").exists()

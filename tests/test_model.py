@@ -233,3 +233,30 @@ def test_sys_exit_in_a_model_file_is_a_model_error(tmp_path):
     with pytest.raises(ModelError, match=r"sys.exit\(3\)") as info:
         load_model(path)
     assert str(path) in str(info.value)
+
+
+def _same_sizes_other_plant(model, gain=0.9):
+    """A plant with ``model``'s boxes and sizes but other dynamics: x+ = gain x + 0.1 u."""
+    return Model(lambda x, r: (gain * x, 0.1 * ca.DM.ones(model.n, model.m)), model.state_box,
+                 model.input_box, model.parameter_box, model.dt, name="other")
+
+
+def test_the_fingerprint_tells_plants_of_the_same_sizes_apart(cstr):
+    points, successors = cstr.fingerprint()
+    assert points.shape == (8, cstr.n + cstr.m + cstr.l) and successors.shape == (8, cstr.n)
+    for i, (lo, hi) in enumerate(np.vstack([cstr.state_box, cstr.input_box,
+                                            cstr.parameter_box])):
+        assert np.all((points[:, i] >= lo) & (points[:, i] <= hi))
+    again = load_model(CSTR).fingerprint()
+    np.testing.assert_array_equal(again[0], points)  # deterministic, no random state
+    np.testing.assert_array_equal(again[1], successors)
+    assert cstr.fingerprint_mismatch(points, successors) == ""
+    x, u, r = points[3, :2], points[3, 2:3], points[3, 3:]
+    np.testing.assert_allclose(successors[3], np.array(cstr.step(x, u, r)).ravel(), rtol=1e-15)
+    where = _same_sizes_other_plant(cstr).fingerprint_mismatch(points, successors)
+    assert where.startswith("at x = ") and "the saved one" in where
+    edited = successors.copy()
+    edited[5, 1] *= 1 + 1e-7
+    assert "the saved one" in cstr.fingerprint_mismatch(points, edited)
+    assert "2 states" in cstr.fingerprint_mismatch(points[:, :4], successors)
+    assert cstr.fingerprint_mismatch(points, np.full_like(successors, np.nan)) != ""

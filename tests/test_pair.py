@@ -9,7 +9,7 @@ import pytest
 
 from ccm_casadi import storage
 from ccm_casadi.errors import CacheError
-from ccm_casadi.model import load_model
+from ccm_casadi.model import Model, load_model
 from ccm_casadi.network import MetricNetwork
 from ccm_casadi.pair import TrainedPair
 
@@ -83,3 +83,27 @@ def test_edited_or_foreign_weights_are_refused(pair, cstr, tmp_path):
     TrainedPair(other, other.initial_weights(1), key="k").save(tmp_path / "small")
     grown = load_model(ROOT / "problems" / "cstr.py")
     assert TrainedPair.load(tmp_path / "small", grown).network.sizes == other.sizes
+
+
+def test_a_pair_is_refused_for_another_plant_of_the_same_sizes(cstr, tmp_path):
+    """Found by a review: a pair loaded, and exported, for any plant of the same sizes."""
+    network = MetricNetwork.for_model(cstr, (4,))
+    pair = TrainedPair(network, network.initial_weights(0), key="k")
+    pair.save(tmp_path / "with", cstr)
+    assert TrainedPair.load(tmp_path / "with", cstr).key == "k"
+    other = Model(lambda x, r: (0.9 * x, 0.1 * ca.DM.ones(2, 1)), cstr.state_box,
+                  cstr.input_box, cstr.parameter_box, cstr.dt, name="other")
+    with pytest.raises(CacheError, match="another plant than model 'other': at x = "):
+        TrainedPair.load(tmp_path / "with", other)
+    wider = Model(cstr.dynamics, cstr.state_box + [[-0.1, 0.1], [0, 0]], cstr.input_box,
+                  cstr.parameter_box, cstr.dt, name="wider")
+    with pytest.raises(CacheError, match="box x_box"):
+        TrainedPair.load(tmp_path / "with", wider)
+    pair.save(tmp_path / "without")  # saved without the model: only sizes and boxes checked
+    assert TrainedPair.load(tmp_path / "without", other).key == "k"
+    z = storage.read_npz(tmp_path / "with" / "weights.npz")
+    z["plant_points"] = np.array(["x"] * 8)
+    storage.write_npz(tmp_path / "with" / "weights.npz", **z)
+    with pytest.raises(CacheError, match="must be numbers"):
+        TrainedPair.load(tmp_path / "with", cstr)
+

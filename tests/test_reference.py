@@ -131,3 +131,15 @@ def test_bad_weights_rejected(cstr):
     for weights in ([0.0, 0.0], [1.0], [-1.0, 1.0], [np.nan, 1.0]):
         with pytest.raises(ConfigError):
             ReferenceGenerator(cstr, weights=weights)
+
+
+def test_an_estimate_outside_the_parameter_box_is_flagged(cstr, generator):
+    """Found by a review: the controller flagged r̂ outside ℛ, the reference generator not."""
+    inside = generator.solve((0.936, 0.2), TRUE_DA)
+    assert inside.success and not inside.outside_box
+    below = np.array([1.0, 1.375])  # Da1 below the box's 1.15
+    assert not cstr.contains_parameter(below)
+    res = generator.solve((0.936, 0.2), below)
+    assert res.success and res.outside_box
+    assert equilibrium_residual(cstr, res.x_ref, res.u_ref, below) < 1e-10
+    assert not generator.solve((0.936, 0.2), [np.nan, 1.0]).outside_box  # a failure: no flag

@@ -98,6 +98,9 @@ def test_run_writes_report_then_reuses_and_refuses_foreign_cache(tmp_path):
     np.testing.assert_allclose(log["r_hat1"][-1], summary["closed_loop"]["final_estimate"][0])
     saved = json.loads((out / "summary.json").read_text())
     assert saved["training"]["reused"] is False
+    z = storage.read_npz(out / "weights.npz", {"plant_points": "f", "plant_successors": "f"})
+    model = load_scenario(path).model  # the pair names its plant (pair.check_plant)
+    assert model.fingerprint_mismatch(z["plant_points"], z["plant_successors"]) == ""
     assert saved["heldout_points"] > 0 and 0 <= saved["certified_fraction"] <= 1
     assert set(saved["faults"]) >= {"geodesic_fallback", "estimator_failed", "reference_failed"}
     # the certified rate is the verified one, never above a rate found at a domain point

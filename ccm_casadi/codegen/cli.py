@@ -14,6 +14,7 @@ from .. import __version__, storage
 from ..curves import GeodesicSettings
 from ..errors import CacheError, CcmError, ScenarioError
 from ..model import Model, load_model
+from ..pair import check_plant
 from .settings import ExportedController, ExportSettings
 from .sources import _check_metric, export_controller
 
@@ -28,7 +29,10 @@ def load_metric(path, model: Model | None = None) -> ca.Function:
     path : str or Path
         The metric file.
     model : Model, optional
-        When given, the metric's signature must match the plant's sizes.
+        When given, the metric's signature must match the plant's sizes, its
+        ``M`` be finite and positive definite at sampled points of the boxes,
+        and, in a report folder (``weights.npz`` beside it), the pair must
+        have been trained for this plant (:func:`~ccm_casadi.pair.check_plant`).
 
     Returns
     -------
@@ -39,8 +43,9 @@ def load_metric(path, model: Model | None = None) -> ca.Function:
     ------
     CacheError
         If the file is missing, is not a saved CasADi Function (empty,
-        truncated, corrupt) or does not fit ``model``; the message names the
-        file and does not repeat CasADi's internal assertion text.
+        truncated, corrupt) or does not fit ``model`` as above; the
+        message names the file and does not repeat CasADi's internal
+        assertion text.
     """
     path = Path(path)
     if not path.is_file():
@@ -56,6 +61,9 @@ def load_metric(path, model: Model | None = None) -> ca.Function:
         except ValueError as exc:
             raise CacheError(f"metric file {path} does not fit plant {model.name!r}: "
                              f"{exc}") from exc
+        beside = path.parent / "weights.npz"
+        if beside.is_file():  # a report folder: its pair says which plant it was trained for
+            check_plant(storage.read_npz(beside), model, beside)
     return metric
 
 

@@ -16,7 +16,7 @@ import casadi as ca
 import numpy as np
 
 from ..curves import GeodesicSettings, curve_basis, quadrature_rule
-from ..model import Model
+from ..model import Model, box_points
 from .kernels import node_kernels, work_sizes
 from .settings import MAX_UNKNOWNS, ExportedController, ExportSettings, as_export_settings
 
@@ -91,6 +91,44 @@ def _check_metric(model: Model, metric: ca.Function) -> None:
     if metric.size_out(0) != (n, n) or metric.size_out(1) != (m, n):
         raise ValueError(f"metric outputs must be ({n}, {n}) and ({m}, {n}), got "
                          f"{metric.size_out(0)} and {metric.size_out(1)}")
+    _check_metric_values(model, metric)
+
+
+#: Points of the state and parameter boxes where an exported metric is checked.
+CHECK_POINTS = 64
+
+
+def _check_metric_values(model: Model, metric: ca.Function) -> None:
+    """Refuse a metric whose ``M`` is not finite and positive definite, or ``K`` not finite.
+
+    A sampled check (:data:`CHECK_POINTS` points of ``𝒳 × ℛ`` and the boxes'
+    centre), not a proof: it catches a metric of NaNs or an indefinite one
+    before it is written into C, where the geodesic would fail at run time.
+    """
+    n, boxes = model.n, np.vstack([model.state_box, model.parameter_box])
+    points = np.vstack([boxes.mean(axis=1), box_points(boxes, CHECK_POINTS)])
+    count = points.shape[0]
+    M, K = metric.map(count)(points[:, :n].T, points[:, n:].T)[:2]
+    M = np.array(M, dtype=float).reshape(n, count, n).transpose(1, 0, 2)
+    K = np.array(K, dtype=float).reshape(model.m, count, n).transpose(1, 0, 2)
+    for i in range(count):
+        fault = _metric_fault(M[i], K[i])
+        if fault:
+            raise ValueError(f"metric: {fault} at x = {points[i, :n].tolist()}, r = "
+                             f"{points[i, n:].tolist()} (checked at {count} points of the "
+                             "state and parameter boxes)")
+
+
+def _metric_fault(M: np.ndarray, K: np.ndarray) -> str:
+    """What is wrong with ``(M, K)`` at one point ('' if nothing)."""
+    if not np.all(np.isfinite(M)):
+        return "M is not finite"
+    if not np.all(np.isfinite(K)):
+        return "K is not finite"
+    if not np.allclose(M, M.T, rtol=1e-9, atol=0.0):
+        return "M is not symmetric"
+    lowest = float(np.linalg.eigvalsh(M)[0])
+    return "" if lowest > 0 else f"M is not positive definite (λ_min = {lowest:.3g})"
 
 
 def _header(model: Model, settings: ExportSettings, nz: int) -> str:
@@ -166,7 +204,9 @@ def generate_sources(model: Model, metric: ca.Function,
     Raises
     ------
     ValueError
-        If the metric's signature does not match the model, a constant to
+        If the metric's signature does not match the model, its ``M`` is not
+        finite and positive definite or its ``K`` not finite at a sampled point
+        of the boxes (:data:`CHECK_POINTS`), a constant to
         write is not finite, or the geodesic has more than
         :data:`~ccm_casadi.codegen.settings.MAX_UNKNOWNS` unknowns.
     """
