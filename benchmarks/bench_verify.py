@@ -3,6 +3,7 @@
 Run from the repository root::
 
     python benchmarks/bench_verify.py reports/paper_example [--workers 2] [--scheduler ADDR]
+        [--out DIR]
 
 It loads the pair saved in the report folder (``weights.npz``) and the
 scenario of the same name, finds the worst rate ``β*`` with the falsifier
@@ -17,7 +18,7 @@ level was first proved (read off the run's history), and the boxes per
 second; absolute levels (``--levels``; by default the scenario's design β
 for the nominal domain, its β_ℓ and the issue's 0.18 for the robust one) are
 timed the same way. It writes ``bench_verify.md`` and ``bench_verify.json`` into
-``reports/benchmarks/NAME/``, all measured in this run.
+``--out`` (default ``reports/benchmarks/NAME/``), all measured in this run.
 """
 
 from __future__ import annotations
@@ -125,6 +126,9 @@ def main(argv=None) -> int:
     ap.add_argument("--tol", type=float, default=0.005)
     ap.add_argument("--batch", type=int, default=None,
                     help="boxes split per round (default: the run's)")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="folder for the table and json (default: "
+                         "reports/benchmarks/FOLDER's name)")
     args = ap.parse_args(argv)
     try:
         deltas = [float(v) for v in args.deltas.split(",")]
@@ -135,7 +139,8 @@ def main(argv=None) -> int:
         ap.error(f"--deltas and --levels must be comma-separated numbers (levels: "
                  f"'nominal;robust'), got {args.deltas!r} and {args.levels!r}")
     # beside, not inside, the run's report folder (that one holds only what the run writes)
-    out = Path(__file__).resolve().parents[1] / "reports" / "benchmarks" / args.folder.name
+    out = args.out or Path(__file__).resolve().parents[1] / "reports" / "benchmarks" / \
+        args.folder.name
     storage.check_replaceable(out / "bench_verify.md", title="# Verifier benchmark")
     storage.check_replaceable(out / "bench_verify.json", keys=("domain", "level"))
     scenario, network, weights = _pair(args.folder)

@@ -199,7 +199,8 @@ def test_every_committed_benchmark_output_counts_as_the_benchmarks_own():
     ("bench_controller", ["{user}"]),
     ("bench_training", ["paper_example", "--out", "{folder}"]),
     ("bench_verifier_feedback", ["--out", "{folder}"]),
-    ("bench_seeds", ["--scenario", "paper_example", "--seeds", "0", "--out", "{folder}"])])
+    ("bench_seeds", ["--scenario", "paper_example", "--seeds", "0", "--out", "{folder}"]),
+    ("bench_verify", [str(ROOT / "reports" / "paper_example"), "--out", "{folder}"])])
 def test_a_benchmark_never_replaces_a_users_file(tmp_path, capsys, name, args):
     """Found by a review: a user's file at a benchmark's output path was overwritten."""
     from ccm_casadi.errors import command_status
@@ -207,7 +208,8 @@ def test_a_benchmark_never_replaces_a_users_file(tmp_path, capsys, name, args):
     folder = tmp_path / "out"
     folder.mkdir()
     outputs = {"bench_controller": "user.json", "bench_training": "bench_training.md",
-               "bench_verifier_feedback": "verifier_feedback.md", "bench_seeds": "seed_study.md"}
+               "bench_verifier_feedback": "verifier_feedback.md", "bench_seeds": "seed_study.md",
+               "bench_verify": "bench_verify.md"}
     user = folder / outputs[name]
     user.write_text("USER DATA\n")
     argv = [a.format(user=user, folder=folder) for a in args]
