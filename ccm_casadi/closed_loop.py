@@ -34,6 +34,7 @@ from .mhe import HeldEstimate, MheSettings, MovingHorizonEstimator
 from .model import Model
 from .reference import ReferenceGenerator
 from .scenario import Scenario, Setpoint
+from .values import is_integer
 
 __all__ = ["ClosedLoopResult", "estimator_settings", "simulate", "simulate_scenario",
            "step_timings"]
@@ -314,16 +315,12 @@ def simulate(model: Model, controller, estimator, reference, x0, setpoints, true
     return log.result(r_true, estimator_on=not held)
 
 
-def _integer(v) -> bool:
-    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
-
-
 def _check_run(model, x0, true_parameter, steps, initial_estimate, estimator_start,
                noise_std) -> None:
     """:func:`simulate`'s arguments, each named when it is wrong (nothing is broadcast)."""
-    if not (_integer(steps) and steps >= 1):
+    if not (is_integer(steps) and steps >= 1):
         raise ConfigError(f"steps must be an integer ≥ 1, got {steps!r}")
-    if estimator_start is not None and not (_integer(estimator_start) and estimator_start >= 0):
+    if estimator_start is not None and not (is_integer(estimator_start) and estimator_start >= 0):
         raise ConfigError(f"estimator_start must be an integer ≥ 0 or None, got "
                           f"{estimator_start!r}")
     vectors = [("x0", x0, model.n), ("true_parameter", true_parameter, model.l),

@@ -83,6 +83,7 @@ from .certificate import linearise_batch as _linearise_batch
 from .errors import ConfigError, SolverError
 from .model import Model
 from .rates import closed_loop_rates
+from .values import is_integer, is_real
 
 __all__ = [
     "CommonMetricSettings",
@@ -193,20 +194,20 @@ class CommonMetricSettings:
         if self.heldout_x_count is not None:
             _check_counts("heldout_x_count", self.heldout_x_count, 1)
         for name in ("u_count", "heldout_u_count", "max_steps"):
-            if not (_is_integer(getattr(self, name)) and getattr(self, name) >= 1):
+            if not (is_integer(getattr(self, name)) and getattr(self, name) >= 1):
                 raise ConfigError(f"{name} must be a positive integer, got "
                                   f"{getattr(self, name)!r}")
-        if not (_is_integer(self.degree) and self.degree >= 0):
+        if not (is_integer(self.degree) and self.degree >= 0):
             raise ConfigError(f"degree must be a non-negative integer, got {self.degree!r}")
-        if not (_is_number(self.kappa) and self.kappa > 1.0):
+        if not (is_real(self.kappa) and self.kappa > 1.0):
             raise ConfigError(f"kappa must be a finite number larger than 1, got {self.kappa!r}")
-        if not (_is_number(self.tol) and 0.0 < self.tol < 1.0):
+        if not (is_real(self.tol) and 0.0 < self.tol < 1.0):
             raise ConfigError(f"tol must lie in (0, 1), got {self.tol!r}")
-        if not (_is_number(self.beta_low) and _is_number(self.beta_high)
+        if not (is_real(self.beta_low) and is_real(self.beta_high)
                 and self.beta_low < self.beta_high <= 1.0):
             raise ConfigError(f"need beta_low < beta_high <= 1, got beta_low = "
                               f"{self.beta_low!r}, beta_high = {self.beta_high!r}")
-        if not (_is_number(self.witness_tol) and self.witness_tol >= 0):
+        if not (is_real(self.witness_tol) and self.witness_tol >= 0):
             raise ConfigError(f"witness_tol must be a number ≥ 0, got {self.witness_tol!r}")
         if not isinstance(self.solver, str) or not self.solver:
             raise ConfigError(f"solver must be a CVXPY solver name, got {self.solver!r}")
@@ -214,19 +215,10 @@ class CommonMetricSettings:
             raise ConfigError(f"solver_options must be a dict, got {self.solver_options!r}")
 
 
-def _is_integer(v) -> bool:
-    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
-
-
-def _is_number(v) -> bool:
-    return (isinstance(v, (int, float, np.integer, np.floating))
-            and not isinstance(v, (bool, np.bool_)) and bool(np.isfinite(v)))
-
-
 def _check_counts(name: str, value, least: int) -> None:
     """An int or a sequence of ints, each at least ``least``; ConfigError otherwise."""
     values = list(value) if isinstance(value, (list, tuple, np.ndarray)) else [value]
-    if not values or not all(_is_integer(v) and v >= least for v in values):
+    if not values or not all(is_integer(v) and v >= least for v in values):
         what = " (so that the box's corners are included)" if least == 2 else ""
         raise ConfigError(f"{name} must be an integer ≥ {least} or a sequence of them{what}, "
                           f"got {value!r}")

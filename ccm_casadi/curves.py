@@ -16,6 +16,7 @@ import numpy as np
 from numpy.polynomial import chebyshev as cheb
 
 from .errors import ConfigError
+from .values import is_integral, is_real
 
 __all__ = ["GeodesicSettings", "quadrature_rule", "curve_basis"]
 
@@ -66,20 +67,20 @@ class GeodesicSettings:
     solver: str = "ipopt"
 
     def __post_init__(self):
-        if not _is_int(self.degree) or self.degree < 2:
+        if not is_integral(self.degree) or self.degree < 2:
             raise ConfigError(f"GeodesicSettings.degree must be an integer >= 2, got "
                               f"{self.degree!r}")
         if self.quadrature not in _QUADRATURES:
             raise ConfigError(f"GeodesicSettings.quadrature must be one of {_QUADRATURES}, "
                               f"got {self.quadrature!r}")
         needed = self.degree if self.quadrature == "gauss-legendre" else 2 * self.degree - 1
-        if not _is_int(self.nodes) or self.nodes < needed:
+        if not is_integral(self.nodes) or self.nodes < needed:
             raise ConfigError(f"GeodesicSettings: {self.quadrature} with degree {self.degree} "
                               f"needs at least {needed} nodes, got {self.nodes!r}")
-        if not (_is_real(self.tol) and self.tol > 0):
+        if not (is_real(self.tol) and self.tol > 0):
             raise ConfigError(f"GeodesicSettings.tol must be a positive number, got "
                               f"{self.tol!r}")
-        if not _is_int(self.max_iter) or self.max_iter < 0:
+        if not is_integral(self.max_iter) or self.max_iter < 0:
             raise ConfigError(f"GeodesicSettings.max_iter must be a non-negative integer, got "
                               f"{self.max_iter!r}")
         if not isinstance(self.warm_start, (bool, np.bool_)):
@@ -91,18 +92,6 @@ class GeodesicSettings:
         if self.solver not in _SOLVERS:
             raise ConfigError(f"GeodesicSettings.solver must be one of {_SOLVERS}, got "
                               f"{self.solver!r}")
-
-
-def _is_int(v) -> bool:
-    """Whether ``v`` is an integer value (a bool is not)."""
-    return (isinstance(v, (int, np.integer, float, np.floating))
-            and not isinstance(v, (bool, np.bool_)) and float(v).is_integer())
-
-
-def _is_real(v) -> bool:
-    """Whether ``v`` is a finite real number (a bool is not)."""
-    return (isinstance(v, (int, float, np.integer, np.floating))
-            and not isinstance(v, (bool, np.bool_)) and bool(np.isfinite(v)))
 
 
 def quadrature_rule(nodes: int, kind: str = "gauss-legendre") -> tuple[np.ndarray, np.ndarray]:

@@ -51,6 +51,7 @@ from .model import Model
 from .newton import projected_newton
 from .protocols import old_verb
 from .solvers import BufferedCall, SolverStats, ipopt_options
+from .values import is_integral, is_real
 
 __all__ = ["MheSettings", "EstimateResult", "MovingHorizonEstimator", "HeldEstimate",
            "cramer_rao_bound"]
@@ -146,19 +147,19 @@ class MheSettings:
             raise ConfigError(f"MheSettings.{name} must be {expected}, got "
                               f"{getattr(self, name)!r}")
 
-        if not (_real(self.prior_weight) and self.prior_weight >= 0):
+        if not (is_real(self.prior_weight) and self.prior_weight >= 0):
             bad("prior_weight", "a number >= 0")
-        if not (_real(self.forgetting) and 0 < self.forgetting <= 1):
+        if not (is_real(self.forgetting) and 0 < self.forgetting <= 1):
             bad("forgetting", "a number in (0, 1]")
         for name in ("min_steps", "newton_max_iter"):
-            if not (_integer(getattr(self, name)) and getattr(self, name) >= 1):
+            if not (is_integral(getattr(self, name)) and getattr(self, name) >= 1):
                 bad(name, "a positive integer")
-        if not (_integer(self.max_iter) and self.max_iter >= 0):
+        if not (is_integral(self.max_iter) and self.max_iter >= 0):
             bad("max_iter", "a non-negative integer")
-        if not (_integer(self.print_level) and 0 <= self.print_level <= 12):
+        if not (is_integral(self.print_level) and 0 <= self.print_level <= 12):
             bad("print_level", "an integer in [0, 12]")
         for name in ("tol", "acceptable_tol", "arrival_state_noise"):
-            if not (_real(getattr(self, name)) and getattr(self, name) > 0):
+            if not (is_real(getattr(self, name)) and getattr(self, name) > 0):
                 bad(name, "a positive number")
         for name in ("output_error", "arrival_cost"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
@@ -173,17 +174,6 @@ class MheSettings:
         if self.arrival_cost and self.forgetting != 1:
             raise ConfigError("MheSettings.arrival_cost assumes a constant parameter: "
                               f"forgetting must be 1, got {self.forgetting}")
-
-
-def _real(v) -> bool:
-    """Whether ``v`` is a finite real number (a bool is not)."""
-    return (isinstance(v, (int, float, np.integer, np.floating))
-            and not isinstance(v, (bool, np.bool_)) and bool(np.isfinite(v)))
-
-
-def _integer(v) -> bool:
-    """Whether ``v`` is an integer value (a bool is not)."""
-    return _real(v) and float(v).is_integer()
 
 
 #: Initial covariance of the arrival cost's filter, in box-scaled units (std 100 box widths:
@@ -309,7 +299,7 @@ class MovingHorizonEstimator:
         self.model = model
         self.settings = settings if settings is not None else MheSettings()
         s = self.settings
-        if not (_integer(horizon) and horizon >= 1):
+        if not (is_integral(horizon) and horizon >= 1):
             raise ConfigError(f"MHE horizon must be a positive integer, got {horizon!r}")
         self.horizon = N = int(horizon)
         if not s.min_steps <= N:

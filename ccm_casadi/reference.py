@@ -43,6 +43,7 @@ from .model import Model
 from .newton import kkt_newton
 from .protocols import old_verb
 from .solvers import BufferedCall, SolverStats, ipopt_options
+from .values import is_integral, is_real
 
 __all__ = ["ReferenceSettings", "ReferenceResult", "FeasibilityReport",
            "ReferenceGenerator", "check_feasible"]
@@ -105,14 +106,14 @@ class ReferenceSettings:
                               f"{getattr(self, name)!r}")
 
         for name in ("residual_tolerance", "tol", "constr_viol_tol"):
-            if not (_real(getattr(self, name)) and getattr(self, name) > 0):
+            if not (is_real(getattr(self, name)) and getattr(self, name) > 0):
                 bad(name, "a positive number")
-        if not (_real(self.bound_margin) and self.bound_margin >= 0):
+        if not (is_real(self.bound_margin) and self.bound_margin >= 0):
             bad("bound_margin", "a number >= 0")
         for name in ("newton_steps", "max_iter"):
-            if not (_integer(getattr(self, name)) and getattr(self, name) >= 0):
+            if not (is_integral(getattr(self, name)) and getattr(self, name) >= 0):
                 bad(name, "a non-negative integer")
-        if not (_integer(self.print_level) and 0 <= self.print_level <= 12):
+        if not (is_integral(self.print_level) and 0 <= self.print_level <= 12):
             bad("print_level", "an integer in [0, 12]")
         if not isinstance(self.retry_cold, (bool, np.bool_)):
             bad("retry_cold", "True or False")
@@ -120,17 +121,6 @@ class ReferenceSettings:
             bad("ipopt_options", "a dict")
         if self.solver not in ("ipopt", "newton"):
             bad("solver", "'ipopt' or 'newton'")
-
-
-def _real(v) -> bool:
-    """Whether ``v`` is a finite real number (a bool is not)."""
-    return (isinstance(v, (int, float, np.integer, np.floating))
-            and not isinstance(v, (bool, np.bool_)) and bool(np.isfinite(v)))
-
-
-def _integer(v) -> bool:
-    """Whether ``v`` is an integer value (a bool is not)."""
-    return _real(v) and float(v).is_integer()
 
 
 @dataclass

@@ -194,6 +194,7 @@ from .model import Model
 from .network import MetricNetwork
 from .rates import point_rates
 from .solvers import SolverStats, ipopt_options, one_blas_thread
+from .values import is_integer, is_real
 
 __all__ = ["TrainingSettings", "TrainingData", "points_data", "grid_data", "face_data",
            "RoundLog", "TrainingResult", "train"]
@@ -217,17 +218,8 @@ _HESSIANS = ("gauss-newton", "limited-memory", "proximal")
 VERIFIER_BOXES = 1_000_000
 
 
-def _is_integer(v) -> bool:
-    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
-
-
-def _is_number(v) -> bool:
-    return (isinstance(v, (int, float, np.integer, np.floating))
-            and not isinstance(v, (bool, np.bool_)) and bool(np.isfinite(v)))
-
-
 def _check_rate(name: str, value) -> None:
-    if not (_is_number(value) and 0 < value < 1):
+    if not (is_real(value) and 0 < value < 1):
         raise ConfigError(f"{name} must be a number in (0, 1), got {value!r}")
 
 
@@ -354,9 +346,9 @@ class TrainingSettings:
         _check_rate("beta", self.beta)
         if self.beta_relaxed is not None:
             _check_rate("beta_relaxed", self.beta_relaxed)
-        if not (_is_number(self.epsilon) and self.epsilon > 0):
+        if not (is_real(self.epsilon) and self.epsilon > 0):
             raise ConfigError(f"epsilon must be a positive number, got {self.epsilon!r}")
-        if not (_is_number(self.beta_margin) and self.beta_margin >= 0):
+        if not (is_real(self.beta_margin) and self.beta_margin >= 0):
             raise ConfigError(f"beta_margin must be a number ≥ 0, got {self.beta_margin!r}")
         if self.beta + self.beta_margin >= 1:
             raise ConfigError(f"beta + beta_margin must be below 1, got "
@@ -366,29 +358,29 @@ class TrainingSettings:
                             ("robust_check_x_count", 1), ("rounds", 1), ("max_iter", 1),
                             ("check_points", 1), ("add_per_round", 1)):
             value = getattr(self, name)
-            if value is not None and not (_is_integer(value) and value >= least):
+            if value is not None and not (is_integer(value) and value >= least):
                 raise ConfigError(f"{name} must be an integer ≥ {least} or None, got {value!r}")
         if self.verifier_boxes is not None and not (
-                _is_integer(self.verifier_boxes) and self.verifier_boxes >= 0):
+                is_integer(self.verifier_boxes) and self.verifier_boxes >= 0):
             raise ConfigError("verifier_boxes must be an integer ≥ 0 or None, got "
                               f"{self.verifier_boxes!r}")
-        if not (_is_integer(self.inner_iter) and self.inner_iter >= 1):
+        if not (is_integer(self.inner_iter) and self.inner_iter >= 1):
             raise ConfigError(f"inner_iter must be an integer ≥ 1, got {self.inner_iter!r}")
-        if not (_is_number(self.diagonal_floor) and self.diagonal_floor >= 0):
+        if not (is_real(self.diagonal_floor) and self.diagonal_floor >= 0):
             raise ConfigError(f"diagonal_floor must be a number ≥ 0, got {self.diagonal_floor!r}")
-        if not (_is_number(self.diagonal_weight) and self.diagonal_weight > 0):
+        if not (is_real(self.diagonal_weight) and self.diagonal_weight > 0):
             raise ConfigError("diagonal_weight must be a positive number, got "
                               f"{self.diagonal_weight!r}")
         if self.weight_decay is not None and not (
-                _is_number(self.weight_decay) and self.weight_decay >= 0):
+                is_real(self.weight_decay) and self.weight_decay >= 0):
             raise ConfigError("weight_decay must be a number ≥ 0 or None, got "
                               f"{self.weight_decay!r}")
-        if not (_is_number(self.damping) and self.damping > 0):
+        if not (is_real(self.damping) and self.damping > 0):
             raise ConfigError(f"damping must be a positive number, got {self.damping!r}")
         if self.hessian not in _HESSIANS:
             raise ConfigError(f"hessian must be one of {', '.join(map(repr, _HESSIANS))}, "
                               f"got {self.hessian!r}")
-        if not (_is_integer(self.seed) and self.seed >= 0):
+        if not (is_integer(self.seed) and self.seed >= 0):
             raise ConfigError(f"seed must be an integer ≥ 0, got {self.seed!r}")
         for name in ("face_points", "jit"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
