@@ -46,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__, storage
+from . import __version__, run_cache, storage
 from .certificate import box_grid, certify, grid_product, heldout_axis, robust_rate
 from .closed_loop import estimator_settings, simulate_scenario
 from .errors import CacheError, CcmError, ModelError, SolverError
@@ -128,174 +128,6 @@ def design_key(scenario: Scenario, network: MetricNetwork, settings: TrainingSet
         # candidate seeds (the run keeps the best of them): not in the key when there are none
         **({"seeds": list(scenario.seeds)} if scenario.seeds else {})}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
-
-
-class _ForeignPair(CacheError):
-    """A readable pair trained for another problem or design."""
-
-
-# what report.py reads from a training log (key -> accepted types; storage.check_fields)
-_LOG_KEYS = {"rounds": list, "seconds": float, "points": int, "dropped": int,
-             "converged": bool, "solver_status": str, "settings": dict}
-# tables a log holds when training asked the verifier or trained several seeds
-_LOG_TABLES = {"verifier": (list, type(None)), "candidates": (list, type(None))}
-_ROUND_KEYS = {"round": int, "points": int, "iterations": int, "seconds": float, "loss": float,
-               "fraction_satisfied": float, "status": str, "check_points": int,
-               "violations": int, "worst_check_rate": float, "added": int}
-_VERIFIER_KEYS = {"round": int, "proved": bool, "verified_beta": float,
-                  "falsified_worst": float, "boxes": int, "added": int, "seconds": float}
-_CANDIDATE_KEYS = {"seed": int, "rounds": int, "converged": bool, "falsified_nominal": float,
-                   "falsified_robust": float, "seconds": float}
-_SETTINGS_KEYS = ("epsilon", "beta_margin", "x_count", "u_count", "r_count")
-
-
-def _read_training_log(path: Path) -> dict:
-    """The training log saved with a pair; CacheError unless it has what the report needs."""
-    log = storage.read_json(path)
-    storage.check_fields(log, _LOG_KEYS, str(path), optional=_LOG_TABLES)
-    for name, fields, optional in (("rounds", _ROUND_KEYS, None),
-                                   ("verifier", _VERIFIER_KEYS, None),
-                                   ("candidates", _CANDIDATE_KEYS, {"proved": bool})):
-        for i, row in enumerate(log.get(name) or []):
-            storage.check_fields(row, fields, f"{path}: {name}[{i}]", optional)
-    if not log["rounds"] or any(k not in log["settings"] for k in _SETTINGS_KEYS):
-        raise CacheError(f"{path}: no rounds, or settings lack the keys {list(_SETTINGS_KEYS)}")
-    return log
-
-
-def _load_pair(folder: Path, key: str, network: MetricNetwork):
-    """``(weights, training log)`` saved in ``folder`` for ``key``.
-
-    Raises :class:`_ForeignPair` for a readable pair of another key and
-    :class:`CacheError` for anything unreadable, of the wrong size, not finite
-    or not matching the SHA-256 stored with its key.
-    """
-    path = folder / "weights.npz"
-    z = storage.read_npz(path, {"weights": "f", "key": "U"})
-    saved = str(z["key"])
-    if saved != key:
-        raise _ForeignPair(
-            f"{path} holds a metric trained for another problem or design (its key "
-            f"{saved} ≠ this design's key {key}); rerun with --retrain to replace it")
-    weights = z["weights"]
-    if weights.shape != (network.n_weights,):
-        raise CacheError(f"{path} holds {weights.size} weights (shape {weights.shape}) but the "
-                         f"network {network.sizes} has {network.n_weights}")
-    if not np.all(np.isfinite(weights)):
-        raise CacheError(f"{path} holds non-finite weights")
-    if "weights_sha256" in z:  # pairs saved before the hash existed have none
-        if str(z["weights_sha256"]) != storage.weights_digest(weights, key):
-            raise CacheError(f"{path}: the weights do not match the SHA-256 stored with their "
-                             "key (edited or corrupt)")
-    return weights, _read_training_log(folder / "training_log.json")
-
-
-def _cache_sources(out: Path, shipped=()):
-    """``out``, the finished report folders beside it, then the ``shipped`` folders.
-
-    Hidden or temporary folders beside ``out`` are never sources. ``shipped``
-    are read-only folders installed with the package for a bundled scenario
-    (:func:`~ccm_casadi.scenario.shipped_reports`); nothing is written to them.
-    """
-    yield out
-    seen = {os.path.abspath(out)}
-    try:
-        siblings = sorted(out.parent.iterdir())
-    except OSError:
-        siblings = []
-    for d in siblings:
-        if (d == out or d.name.startswith(".") or d.is_symlink() or not d.is_dir()
-                or not (d / "weights.npz").is_file()):
-            continue
-        if storage.is_report_folder(d):
-            seen.add(os.path.abspath(d))
-            yield d
-    for d in shipped:
-        if os.path.abspath(d) not in seen and (Path(d) / "weights.npz").is_file():
-            seen.add(os.path.abspath(d))
-            yield Path(d)
-
-
-def _find_pair(out: Path, key: str, network: MetricNetwork, warn, shipped=()):
-    """``(folder, weights, training log)`` of the saved pair to reuse, or ``(None,) * 3``.
-
-    ``out`` itself, a finished report folder beside it or a ``shipped`` folder
-    whose pair has this key; an unreadable pair is skipped with a warning; a
-    pair of another key in ``out`` is refused (:class:`CacheError`) if nothing
-    else matches.
-    """
-    foreign = None
-    for folder in _cache_sources(out, shipped):
-        if not os.path.lexists(folder / "weights.npz"):
-            continue
-        try:
-            weights, log = _load_pair(folder, key, network)
-        except _ForeignPair as exc:
-            if folder == out:
-                foreign = exc
-            continue
-        except CacheError as exc:
-            warn(f"{exc}; not reused")
-            continue
-        return folder, weights, log
-    if foreign is not None:
-        raise foreign
-    return None, None, None
-
-
-#: Entries (and their dtype kinds) every training checkpoint holds.
-_CHECKPOINT_ENTRIES = {"key": "U", "weights_sha256": "U", "state.weights": "f"}
-
-
-def _checkpoint_path(out: Path) -> Path:
-    return out.parent / f".{out.name}.checkpoint.npz"
-
-
-def _write_checkpoint(path: Path, key: str, state: dict) -> None:
-    """Save the training state atomically with the key and the weights' SHA-256."""
-    weights = np.asarray(state["weights"], dtype=float)
-    arrays = {"key": np.array(key), "format": np.array(1),
-              "weights_sha256": np.array(storage.weights_digest(weights, key))}
-    for name, value in state.items():
-        a = None if isinstance(value, (dict, list, tuple)) or value is None else np.asarray(value)
-        if a is None or a.dtype == object:
-            arrays[f"json.{name}"] = np.array(storage.json_text(value))
-        else:
-            arrays[f"state.{name}"] = a
-    storage.write_npz(path, **arrays)
-
-
-def _read_checkpoint(path: Path, key: str):
-    """The training state saved in ``path`` for ``key``; None for another key."""
-    z = storage.read_npz(path, _CHECKPOINT_ENTRIES)
-    if str(z["key"]) != key:
-        return None
-    state = {}
-    for name, a in z.items():
-        if name.startswith("state."):
-            state[name[6:]] = a.item() if a.ndim == 0 else a
-        elif name.startswith("json."):
-            try:
-                state[name[5:]] = json.loads(str(a))
-            except ValueError as exc:
-                raise CacheError(f"{path}: entry {name!r} is not JSON ({exc})") from exc
-    w = state["weights"]
-    if w.ndim != 1 or not np.all(np.isfinite(w)):
-        raise CacheError(f"{path} holds weights of shape {w.shape} or non-finite ones")
-    if str(z["weights_sha256"]) != storage.weights_digest(w, key):
-        raise CacheError(f"{path}: the weights do not match the SHA-256 stored with them")
-    return state
-
-
-def _check_state_format(path: Path, state) -> None:
-    """CacheError if the saved state is of another format than :func:`train` reads."""
-    from . import training
-    expected = getattr(training, "STATE_FORMAT", None)
-    if state is None or expected is None or "format" not in state:
-        return
-    if int(np.asarray(state["format"])) != expected:
-        raise CacheError(f"{path} holds a training state of format {state['format']}, "
-                         f"expected {expected}")
 
 
 #: Point budgets of the sampled grids a run evaluates. They are a little above the
@@ -541,7 +373,7 @@ def _start(scenario, out, progress, warn):
     try:
         storage.remove_stale_temporaries(out, lock.acquired, warn)
         storage.check_output(out)  # again, now that no other run of ours can change it
-        _check_checkpoint_owner(out)
+        run_cache.check_checkpoint_owner(out)
         _check_dynamics(scenario, tset)
         tmp = storage.make_temporary(out)
     except BaseException:
@@ -550,36 +382,13 @@ def _start(scenario, out, progress, warn):
     return _Run(scenario, out, tmp, tset, network, key, progress, warn), lock
 
 
-def _check_checkpoint_owner(out: Path) -> None:
-    """Refuse a file at the checkpoint's path that is not a checkpoint this package wrote.
-
-    The checkpoint beside the output folder is read to resume, replaced while
-    training and removed once the report is in place; a file there that is not
-    a readable checkpoint (its key, its weights and their SHA-256) may be the
-    user's, so the run stops before any work instead of replacing it.
-    """
-    ck = _checkpoint_path(out)
-    if not os.path.lexists(ck):
-        return
-    reason = "it is not a regular file" if ck.is_symlink() or not ck.is_file() else None
-    if reason is None:
-        try:
-            storage.read_npz(ck, _CHECKPOINT_ENTRIES)
-        except CacheError as exc:
-            reason = " ".join(str(exc).split())
-    if reason is not None:
-        raise storage.OutputError(
-            f"--out {out}: {ck} beside it is not a training checkpoint of ccm_casadi "
-            f"({reason}); refusing to replace or remove it: move it away to run")
-
-
 def _resume_state(run: _Run, ck: Path):
     """The training state of a checkpoint of this design, or None (unreadable: a warning)."""
     if not os.path.lexists(ck):
         return None
     try:
-        state = _read_checkpoint(ck, run.key)
-        _check_state_format(ck, state)
+        state = run_cache.read_checkpoint(ck, run.key)
+        run_cache.check_state_format(ck, state)
     except CacheError as exc:
         run.warn(f"{exc}; ignoring the checkpoint")
         return None
@@ -608,7 +417,7 @@ def _train_pair(run: _Run):
     if run.scenario.seeds:
         return _train_seeds(run)
 
-    ck = _checkpoint_path(run.out)
+    ck = run_cache.checkpoint_path(run.out)
     state = _resume_state(run, ck)
 
     def save_checkpoint(first, rounds=None):
@@ -617,7 +426,7 @@ def _train_pair(run: _Run):
             "weights": np.asarray(first, dtype=float),
             "round": len(rounds) if rounds is not None else 0}
         with _signals_deferred():
-            _write_checkpoint(ck, run.key, saved)
+            run_cache.write_checkpoint(ck, run.key, saved)
         _raise_if_signalled()
 
     tset, network, model = run.tset, run.network, run.scenario.model
@@ -706,7 +515,7 @@ def _pair_stage(run: _Run, retrain: bool, shipped) -> tuple:
     Returns ``(source folder or None, weights, training log, metric function)``.
     """
     t0 = time.perf_counter()
-    source, weights, training_log = ((None, None, None) if retrain else _find_pair(
+    source, weights, training_log = ((None, None, None) if retrain else run_cache.find_pair(
         run.out, run.key, run.network, run.warn, shipped=shipped))
     if weights is not None:
         run.say(f"reusing the trained metric saved in {source} (key {run.key[:12]}…)")
@@ -759,10 +568,10 @@ def _verify_and_save(run: _Run, pair: dict, grid: dict, common, options: dict):
         verification = _verification_stage(
             run.scenario, pair["metric"], run.network, pair["weights"], grid["cert"],
             grid["robust"], common, options["scheduler"], options["workers"], run.progress,
-            saved=_saved_verifications(folders, run.warn))
+            saved=run_cache.saved_verifications(folders, run.warn))
         storage.write_json(run.tmp / "verification.json",
-                           {"format": VERIFICATION_FORMAT,
-                            "entries": _sealed(verification["entries"])})
+                           {"format": run_cache.VERIFICATION_FORMAT,
+                            "entries": run_cache.sealed(verification["entries"])})
     run.timings["verification_s"] = time.perf_counter() - t0
     return verification
 
@@ -808,7 +617,7 @@ def _install(run: _Run) -> None:
     with _signals_deferred():
         storage.write_report_marker(run.tmp, __version__)
         storage.install_report(run.tmp, run.out, run.warn)
-        ck = _checkpoint_path(run.out)
+        ck = run_cache.checkpoint_path(run.out)
         if os.path.lexists(ck):
             ck.unlink()
 
@@ -948,90 +757,6 @@ def _certified_rates(scenario, verification) -> tuple:
     return certified, float(min(scenario.beta, max(certified, 0.0)))
 
 
-VERIFICATION_FORMAT = 1
-
-
-def _verification_key(metric, model, settings) -> str:
-    """Hash of everything a continuous certificate depends on (metric, plant, budgets)."""
-    blob = json.dumps({"metric": hashlib.sha256(metric.serialize().encode()).hexdigest(),
-                       "plant": model.source_hash, "settings": asdict(settings),
-                       "boxes": [model.state_box.tolist(), model.input_box.tolist(),
-                                 model.parameter_box.tolist()],
-                       "format": VERIFICATION_FORMAT,
-                       "verifier": VERIFIER_VERSION}, sort_keys=True)
-    return hashlib.sha256(blob.encode()).hexdigest()
-
-
-def _saved_verifications(folders, warn) -> dict:
-    """Entries of ``verification.json`` in the given report folders (unreadable: skipped).
-
-    A file of another format, or an entry that is not what the report needs
-    (:func:`_check_entry`: its fields and their types, each domain's sound bound
-    at most its sampled worst rate, and the SHA-256 sealed with it), is skipped
-    with one warning and verified again. Each file is read once.
-    """
-    entries, seen = {}, set()
-    for folder in folders:
-        path = None if folder is None else Path(os.path.abspath(folder)) / "verification.json"
-        if path is None or path in seen or not path.is_file():
-            continue
-        seen.add(path)
-        try:
-            data = storage.read_json(path)
-            if data.get("format") != VERIFICATION_FORMAT:
-                raise CacheError(f"{path} has format {data.get('format')!r}, not "
-                                 f"{VERIFICATION_FORMAT}")
-            storage.check_fields(data, {"entries": dict}, str(path))
-        except CacheError as exc:
-            warn(f"{exc}; not reused")
-            continue
-        for key, block in data["entries"].items():
-            try:
-                entries[key] = _check_entry(block, f"{path}: entry {key[:16]}…")
-            except CacheError as exc:
-                warn(f"{exc}; not reused")
-    return entries
-
-
-# what the report reads from a saved verification entry and from each of its domains
-_ENTRY_KEYS = {"verified_beta": float, "falsified_worst": float,
-               "verified_beta_relaxed": float, "falsified_worst_relaxed": float,
-               "nominal": dict, "robust": (dict, type(None)), "falsified_point": dict,
-               "boxes": int, "consistent": bool}
-_DOMAIN_KEYS = {"verified_beta": float, "falsified_worst": float, "gap": float, "boxes": int,
-                "seconds": float, "stopped": str, "proved": (bool, type(None))}
-
-
-def _entry_digest(block: dict) -> str:
-    """SHA-256 of an entry's canonical JSON text (its own ``sha256`` left out)."""
-    text = storage.json_text({k: v for k, v in block.items() if k != "sha256"}, sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()
-
-
-def _sealed(entries: dict) -> dict:
-    """The entries with the SHA-256 of each (checked when they are read again)."""
-    return {key: dict(block, sha256=_entry_digest(block)) for key, block in entries.items()}
-
-
-def _check_entry(block, where: str) -> dict:
-    """A saved verification entry without its seal; CacheError unless it is sound to reuse."""
-    storage.check_fields(block, _ENTRY_KEYS, where)
-    if "sha256" in block and block["sha256"] != _entry_digest(block):
-        raise CacheError(f"{where} does not match the SHA-256 sealed with it (edited or corrupt)")
-    pairs = [("nominal", "verified_beta", "falsified_worst")]
-    if block["robust"] is not None:
-        pairs.append(("robust", "verified_beta_relaxed", "falsified_worst_relaxed"))
-    for name, bound, worst in pairs:
-        d = block[name]
-        storage.check_fields(d, _DOMAIN_KEYS, f"{where}: {name}")
-        if d["verified_beta"] != block[bound] or d["falsified_worst"] != block[worst]:
-            raise CacheError(f"{where}: {bound!r} or {worst!r} differs from its {name} domain's")
-        if not d["verified_beta"] <= d["falsified_worst"]:  # NaN fails too
-            raise CacheError(f"{where}: the {name} bound {d['verified_beta']} is above the "
-                             f"worst rate found there, {d['falsified_worst']}: not a sound bound")
-    return {k: v for k, v in block.items() if k != "sha256"}
-
-
 def grid_starts(cert, robust) -> tuple:
     """The falsifier's extra starts from the sampled certificates: ``(nominal, robust)``.
 
@@ -1091,7 +816,7 @@ def _verification_stage(scenario, metric, network, weights, cert, robust, common
     out["entries"] = {}
     todo = []
     for name, fn, s, kw in jobs:
-        key = _verification_key(fn, model, s)
+        key = run_cache.verification_key(fn, model, s)
         if key in saved:
             _say(progress, f"  reusing the saved verification of the {name} metric "
                            f"(key {key[:12]}…)")
@@ -1287,7 +1012,7 @@ def _interrupted(out, signals, started: float = math.inf) -> int:
         return 128 + int(signum)
     line = f"{what}: nothing written" + (f" to {out}" if out is not None else "")
     if out is not None:
-        ck = _checkpoint_path(Path(os.path.abspath(out)))
+        ck = run_cache.checkpoint_path(Path(os.path.abspath(out)))
         if ck.is_file():
             line += f"; the training checkpoint {ck} is kept and the next run resumes from it"
     print(line, file=sys.stderr)

@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from ccm_casadi import run as run_module
+from ccm_casadi import run_cache
 from ccm_casadi.errors import ScenarioError
 from ccm_casadi.scenario import (
     bundled_problems,
@@ -71,7 +72,7 @@ def test_shipped_reports_only_for_bundled_scenarios(tmp_path):
 def test_the_shipped_verification_is_readable():
     folders = shipped_reports(bundled_problems() / "paper_example.toml")
     warnings = []
-    entries = run_module._saved_verifications(folders, warnings.append)
+    entries = run_cache.saved_verifications(folders, warnings.append)
     assert entries and warnings == []
 
 

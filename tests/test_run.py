@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from ccm_casadi import run as run_module
-from ccm_casadi import storage
+from ccm_casadi import run_cache, storage
 from ccm_casadi.errors import CacheError
 from ccm_casadi.run import main, run_scenario
 from ccm_casadi.scenario import load_scenario
@@ -330,7 +330,7 @@ def test_unreadable_cached_pair_is_skipped_with_one_warning(trained, tmp_path, c
         data["rounds"][0] = {"round": 1}
         log.write_text(json.dumps(data))
     warnings = []
-    assert run_module._find_pair(out, key, network, warnings.append) == (None, None, None)
+    assert run_cache.find_pair(out, key, network, warnings.append) == (None, None, None)
     assert len(warnings) == 1 and str(w if what == "weights" else log) in warnings[0]
     assert "\n" not in warnings[0]
     if corrupt == "weights_wrong_length":   # names the two different things, not two keys
@@ -348,17 +348,17 @@ def test_only_finished_sibling_report_folders_are_cache_sources(trained, tmp_pat
     (tmp_path / "unfinished" / storage.REPORT_MARKER).unlink()
     (tmp_path / "unfinished" / "summary.json").unlink()
     warnings = []
-    assert run_module._find_pair(tmp_path / "new", key, network, warnings.append)[0] is None
+    assert run_cache.find_pair(tmp_path / "new", key, network, warnings.append)[0] is None
     assert len(warnings) == 1 and "a_broken" in warnings[0]
     shutil.copytree(trained / "out", tmp_path / "b_good")
     legacy = tmp_path / "c_legacy"                                       # written before the marker
     shutil.copytree(trained / "out", legacy)
     (legacy / storage.REPORT_MARKER).unlink()
     warnings = []
-    folder, weights, log = run_module._find_pair(tmp_path / "new", key, network, warnings.append)
+    folder, weights, log = run_cache.find_pair(tmp_path / "new", key, network, warnings.append)
     assert folder == tmp_path / "b_good" and len(warnings) == 1 and log["rounds"]
     shutil.rmtree(tmp_path / "b_good")
-    assert run_module._find_pair(tmp_path / "new", key, network, lambda line: None)[0] == legacy
+    assert run_cache.find_pair(tmp_path / "new", key, network, lambda line: None)[0] == legacy
 
 
 def test_stale_temporaries_are_removed_and_never_reused(trained, tmp_path):
@@ -415,7 +415,7 @@ def test_a_file_at_the_checkpoint_path_that_is_not_a_checkpoint_is_refused(
 def test_a_checkpoint_of_another_design_is_replaced(trained, tmp_path, capsys):
     path, out = _copy(trained, tmp_path)
     ck = tmp_path / ".out.checkpoint.npz"
-    run_module._write_checkpoint(ck, "another design", {"weights": np.zeros(3)})
+    run_cache.write_checkpoint(ck, "another design", {"weights": np.zeros(3)})
     assert main([str(path), "--out", str(out), "--retrain", "--quiet", *FLAGS]) == 0
     assert not ck.exists()
     assert json.loads((out / "summary.json").read_text())["training"]["reused"] is False
@@ -483,7 +483,7 @@ def test_checkpoint_holds_the_whole_training_state(trained, tmp_path, monkeypatc
     with pytest.raises(KeyboardInterrupt):
         _run(path, tmp_path / "out")
     ck = tmp_path / ".out.checkpoint.npz"
-    saved = run_module._read_checkpoint(ck, key)
+    saved = run_cache.read_checkpoint(ck, key)
     with pytest.raises(RuntimeError, match="stop here"):
         _run(path, tmp_path / "out")
     assert seen[0] is None
@@ -493,12 +493,12 @@ def test_checkpoint_holds_the_whole_training_state(trained, tmp_path, monkeypatc
         np.testing.assert_array_equal(got["points"], state["points"])
         assert got["round"] == 3 and got["converged"] is False and got["nothing"] is None
         assert got["rng"] == state["rng"] and got["rounds"] == state["rounds"]
-    assert run_module._read_checkpoint(ck, "another key") is None
+    assert run_cache.read_checkpoint(ck, "another key") is None
     z = dict(np.load(ck))
     z["state.weights"] = z["state.weights"] + 1e-9       # edited: the hash refuses it
     np.savez(ck, **z)
     with pytest.raises(CacheError, match="SHA-256"):
-        run_module._read_checkpoint(ck, key)
+        run_cache.read_checkpoint(ck, key)
     assert _hidden(tmp_path) == [".out.checkpoint.npz"]
 
 

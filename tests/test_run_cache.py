@@ -1,6 +1,6 @@
-"""What a run reuses from a report folder is checked first: the training log and each saved
-verification entry (found by a review: wrong-typed values crashed the report, and an edited
-``verified_beta`` of 5.0 was reported as proved)."""
+"""Tests of ccm_casadi.run_cache: what a run reuses from a report folder is checked first,
+the training log and each saved verification entry (found by a review: wrong-typed values
+crashed the report, and an edited ``verified_beta`` of 5.0 was reported as proved)."""
 
 import json
 import math
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from ccm_casadi import run as run_module
+from ccm_casadi import run_cache
 from ccm_casadi.errors import CacheError
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -31,14 +31,14 @@ def _pair_key(data) -> str:
 def _saved(folder: Path, data, folders: int = 1):
     (folder / "verification.json").write_text(json.dumps(data))
     warnings = []
-    return run_module._saved_verifications([folder] * folders, warnings.append), warnings
+    return run_cache.saved_verifications([folder] * folders, warnings.append), warnings
 
 
 def test_every_committed_training_log_is_read():
     logs = sorted((ROOT / "reports").glob("*/training_log.json"))
     assert logs
     for path in logs:
-        assert run_module._read_training_log(path)["rounds"]
+        assert run_cache.read_training_log(path)["rounds"]
 
 
 def _set(path, value):
@@ -65,13 +65,13 @@ def test_a_training_log_with_a_value_of_the_wrong_type_is_not_reused(tmp_path, e
     path = tmp_path / "training_log.json"
     path.write_text(json.dumps(log))
     with pytest.raises(CacheError, match=str(path)):
-        run_module._read_training_log(path)
+        run_cache.read_training_log(path)
 
 
 def test_the_committed_entries_are_reused_without_a_warning(tmp_path):
     entries, warnings = _saved(tmp_path, _verification())
     assert len(entries) == 3 and warnings == []
-    sealed = dict(_verification(), entries=run_module._sealed(_verification()["entries"]))
+    sealed = dict(_verification(), entries=run_cache.sealed(_verification()["entries"]))
     again, warnings = _saved(tmp_path, sealed)
     assert again == entries and warnings == []        # the seal is checked, then dropped
 
@@ -107,7 +107,7 @@ def test_an_entry_that_is_not_sound_to_reuse_is_verified_again(tmp_path, how):
 
 def test_a_sealed_entry_edited_within_its_bounds_is_verified_again(tmp_path):
     data = _verification()
-    data["entries"] = run_module._sealed(data["entries"])
+    data["entries"] = run_cache.sealed(data["entries"])
     key = _pair_key(data)
     e = data["entries"][key]
     e["verified_beta"] = e["nominal"]["verified_beta"] = e["verified_beta"] + 1e-3
@@ -117,7 +117,7 @@ def test_a_sealed_entry_edited_within_its_bounds_is_verified_again(tmp_path):
 
 
 @pytest.mark.parametrize("data", [{"format": "one", "entries": {}},
-                                  {"format": run_module.VERIFICATION_FORMAT, "entries": []},
+                                  {"format": run_cache.VERIFICATION_FORMAT, "entries": []},
                                   [1, 2]], ids=["format", "entries", "list"])
 def test_a_verification_file_of_another_shape_warns_once(tmp_path, data):
     entries, warnings = _saved(tmp_path, data, folders=2)   # the same file through two folders

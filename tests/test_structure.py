@@ -12,8 +12,8 @@ PACKAGE = ROOT / "ccm_casadi"
 
 #: Modules whose functions must stay short (issue 12: about 80 lines at most, counted
 #: without the docstring).
-SHORT = ["ccm_casadi/run.py", "ccm_casadi/scenario.py", "ccm_casadi/benchmark.py",
-         "benchmarks/bench_controller.py"]
+SHORT = ["ccm_casadi/run.py", "ccm_casadi/run_cache.py", "ccm_casadi/scenario.py",
+         "ccm_casadi/benchmark.py", "benchmarks/bench_controller.py"]
 MAX_LINES = 80
 
 
