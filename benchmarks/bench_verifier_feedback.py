@@ -70,7 +70,8 @@ def _parse(argv):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--beta", type=float, default=0.26)
     p.add_argument("--margin", type=float, default=0.001)
-    p.add_argument("--hidden", default="15,15,15")
+    p.add_argument("--hidden", type=_widths, default=[15, 15, 15],
+                   help="hidden layer widths, comma-separated (default 15,15,15)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--verifier-boxes", type=int, default=300_000)
     p.add_argument("--check-boxes", type=int, default=1_000_000)
@@ -80,13 +81,21 @@ def _parse(argv):
     return p.parse_args(argv)
 
 
+def _widths(text: str) -> list:
+    """``--hidden``: comma-separated integers (MetricNetwork checks that they are positive)."""
+    try:
+        return [int(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"comma-separated integer widths, got {text!r}") from None
+
+
 def main(argv=None) -> int:
     args = _parse(argv)
     storage.check_replaceable(args.out / "verifier_feedback.md",
                               title="# Training with the verifier's feedback")
     storage.check_replaceable(args.out / "verifier_feedback.json", keys=("settings", "asked"))
     model = load_model(ROOT / "problems" / "cstr.py")
-    network = MetricNetwork.for_model(model, args.hidden.split(","))
+    network = MetricNetwork.for_model(model, args.hidden)
     settings = TrainingSettings(beta=args.beta, beta_margin=args.margin, x_count=5, u_count=3,
                                 r_count=3, rounds=12, seed=args.seed,
                                 verifier_boxes=args.verifier_boxes)

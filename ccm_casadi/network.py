@@ -21,6 +21,7 @@ import numpy as np
 
 from .errors import ConfigError
 from .model import Model
+from .values import is_integral
 
 __all__ = ["MetricNetwork"]
 
@@ -77,12 +78,13 @@ class MetricNetwork:
         -------
         MetricNetwork
         """
-        try:
-            widths = [h if isinstance(h, (bool, np.bool_)) or float(h) != int(h) else int(h)
-                      for h in hidden_layers]
-        except (TypeError, ValueError):
+        try:  # integral floats (15.0, as TOML or JSON may give) become ints; nothing else does
+            widths = [int(h) if is_integral(h) else h for h in hidden_layers]
+        except TypeError:
             raise ConfigError(f"hidden_layers must be a non-empty list of positive integers, "
                               f"got {hidden_layers!r}") from None
+        if isinstance(hidden_layers, str):
+            widths = [hidden_layers]  # a string is not a list of widths: refused below
         return cls(model.n, model.m, model.l, model.state_box, model.parameter_box, widths,
                    float(m_floor))
 
