@@ -73,7 +73,7 @@ def exported(cstr, metric, tmp_path_factory):
 def c_controller(cstr, exported):
     if CC is None:
         pytest.skip("no C compiler `cc` on PATH")
-    lib = build_shared_library(exported, cflags=("-std=c99", "-O2", "-Wall", "-Werror",
+    lib = build_shared_library(exported, cflags=("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror",
                                                  "-pedantic"))
     return CController(lib, cstr, n_interior=cstr.n * (GeodesicSettings().degree - 1))
 
@@ -258,7 +258,7 @@ def test_command_line_with_scenario(metric, tmp_path, monkeypatch, capsys):
     out = tmp_path / "c"
     assert main([str(PAPER), "--metric", str(metric_file), "--out", str(out)]) == 0
     exe = tmp_path / "example"
-    build = subprocess.run([CC, "-std=c99", "-O0", "-Wall", "-Werror", "-pedantic", "-o",
+    build = subprocess.run([CC, "-std=c99", "-O0", "-Wall", "-Wextra", "-Werror", "-pedantic", "-o",
                             str(exe), str(out / "example_main.c"), str(out / "ccm_controller.c"),
                             "-I", str(out), "-lm"], capture_output=True, text=True)
     assert build.returncode == 0, build.stderr
@@ -525,13 +525,28 @@ def _without_kernels(files, model, metric):
     return {**files, "ccm_controller.c": source}
 
 
+#: The one change to the former generator's output: CasADi's kernels are wrapped in a
+#: GCC/Clang pragma that silences -Wunused-parameter for them (their work arguments).
+PRAGMA_OPEN = ("/* The kernels share CasADi's one signature, whose work arguments some leave "
+               "unused. */\n#if defined(__GNUC__)\n#pragma GCC diagnostic push\n"
+               "#pragma GCC diagnostic ignored \"-Wunused-parameter\"\n#endif\n")
+PRAGMA_CLOSE = "\n#if defined(__GNUC__)\n#pragma GCC diagnostic pop\n#endif\n"
+
+
+def _without_pragma(files):
+    source = files["ccm_controller.c"]
+    assert source.count(PRAGMA_OPEN) == 1 and source.count(PRAGMA_CLOSE) == 1
+    return {**files, "ccm_controller.c": source.replace(PRAGMA_OPEN, "").replace(
+        PRAGMA_CLOSE, "")}
+
+
 def test_output_is_byte_identical_to_the_former_generator(cstr):
     manifest = json.loads((FIXTURES / "manifest.json").read_text())
     same_casadi = manifest["casadi"] == ca.__version__
     cases = reference_cases(cstr)
     assert set(cases) == set(manifest["exact"])
     for name, (model, metric, settings) in cases.items():
-        files = generate_sources(model, metric, settings)
+        files = _without_pragma(generate_sources(model, metric, settings))
         if same_casadi:  # the whole files, CasADi's kernels included
             assert {f: _sha(t) for f, t in files.items()} == manifest["exact"][name], name
         stripped = _without_kernels(files, model, metric)

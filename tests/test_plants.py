@@ -259,7 +259,7 @@ def test_common_metric_sdp():
 def test_c_export_compiles_and_agrees_with_python(plant, tmp_path):
     model, metric = plant["model"], plant["metric"]
     exported = export_controller(model, metric, ExportSettings(), tmp_path)
-    lib = build_shared_library(exported, cflags=("-std=c99", "-O2", "-Wall", "-Werror",
+    lib = build_shared_library(exported, cflags=("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror",
                                                  "-pedantic"))
     c = CController(lib, model, n_interior=model.n * (GeodesicSettings().degree - 1))
     python = GeodesicController(model, metric, GeodesicSettings())
