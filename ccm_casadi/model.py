@@ -217,12 +217,15 @@ class Model:
         successors : ndarray, shape (count, n)
             ``x+ = f(r, x) + g(r, x) u`` at each point.
         """
-        n, m = self.n, self.m
         points = box_points(np.vstack([self.state_box, self.input_box, self.parameter_box]),
                             count)
-        P = points.T
-        successors = np.array(self._step.map(count)(P[:n], P[n:n + m], P[n + m:])).T
-        return points, successors.reshape(count, n)
+        return points, self._successors(points)
+
+    def _successors(self, points: np.ndarray) -> np.ndarray:
+        """``x+`` at each row ``(x, u, r)`` of ``points``, shape ``(rows, n)``."""
+        n, m, P = self.n, self.m, points.T
+        out = self._step.map(points.shape[0])(P[:n], P[n:n + m], P[n + m:])
+        return np.array(out).T.reshape(-1, n)
 
     def fingerprint_mismatch(self, points, successors, rtol: float = 1e-9) -> str:
         """Where this plant does not give ``successors`` at ``points`` ('' if it does).
@@ -246,9 +249,7 @@ class Model:
         if points.shape[1:] != (k,) or successors.shape != (points.shape[0], n):
             return (f"points of {points.shape[1:]} and successors of {successors.shape[1:]} "
                     f"entries, for a plant of {n} states, {self.m} inputs, {self.l} parameters")
-        P = points.T
-        ours = np.array(self._step.map(points.shape[0])(P[:n], P[n:n + self.m],
-                                                          P[n + self.m:])).T.reshape(-1, n)
+        ours = self._successors(points)
         scale = np.maximum(np.maximum(np.abs(ours), np.abs(successors)), 1.0)
         bad = np.flatnonzero(np.any(~(np.abs(ours - successors) <= rtol * scale), axis=1))
         if not bad.size:
