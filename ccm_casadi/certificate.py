@@ -133,7 +133,7 @@ def casadi_metric_batch(metric: ca.Function) -> MetricBatch:
     def evaluate(X, R):
         X, R = np.atleast_2d(X), np.atleast_2d(R)
         N = X.shape[0]
-        M, K = metric.map(N)(X.T, R.T)
+        M, K = metric.map(N)(X.T, R.T)[:2]  # outputs after (M, K), if any, are not read
         M = np.array(M).reshape(n, N, n).transpose(1, 0, 2)
         K = np.array(K).reshape(m, N, n).transpose(1, 0, 2)
         return M, K

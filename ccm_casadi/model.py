@@ -227,31 +227,42 @@ class Model:
         out = self._step.map(points.shape[0])(P[:n], P[n:n + m], P[n + m:])
         return np.array(out).T.reshape(-1, n)
 
-    def fingerprint_mismatch(self, points, successors, rtol: float = 1e-9) -> str:
-        """Where this plant does not give ``successors`` at ``points`` ('' if it does).
+    def fingerprint_mismatch(self, points, successors, rtol: float = 1e-7) -> str:
+        """Where this plant or its boxes do not give ``successors`` at ``points`` ('' if not).
 
         Parameters
         ----------
         points, successors : array_like
             As returned by :meth:`fingerprint` (of this plant or another).
         rtol : float
-            Relative tolerance (of the larger of the two successors and 1).
+            Relative tolerance (of the larger of the two successors and 1);
+            a NaN matches a NaN.
 
         Returns
         -------
         str
-            Empty when the plant matches; else the first point where it does
-            not, with both successors, or the sizes that differ.
+            Empty when the plant matches; else the sizes that differ, the boxes
+            (the points are not those of this plant's boxes), or the first
+            point where the successors differ, with both.
         """
         points, successors = (np.atleast_2d(np.asarray(v, dtype=float))
                               for v in (points, successors))
         n, k = self.n, self.n + self.m + self.l
-        if points.shape[1:] != (k,) or successors.shape != (points.shape[0], n):
-            return (f"points of {points.shape[1:]} and successors of {successors.shape[1:]} "
-                    f"entries, for a plant of {n} states, {self.m} inputs, {self.l} parameters")
+        if (points.shape[0] < 1 or points.shape[1:] != (k,)
+                or successors.shape != (points.shape[0], n)):
+            return (f"{points.shape[0]} points of {points.shape[1:]} and successors of "
+                    f"{successors.shape[1:]} entries, for a plant of {n} states, {self.m} "
+                    f"inputs, {self.l} parameters")
+        boxes = np.vstack([self.state_box, self.input_box, self.parameter_box])
+        ours = box_points(boxes, points.shape[0])
+        width = np.maximum(boxes[:, 1] - boxes[:, 0], 1e-300)
+        if not np.all(np.abs(points - ours) <= 1e-12 * (width + np.abs(ours))):
+            return "the saved points are not those of this plant's boxes (another box)"
         ours = self._successors(points)
         scale = np.maximum(np.maximum(np.abs(ours), np.abs(successors)), 1.0)
-        bad = np.flatnonzero(np.any(~(np.abs(ours - successors) <= rtol * scale), axis=1))
+        same = ((np.abs(ours - successors) <= rtol * scale) | (ours == successors)
+                | (np.isnan(ours) & np.isnan(successors)))
+        bad = np.flatnonzero(~np.all(same, axis=1))
         if not bad.size:
             return ""
         i = bad[0]

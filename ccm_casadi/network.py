@@ -78,13 +78,14 @@ class MetricNetwork:
         -------
         MetricNetwork
         """
+        wrong = ConfigError(f"hidden_layers must be a non-empty list of positive integers, "
+                            f"got {hidden_layers!r}")
+        if isinstance(hidden_layers, (str, bytes)):
+            raise wrong
         try:  # integral floats (15.0, as TOML or JSON may give) become ints; nothing else does
             widths = [int(h) if is_integral(h) else h for h in hidden_layers]
         except TypeError:
-            raise ConfigError(f"hidden_layers must be a non-empty list of positive integers, "
-                              f"got {hidden_layers!r}") from None
-        if isinstance(hidden_layers, str):
-            widths = [hidden_layers]  # a string is not a list of widths: refused below
+            raise wrong from None
         return cls(model.n, model.m, model.l, model.state_box, model.parameter_box, widths,
                    float(m_floor))
 

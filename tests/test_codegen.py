@@ -679,7 +679,8 @@ def test_corrupt_metric_file_gives_one_line(metric, tmp_path, capsys):
     random_mlp_metric(3, 1, 2, seed=0).save(str(wrong))
     assert main([str(PAPER), "--metric", str(wrong), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and str(wrong) in err and "does not fit" in err
+    assert len(err.splitlines()) == 1 and str(wrong) in err
+    assert "refused for plant" in err and "must be (2, 1)" in err
     assert not out.exists()
 
 
@@ -721,6 +722,8 @@ def test_a_metric_that_cannot_be_a_metric_is_not_exported(cstr, tmp_path, capsys
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and fault in err and not out.exists()
     generate_sources(cstr, _constant_metric(np.eye(2), [[0.0, 0.0]]))  # a valid one passes
+    # rounding on an entry near 0 is not asymmetry (the check is relative to M's size)
+    generate_sources(cstr, _constant_metric([[2.0, 1e-17], [2e-17, 2.0]], [[0.0, 0.0]]))
 
 
 def test_a_report_folders_metric_is_not_exported_for_another_plant(cstr, metric, tmp_path,

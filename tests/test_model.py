@@ -256,7 +256,16 @@ def test_the_fingerprint_tells_plants_of_the_same_sizes_apart(cstr):
     where = _same_sizes_other_plant(cstr).fingerprint_mismatch(points, successors)
     assert where.startswith("at x = ") and "the saved one" in where
     edited = successors.copy()
-    edited[5, 1] *= 1 + 1e-7
+    edited[5, 1] *= 1 + 1e-5
     assert "the saved one" in cstr.fingerprint_mismatch(points, edited)
     assert "2 states" in cstr.fingerprint_mismatch(points[:, :4], successors)
     assert cstr.fingerprint_mismatch(points, np.full_like(successors, np.nan)) != ""
+
+
+def test_the_fingerprint_of_a_plant_with_nan_matches_itself_and_empty_ones_do_not():
+    """Found by a review: NaN = NaN was a mismatch, and no points crashed CasADi's map."""
+    model = Model(lambda x, r: (ca.sqrt(x), ca.DM.ones(1, 1)), [[-1, 1]], [[-1, 1]], [[0, 1]],
+                  1.0, name="sqrt")
+    points, successors = model.fingerprint()
+    assert np.any(np.isnan(successors)) and model.fingerprint_mismatch(points, successors) == ""
+    assert "0 points" in model.fingerprint_mismatch(np.zeros((0, 3)), np.zeros((0, 1)))

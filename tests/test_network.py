@@ -134,7 +134,7 @@ def test_saved_function_loads_with_the_same_values(cstr, tmp_path):
                 np.testing.assert_array_equal(np.array(a), np.array(b))
 
 
-@pytest.mark.parametrize("widths", [[0], [], ["abc"], [2.5], [-1], [True], ["15"], "15", 15])
+@pytest.mark.parametrize("widths", [[0], [], ["abc"], [2.5], [-1], [True], ["15"], "15", b"15", 15])
 def test_hidden_layers_that_are_not_positive_widths_are_refused(cstr, widths):
     """Found by a review: a zero-width network was trained and reported."""
     with pytest.raises(ConfigError, match="hidden_layers"):

@@ -11,7 +11,7 @@ from ccm_casadi import storage
 from ccm_casadi.errors import CacheError
 from ccm_casadi.model import Model, load_model
 from ccm_casadi.network import MetricNetwork
-from ccm_casadi.pair import TrainedPair
+from ccm_casadi.pair import TrainedPair, plant_arrays
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "reports" / "paper_example"
@@ -99,6 +99,22 @@ def test_a_pair_is_refused_for_another_plant_of_the_same_sizes(cstr, tmp_path):
                   cstr.parameter_box, cstr.dt, name="wider")
     with pytest.raises(CacheError, match="box x_box"):
         TrainedPair.load(tmp_path / "with", wider)
+    # a run's folder has no x_box / r_box: the saved points carry the boxes (found by a review)
+    run_style = tmp_path / "run"
+    run_style.mkdir()
+    storage.write_npz(run_style / "weights.npz", weights=pair.weights, key=np.array("k"),
+                      weights_sha256=np.array(pair.weights_sha256),
+                      sizes=np.array(network.sizes), m_floor=np.array(network.m_floor),
+                      **plant_arrays(cstr))
+    assert TrainedPair.load(run_style, cstr).key == "k"
+    for box in ("state_box", "input_box", "parameter_box"):
+        edited = {"state_box": cstr.state_box, "input_box": cstr.input_box,
+                  "parameter_box": cstr.parameter_box}
+        edited[box] = edited[box] + 0.05
+        moved = Model(cstr.dynamics, edited["state_box"], edited["input_box"],
+                      edited["parameter_box"], cstr.dt, name="moved")
+        with pytest.raises(CacheError, match="not those of this plant's boxes"):
+            TrainedPair.load(run_style, moved)
     pair.save(tmp_path / "without")  # saved without the model: only sizes and boxes checked
     assert TrainedPair.load(tmp_path / "without", other).key == "k"
     z = storage.read_npz(tmp_path / "with" / "weights.npz")

@@ -30,7 +30,8 @@ def load_metric(path, model: Model | None = None) -> ca.Function:
         The metric file.
     model : Model, optional
         When given, the metric's signature must match the plant's sizes, its
-        ``M`` be finite and positive definite at sampled points of the boxes,
+        ``M`` be finite, symmetric and positive definite and its ``K`` finite
+        at sampled points of the boxes,
         and, in a report folder (``weights.npz`` beside it), the pair must
         have been trained for this plant (:func:`~ccm_casadi.pair.check_plant`).
 
@@ -59,7 +60,7 @@ def load_metric(path, model: Model | None = None) -> ca.Function:
         try:
             _check_metric(model, metric)
         except ValueError as exc:
-            raise CacheError(f"metric file {path} does not fit plant {model.name!r}: "
+            raise CacheError(f"metric file {path} refused for plant {model.name!r}: "
                              f"{exc}") from exc
         beside = path.parent / "weights.npz"
         if beside.is_file():  # a report folder: its pair says which plant it was trained for

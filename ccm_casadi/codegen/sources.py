@@ -15,6 +15,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from ..certificate import casadi_metric_batch
 from ..curves import GeodesicSettings, curve_basis, quadrature_rule
 from ..model import Model, box_points
 from .kernels import node_kernels, work_sizes
@@ -108,9 +109,7 @@ def _check_metric_values(model: Model, metric: ca.Function) -> None:
     n, boxes = model.n, np.vstack([model.state_box, model.parameter_box])
     points = np.vstack([boxes.mean(axis=1), box_points(boxes, CHECK_POINTS)])
     count = points.shape[0]
-    M, K = metric.map(count)(points[:, :n].T, points[:, n:].T)[:2]
-    M = np.array(M, dtype=float).reshape(n, count, n).transpose(1, 0, 2)
-    K = np.array(K, dtype=float).reshape(model.m, count, n).transpose(1, 0, 2)
+    M, K = casadi_metric_batch(metric)(points[:, :n], points[:, n:])
     for i in range(count):
         fault = _metric_fault(M[i], K[i])
         if fault:
@@ -125,7 +124,7 @@ def _metric_fault(M: np.ndarray, K: np.ndarray) -> str:
         return "M is not finite"
     if not np.all(np.isfinite(K)):
         return "K is not finite"
-    if not np.allclose(M, M.T, rtol=1e-9, atol=0.0):
+    if not np.max(np.abs(M - M.T)) <= 1e-9 * np.max(np.abs(M)):
         return "M is not symmetric"
     lowest = float(np.linalg.eigvalsh(M)[0])
     return "" if lowest > 0 else f"M is not positive definite (λ_min = {lowest:.3g})"
