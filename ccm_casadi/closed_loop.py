@@ -349,6 +349,8 @@ def _step(model, parts, log, k, r_hat, last_ref, x_sp, run_estimator):
         log.estimate[k] = r_hat
         if last_ref is not None:
             log.x_ref[k], log.u_ref[k] = last_ref.x_ref, last_ref.u_ref
+        else:  # no reference yet: none is logged (the log's zeros could lie outside the box)
+            log.x_ref[k], log.u_ref[k] = np.nan, np.nan
         log.u[k] = log.u[k - 1] if k > 0 else model.input_box.mean(axis=1)
         log.distance[k] = np.nan
         return r_hat, last_ref

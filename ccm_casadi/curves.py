@@ -41,9 +41,11 @@ class GeodesicSettings:
         ``"gauss-legendre"`` or ``"clenshaw-curtis"``.
     tol : float
         IPOPT's ``tol`` (on the energy's gradient, the problem being unconstrained).
+        The ``"newton"`` kernel has its own tolerances (``ExportSettings``).
     max_iter : int
-        IPOPT's ``max_iter``. ``0`` makes every solve stop at iteration 0, which
-        forces the straight-line fallback (used by the tests).
+        IPOPT's ``max_iter``. ``0`` makes every IPOPT solve stop at iteration 0,
+        which forces the straight-line fallback (used by the tests); the
+        ``"newton"`` kernel, which caps its own steps, does not read it.
     warm_start : bool
         Start each solve from the previous call's interior coefficients (else
         from the straight line).

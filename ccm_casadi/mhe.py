@@ -77,10 +77,13 @@ class MheSettings:
         Weight of a step relative to the next newer one, in ``(0, 1]``; the
         newest step has weight 1.
     min_steps : int
-        Fewest measured steps needed for an estimate; with fewer the call
+        Fewest measured steps needed for an estimate (steps whose residual
+        reads a non-finite measurement do not count); with fewer the call
         returns the previous estimate with ``success=False``.
     max_iter : int
-        IPOPT ``max_iter`` (0 forces a failure, which tests use).
+        IPOPT ``max_iter`` (0 forces a failure of IPOPT, which tests use; with
+        ``solver="newton"`` a converged Newton solve never reaches IPOPT,
+        whose fallback ``newton_max_iter`` caps instead).
     output_error : bool
         ``False`` (default): the paper's prediction-error form, each
         ``x_{i+1}`` predicted from the *measured* ``x_i``. ``True``: the
@@ -401,8 +404,11 @@ class MovingHorizonEstimator:
         """Estimate ``r̂`` from the measured history, warm-started at the previous one.
 
         Only the last ``horizon`` steps are used; with fewer steps the empty
-        slots of the window get weight 0. Never raises for bad data or a solver
-        failure: the previous estimate is returned with ``success=False``.
+        slots of the window get weight 0, and so do the residuals that read a
+        measurement that is not finite (a sensor fault; in the output-error
+        form a window starts at its first finite state, and a non-finite input
+        in it is refused). Never raises for bad data or a solver failure: the
+        previous estimate is returned with ``success=False``.
 
         Parameters
         ----------
@@ -467,17 +473,20 @@ class MovingHorizonEstimator:
         k = min(U.shape[0], N)
         if k < self.settings.min_steps:
             return None, f"{k} measured steps, at least {self.settings.min_steps} needed", None, k
-        Xw, Uw = X[X.shape[0] - k - 1:], U[U.shape[0] - k:]
-        if not (np.all(np.isfinite(Xw)) and np.all(np.isfinite(Uw))):
-            return None, "non-finite measurement in the estimation window", None, k
         if not np.all(np.isfinite(prev)):
             return None, "previous estimate is not finite", None, k
+        window = self._window(X, U, k)
+        if isinstance(window, str):
+            return None, window, None, k
+        Xw, Uw, usable = window
+        k = Uw.shape[0]
         X_full = np.tile(self._x_fill, (N + 1, 1))
         U_full = np.tile(self._u_fill, (N, 1))
         X_full[N - k:] = Xw
         U_full[N - k:] = Uw
         w = self._age_weights.copy()
         w[:N - k] = 0.0
+        w[N - k:][~usable] = 0.0
         z_prev = np.clip((prev - self._lo) / self._width, 0.0, 1.0)
         # rows of X_full / U_full are x_i / u_i: row-major flattening equals vec() of
         # the n x (N+1) / m x N symbol matrices (column-major)
@@ -500,6 +509,36 @@ class MovingHorizonEstimator:
             p = np.concatenate([p, mean, info.reshape(-1, order="F")])
         x0 = np.concatenate([z_prev, Xw[0]]) if self.settings.output_error else z_prev
         return x0, p, first, k
+
+    def _window(self, X, U, k):
+        """``(states, inputs, usable)`` of the last ``k`` steps, or why there is no window.
+
+        A measurement that is not finite (a sensor fault) carries no
+        information: every residual that reads it gets weight 0 and its row the
+        fill value, so one bad sample does not stop the estimator for a whole
+        horizon. Equation error: residual ``i`` reads ``x_i``, ``u_i`` and
+        ``x_{i+1}``. Output error: residual ``i`` reads ``x_{i+1}`` only, the
+        window starts at its first finite state (earlier steps are dropped), and
+        the inputs must all be finite (the states are simulated through them).
+        """
+        n_valid = self.settings.min_steps
+        Xw, Uw = X[X.shape[0] - k - 1:], U[U.shape[0] - k:]
+        bad_x = ~np.all(np.isfinite(Xw), axis=1)
+        if self.settings.output_error:
+            drop = int(np.argmin(bad_x)) if not np.all(bad_x) else k + 1
+            Xw, Uw, bad_x = Xw[drop:], Uw[drop:], bad_x[drop:]
+            if not np.all(np.isfinite(Uw)):
+                return "non-finite input in the estimation window"
+            usable = ~bad_x[1:]
+        else:
+            bad_u = ~np.all(np.isfinite(Uw), axis=1)
+            usable = ~(bad_x[:-1] | bad_x[1:] | bad_u)
+        if int(np.sum(usable)) < n_valid:
+            return (f"{int(np.sum(usable))} usable measured steps in the window (the others "
+                    f"read a non-finite measurement), at least {n_valid} needed")
+        Xw = np.where(bad_x[:, None], self._x_fill, Xw)
+        Uw = np.where(np.isfinite(Uw), Uw, self._u_fill)
+        return Xw, Uw, usable
 
     def _solve(self, x0, p, start):
         """``(decision, cost, SolverStats)``: Newton first if asked, else (or then) IPOPT.

@@ -216,11 +216,23 @@ def test_poisoned_measurement_is_counted_and_the_loop_continues(scenario, contro
 
     result = simulate_scenario(s, controller, measurement=sensor)
     assert result.fault_steps()["measurement_invalid"] == sorted(poisoned)
-    assert result.faults["estimator_failed"] >= 1  # windows holding the bad sample
+    assert result.faults["estimator_failed"] == 0  # windows holding the bad sample skip it
     np.testing.assert_array_equal(result.u[10], result.u[9])  # input held
     assert np.all(np.isfinite(result.x)) and np.all(np.isfinite(result.u))
     np.testing.assert_allclose(result.estimate[-1], TRUE_DA, rtol=1e-3)
     assert np.linalg.norm(result.x[-1] - true_equilibrium) < 1e-4
+
+
+def test_no_reference_is_logged_before_the_first_valid_measurement(scenario, controller):
+    """Found by a review: a bad first sample logged x_ref = 0, outside the state box."""
+    def sensor(k, y):
+        if k == 0:
+            y[:] = np.inf
+        return y
+
+    result = simulate_scenario(replace(scenario, steps=5), controller, measurement=sensor)
+    assert np.all(np.isnan(result.x_ref[0])) and np.all(np.isnan(result.u_ref[0]))
+    assert np.all(np.isfinite(result.x_ref[1:])) and np.all(np.isfinite(result.u[1:]))
 
 
 def test_wrong_estimate_stays_within_the_lemma1_bound(scenario, controller, constant_pair):

@@ -87,18 +87,32 @@ def test_forced_failure_returns_previous(cstr, data):
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf])
-def test_non_finite_measurement_returns_previous(estimator, data, bad):
+def test_a_non_finite_sample_in_the_window_is_skipped(cstr, estimator, data, bad):
+    """Found by a review: one bad sensor sample stopped the estimator for a whole horizon."""
     X, U = data
     X = X[:11].copy()
-    X[7, 0] = bad
+    X[7, 0] = bad  # residuals 6 and 7 read it: weight 0, the other 8 estimate
     res = estimator.update(X, U[:10], WRONG_DA)
-    assert not res.success and "non-finite" in res.message
-    np.testing.assert_array_equal(res.estimate, WRONG_DA)
+    assert res.success, res.message
+    assert np.max(np.abs(res.estimate / TRUE_DA - 1.0)) < 1e-6
     U_bad = U[:10].copy()
-    U_bad[3, 0] = bad
+    U_bad[3, 0] = bad  # residual 3 reads it
     res = estimator.update(data[0][:11], U_bad, WRONG_DA)
-    assert not res.success
+    assert res.success and np.max(np.abs(res.estimate / TRUE_DA - 1.0)) < 1e-6
+    few = MovingHorizonEstimator(cstr, 10, MheSettings(min_steps=9))
+    res = few.update(X, U[:10], WRONG_DA)  # 8 usable residuals < 9
+    assert not res.success and "8 usable measured steps" in res.message
     np.testing.assert_array_equal(res.estimate, WRONG_DA)
+    # output error simulates through the inputs: a non-finite one is refused
+    output = MovingHorizonEstimator(cstr, 10, MheSettings(output_error=True))
+    res = output.update(data[0][:11], U_bad, WRONG_DA)
+    assert not res.success and "non-finite input" in res.message
+    np.testing.assert_array_equal(res.estimate, WRONG_DA)
+    first_bad = data[0][:11].copy()
+    first_bad[0, :] = bad  # the window's first state: the window starts one step later
+    res = output.update(first_bad, U[:10], WRONG_DA)
+    assert res.success and res.steps == 9
+    assert np.max(np.abs(res.estimate / TRUE_DA - 1.0)) < 1e-6
 
 
 def test_non_finite_sample_outside_window_is_ignored(estimator, data):
@@ -219,19 +233,16 @@ def test_arrival_cost_restarts_on_a_different_history(cstr, long_noisy):
     np.testing.assert_array_equal(used.update(X[:41], U[:40], WRONG_DA).estimate, b.estimate)
 
 
-def test_arrival_cost_skips_a_non_finite_measurement_that_left_the_window(cstr, long_noisy):
+def test_arrival_cost_and_window_skip_a_non_finite_measurement(cstr, long_noisy):
     X, _, U = long_noisy
     X = X.copy()
     X[5, 0] = np.nan
     est = MovingHorizonEstimator(cstr, 10, MheSettings(output_error=True, arrival_cost=True))
     prev = WRONG_DA.copy()
     for k in range(1, 41):
-        res = est.update(X[:k + 1], U[:k], prev)
-        if 5 <= k <= 15:  # the window holds the bad sample
-            assert not res.success
-        else:
-            assert res.success, (k, res.message)
-            prev = res.estimate
+        res = est.update(X[:k + 1], U[:k], prev)  # a window holding the bad sample skips it
+        assert res.success, (k, res.message)
+        prev = res.estimate
     assert np.max(np.abs(prev / TRUE_DA - 1.0)) < 1e-6
 
 
