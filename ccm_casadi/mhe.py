@@ -248,9 +248,10 @@ def _window_objective(model: Model, N: int, s: MheSettings, scale, lo, width) ->
         for i in range(N):
             x_hat = start[i + 1] * xi + (1 - start[i + 1]) * model.step(x_hat, U[:, i], r)
             data += w[i] * ca.sumsqr(scale * (X[:, i + 1] - x_hat))
-        # the measured first state of the window: the last slot where start = 1
+        # the measured first state of the window: the last slot where start = 1; it is
+        # k = N + 1 − Σ start steps older than the newest, so it is weighted forgetting^k
         first = ca.mtimes(X, start - ca.vertcat(start[1:], 0))
-        data += ca.sumsqr(scale * (first - xi)) * ca.fmax(ca.mmax(w), 0)
+        data += ca.sumsqr(scale * (first - xi)) * s.forgetting ** (N + 1 - ca.sum1(start))
         decision = ca.vertcat(z, xi)
         arrival_mean = ca.SX.sym("arrival_mean", n + l)
         arrival_info = ca.SX.sym("arrival_info", n + l, n + l)

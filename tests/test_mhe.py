@@ -281,3 +281,34 @@ def test_cramer_rao_bound_refuses_data_that_do_not_determine_the_parameter(cstr,
         cramer_rao_bound(cstr, X[0], U[:0], TRUE_DA, [0.01, 0.012])
     with pytest.raises(ModelError, match="positive"):
         cramer_rao_bound(cstr, X[0], U, TRUE_DA, [0.0, 0.012])
+
+
+@pytest.mark.parametrize("forgetting", [1.0, 0.5])
+def test_the_output_error_first_state_is_weighted_by_its_age(cstr, forgetting):
+    """Found by a review: the window's oldest measurement had the newest one's weight."""
+    import casadi as ca
+
+    from ccm_casadi.mhe import _window_objective
+
+    N, k = 6, 4
+    s = MheSettings(output_error=True, forgetting=forgetting, prior_weight=0.0)
+    scale, lo = np.ones(2), cstr.parameter_box[:, 0]
+    width = cstr.parameter_box[:, 1] - lo
+    decision, p, objective = _window_objective(cstr, N, s, scale, lo, width)
+    f = ca.Function("f", [decision, p], [objective])
+    rng = np.random.default_rng(0)
+    X, U = rng.uniform(0.2, 0.9, (N + 1, 2)), rng.uniform(-1, 1, (N, 1))
+    w = forgetting ** np.arange(N - 1, -1, -1.0)
+    w[:N - k] = 0.0
+    start = np.r_[np.ones(N - k + 1), np.zeros(k)]
+    z, xi = np.full(2, 0.5), X[N - k].copy()
+
+    def value(first):
+        Xe = X.copy()
+        Xe[N - k] = first  # read by the first-state term alone
+        prm = np.concatenate([Xe.reshape(-1), U.reshape(-1), w, z, start, np.zeros(4),
+                              np.zeros(16)])
+        return float(f(np.concatenate([z, xi]), prm))
+
+    added = value(xi + [0.1, 0.0]) - value(xi)
+    assert added == pytest.approx(forgetting ** k * 0.01 / w.sum(), rel=1e-9)
