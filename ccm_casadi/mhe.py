@@ -34,8 +34,10 @@ Newton method of :mod:`ccm_casadi.newton` on the same objective (exact
 gradient and Hessian from one CasADi Function, warm-started at the previous
 estimate), and IPOPT only when it fails. The problem being a small smooth
 bound-constrained least-squares fit, both reach the same minimiser (tested to
-1e-9); Newton needs two to four evaluations where IPOPT's setup alone costs
-more.
+1e-9 inside the box; with the minimiser on a face of the box IPOPT, an
+interior-point method, stops about 1e-6 inside it where the projected Newton
+method lands on it); Newton needs two to four evaluations where IPOPT's setup
+alone costs more.
 """
 
 from __future__ import annotations
