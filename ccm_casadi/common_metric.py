@@ -54,8 +54,12 @@ constant linear map of the decision vector; ``β`` is a ``cp.Parameter``, so
 the problem is compiled once and re-solved by the bisection. A β is
 *feasible* only when the solver returns a solution and that pair is verified
 by eigenvalues at every LMI point (its *witness rate* is at least
-``β − witness_tol``); infeasible statuses, inaccurate or failed solves and
-solver exceptions all count as infeasible, with the message kept. The SDP
+``β − witness_tol``); an ``optimal_inaccurate`` solve counts only when its
+pair passes that check, and infeasible statuses, failed solves and solver
+exceptions all count as infeasible, with the message kept. The LMIs hold at a
+lattice of states (exactly in ``u`` and ``r`` where they are affine), and at
+every transition of it, also those whose successor leaves the state box (the
+learned pair and the verifier ask ``x+ ∈ X``; the baseline is the stricter). The SDP
 status alone is not a certificate: each result is re-checked by
 :func:`ccm_casadi.certificate.certify` on a held-out grid.
 

@@ -326,19 +326,25 @@ def _certificate_block(verification) -> dict | None:
     return block
 
 
-def _verified_ratio(block) -> float | None:
-    """The learned pair's proved nominal β over the constant common metric's, both > 0.
+def _verified_ratio(block) -> tuple | None:
+    """Sound bounds of the ratio of the two metrics' minimum rates: ``(lower, upper)``.
 
-    Both come from the same branch and bound over the continuous nominal
-    domain; ``None`` when either was not verified or is not positive (a ratio
-    of non-positive lower bounds says nothing).
+    The ratio is ``β*_pair / β*_common`` of the minimum nominal rates over the
+    continuous domain. The verifier proves ``β*_pair ≥ verified_beta`` and the
+    falsifier's worst point found is a rate, so ``β*_common ≤ falsified_worst``:
+    ``lower = pair's proved β / common's worst point found`` and, likewise,
+    ``upper = pair's worst point found / common's proved β``. ``None`` unless
+    both proved bounds are positive (a ratio of rates that may be ≤ 0 says
+    nothing). A ratio of the two proved bounds alone would bound nothing.
     """
     if not block or not block.get("common_metric"):
         return None
-    mine, theirs = block.get("verified_beta"), block["common_metric"].get("verified_beta")
+    common = block["common_metric"]
+    mine, theirs = block.get("verified_beta"), common.get("verified_beta")
     if mine is None or theirs is None or not (mine > 0 and theirs > 0):
         return None
-    return float(mine) / float(theirs)
+    return (float(mine) / float(common["falsified_worst"]),
+            float(block["falsified_worst"]) / float(theirs))
 
 
 def _json_default(o):
@@ -497,14 +503,15 @@ def _sweep_block(sweep) -> dict:
                                 for r, b in zip(sweep.R, sweep.beta, strict=True)]}
 
 
-def _common_block(common, cert_true, analysis: RunAnalysis) -> dict:
+def _common_block(common, cert, analysis: RunAnalysis) -> dict:
     res, sweep, ccert = common["result"], common["sweep"], common["certificate"]
+    # sampled, like for like: both metrics' worst rates on the same held-out grid of the box
+    theirs = ccert.worst_rate if ccert else float(res.beta)
     block = {"beta_common": float(res.beta), "beta_sdp_range": None,
              "beta_common_heldout_worst": ccert.worst_rate if ccert else None,
              "beta_common_heldout_fraction": ccert.fraction if ccert else None,
-             # sampled: the learned pair's worst held-out rate, not a proved one
-             "sampled_rate_ratio": cert_true.worst_rate / float(res.beta)
-             if res.feasible else None,
+             "sampled_rate_ratio": cert.worst_rate / theirs
+             if res.feasible and theirs > 0 else None,
              "sdp": {"lmis": res.n_lmis, "variables": res.n_variables,
                      "constraints": res.n_constraints, "bisection_steps": res.bisection_steps,
                      "solve_seconds": res.solve_seconds, "reduction": res.reduction}}
@@ -648,9 +655,11 @@ def write_report(out: Path, *, scenario, cert, cert_true, robust, beta_certified
     summary = _summary(scenario, analysis, cert, cert_true, robust, beta_certified, beta_run,
                        training_log, network, loop, loop_off, true_ref, timings, verification)
     if common is not None:
-        summary["common_metric"] = _common_block(common, cert_true, analysis)
-        summary["common_metric"]["verified_rate_ratio"] = _verified_ratio(
-            summary.get("certificate"))
+        summary["common_metric"] = _common_block(common, cert, analysis)
+        bounds = _verified_ratio(summary.get("certificate"))
+        summary["common_metric"]["verified_rate_ratio"] = None if bounds is None else bounds[0]
+        summary["common_metric"]["verified_rate_ratio_upper"] = (None if bounds is None
+                                                                 else bounds[1])
     if c_export is not None:
         summary["c_export"] = _c_export_block(c_export)
     if analysis.lemma_summary is not None:

@@ -10,6 +10,7 @@ them in order.
 from __future__ import annotations
 
 import inspect
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -297,8 +298,9 @@ def _common_verified(label: str, cm: dict, pair_beta: float) -> str:
     A bound ``≤ 0`` proves no contraction, so two of them are not compared.
     """
     vb = cm["verified_beta"]
-    text = (f"The {label}, verified by the same verifier: proved {lower_text(vb)}, worst point "
-            f"found {upper_text(cm['falsified_worst'])} ({cm['boxes']} boxes).")
+    text = (f"The {label}, verified by the same verifier: "
+            + (f"proved {lower_text(vb)}" if np.isfinite(vb) else "nothing proved")
+            + f", worst point found {upper_text(cm['falsified_worst'])} ({cm['boxes']} boxes).")
     if not max(vb, pair_beta) > 0:
         return text + (" Neither this bound nor the learned pair's "
                        f"({lower_text(pair_beta)}) is positive: neither proves contraction, so "
@@ -403,19 +405,23 @@ def common_baseline(ctx: ReportContext) -> list:
             else f"none (no pair at β = {res.settings.beta_low:g})")
     L = [f"## Baseline: one common metric for the whole box (CVXPY + {solver})\n",
          f"{res.message}\n", "| quantity | value |\n|---|---|",
-         f"| β_common (constant W = M⁻¹, constant Y = K W, bisection) | {beta} |"]
+         f"| β_common (constant W = M⁻¹, constant Y = K W, bisection; the LMIs hold at a "
+         f"lattice of states, so sampled in x) | {beta} |"]
     if ccert is not None:
         L.append(f"| β_common re-checked on the same held-out grid | {ccert.held}/{ccert.points}"
                  f" hold, worst rate {ccert.worst_rate:.4f} |")
     L += _sweep_rows(ctx.scenario, sweep)
     L += [f"| learned pair: worst rate on the held-out grid (sampled) at the true parameter / "
           f"over the whole box | {ctx.cert_true.worst_rate:.4f} / {cert.worst_rate:.4f} |",
-          f"| sampled rate ratio (the learned pair's worst held-out rate at the true parameter"
-          f" / β_common) | {_fmt(cm['sampled_rate_ratio'], '.3f')} |"]
+          f"| sampled rate ratio (worst rate on the held-out grid over the whole box: the "
+          f"learned pair's / the common metric's) | {_fmt(cm['sampled_rate_ratio'], '.3f')} |"]
     if cm.get("verified_rate_ratio") is not None:
-        L.append(f"| **verified rate ratio** (the learned pair's proved β / the constant common "
-                 f"metric's proved β, the same verifier over the continuous nominal domain) | "
-                 f"{cm['verified_rate_ratio']:.3f} |")
+        L.append(f"| **proved rate ratio** (of the two metrics' minimum rates over the "
+                 f"continuous nominal domain: at least the learned pair's proved β over the "
+                 f"constant common metric's worst point found, at most the pair's worst point "
+                 f"found over the common metric's proved β) | **≥ "
+                 f"{_floor3(cm['verified_rate_ratio'])}** (≤ "
+                 f"{_ceil3(cm['verified_rate_ratio_upper'])}) |")
     aff, acert = common.get("affine"), common.get("affine_certificate")
     if aff is not None and aff.feasible and acert is not None:
         L.append(f"| common W(x), Y(x) affine in the state (κ = {aff.kappa:g}): SDP β / held-out"
@@ -460,16 +466,17 @@ def _comparison_remarks(ctx: ReportContext) -> list:
         text = (f"**Plainly:** on this scenario the common metric's closed loop converges "
                 f"{pace} the parameter-dependent one's (observed rate ratio {orr:.3f}).")
         if vrr is not None and vrr > 1:
-            text += (" The parameter-dependent metric's advantage here is in what is proved "
-                     f"(verified rate ratio {vrr:.3f}), not in the observed convergence.")
+            text += (" The parameter-dependent metric's advantage over the *constant* common "
+                     "metric here is in what is proved (the ratio of the two minimum rates is "
+                     f"provably at least {_floor3(vrr)}), not in the observed convergence.")
         elif srr is not None and srr > 1:
-            text += (" The parameter-dependent metric's advantage here is in the sampled "
-                     f"rates only (sampled rate ratio {srr:.3f}; no verified ratio: a rate "
-                     "is not proved), not in the observed convergence.")
+            text += (" The parameter-dependent metric's advantage over the *constant* common "
+                     f"metric here is in the sampled rates only (sampled rate ratio {srr:.3f}; "
+                     "no proved ratio: a rate is not proved), not in the observed convergence.")
         else:
-            text += (" The parameter-dependent metric's sampled rate ratio is "
-                     f"{_fmt(srr, '.3f')} and its verified one {_fmt(vrr, '.3f')}: no "
-                     "advantage either.")
+            text += (" The parameter-dependent metric's sampled rate ratio over the constant "
+                     f"common metric is {_fmt(srr, '.3f')} and its proved one "
+                     f"{_fmt(vrr, '.3f')}: no advantage either.")
         L.append(text + "\n")
     if irr is not None and irr > 1:
         L.append(f"The learned controller's integral of absolute error is {irr:.2f}× the common "
@@ -482,15 +489,55 @@ def _comparison_remarks(ctx: ReportContext) -> list:
                  f"parameter reaches {acert.worst_rate:.4f} over the whole box on the held-out "
                  f"grid, more than the learned pair's worst held-out rate "
                  f"{ctx.cert.worst_rate:.4f}.\n")
+    L += _affine_remark(s.get("certificate") or {})
     ps = s["plant_at_setpoint"]
     if ps["controllability"] < 0.05:
         L.append(f"At the last setpoint the plant's slowest open-loop pole is "
                  f"{ps['slowest']:.3f} per step and the plant is nearly uncontrollable there "
                  f"(smallest/largest singular value of [B, AB, …] = {ps['controllability']:.2g}),"
                  " so both closed loops settle at a pace the plant sets; the observed ratio "
-                 "answers how fast the loops actually converge, the verified ratio what each "
-                 "proved rate guarantees over the continuous domain.\n")
+                 "answers how fast the loops actually converge"
+                 + (", the proved ratio what each proved rate guarantees over the continuous "
+                    "domain" if vrr is not None else "") + ".\n")
     return L
+
+
+def _affine_remark(block: dict) -> list:
+    """Where the state-dependent common metric's worst point found is not below the pair's.
+
+    The paper's common pair is any ``(M, K)`` that works for every ``r``, so a
+    metric affine in the state is in its class: when the falsifier finds no
+    point of it below the learned pair's worst, the sampled evidence does not
+    put the learned pair ahead of it, whatever the constant metric says.
+    """
+    aff = block.get("affine_metric")
+    if not aff or block.get("falsified_worst") is None or aff.get("falsified_worst") is None:
+        return []
+    mine, theirs = block["falsified_worst"], aff["falsified_worst"]
+    if not theirs >= mine:
+        return []
+    return [f"On the continuous domain the common metric affine in the state has its worst "
+            f"point found at {upper_text(theirs)}, not below the learned pair's "
+            f"{upper_text(mine)} (both sampled; its proved bound: "
+            f"{_proved_text(aff['verified_beta'], aff.get('boxes'))}): the evidence does not "
+            "put the learned pair ahead of a common metric that depends on the state.\n"]
+
+
+def _floor3(v: float) -> str:
+    """``v`` rounded down to three decimals (a lower bound stays one)."""
+    return f"{math.floor(v * 1000) / 1000:.3f}"
+
+
+def _ceil3(v: float) -> str:
+    """``v`` rounded up to three decimals (an upper bound stays one)."""
+    return f"{math.ceil(v * 1000) / 1000:.3f}"
+
+
+def _proved_text(vb: float, boxes) -> str:
+    """A proved bound as written, or that nothing was proved within the budget."""
+    if np.isfinite(vb):
+        return lower_text(vb)
+    return f"nothing proved within {boxes} boxes" if boxes else "nothing proved"
 
 
 def _eigenvalues(ps) -> str:

@@ -120,20 +120,25 @@ def test_robust_shortfall_names_the_designed_rate():
     assert "paper" not in text
 
 
-def test_rate_ratio_is_verified_only_from_two_proved_rates():
-    common = {"verified_beta": 0.2}
-    assert report._verified_ratio({"verified_beta": 0.26, "common_metric": common}) == \
-        pytest.approx(1.3)
+def test_rate_ratio_bounds_come_from_proved_bounds_and_worst_points():
+    """Found by a review: the ratio of two proved lower bounds was called verified; it
+    bounds nothing. The ratio of the minima lies between proved / worst and worst / proved."""
+    common = {"verified_beta": 0.2, "falsified_worst": 0.21}
+    lower, upper = report._verified_ratio({"verified_beta": 0.26, "falsified_worst": 0.27,
+                                           "common_metric": common})
+    assert lower == pytest.approx(0.26 / 0.21) and upper == pytest.approx(0.27 / 0.2)
     for block in (None, {"verified_beta": 0.26}, {"verified_beta": -np.inf,
                                                   "common_metric": common},
                   {"verified_beta": 0.26, "common_metric": {"verified_beta": -0.1}}):
         assert report._verified_ratio(block) is None
+    assert sections._floor3(1.2869) == "1.286" and sections._ceil3(1.3431) == "1.344"
 
 
 @pytest.mark.parametrize("vrr, srr, words", [
-    (1.3, 1.4, "what is proved (verified rate ratio 1.300)"),
-    (None, 1.4, "in the sampled rates only (sampled rate ratio 1.400; no verified ratio"),
-    (None, 0.9, "sampled rate ratio is 0.900 and its verified one —: no advantage")])
+    (1.3, 1.4, "over the *constant* common metric here is in what is proved (the ratio of "
+               "the two minimum rates is provably at least 1.300)"),
+    (None, 1.4, "in the sampled rates only (sampled rate ratio 1.400; no proved ratio"),
+    (None, 0.9, "common metric is 0.900 and its proved one —: no advantage")])
 def test_comparison_remarks_call_a_ratio_verified_only_when_it_is(vrr, srr, words):
     summary = {"common_metric": {"observed_rate_ratio": 1.0, "iae_ratio": None,
                                  "verified_rate_ratio": vrr, "sampled_rate_ratio": srr}}
@@ -199,3 +204,17 @@ def test_lemma_paragraph_writes_the_verified_robust_rate_rounded_down(unmatched)
     # to nearest this would read 0.2125, above the proved bound
     assert "the verified robust rate β_ℓ ≥ 0.2124 and" in text
     assert "0.2125" not in text
+
+
+@pytest.mark.parametrize("affine_worst, words", [
+    (0.2692, "worst point found at 0.2692, not below the learned pair's 0.2678 (both sampled; "
+             "its proved bound: nothing proved within 200000 boxes)"),
+    (0.2600, None)])
+def test_a_state_dependent_common_metric_not_behind_the_pair_is_said(affine_worst, words):
+    """Found by a review: the report named the pair's advantage over the constant metric
+    alone while the affine common metric's worst point found was above the pair's."""
+    block = {"falsified_worst": 0.26775,
+             "affine_metric": {"verified_beta": -np.inf, "falsified_worst": affine_worst,
+                               "boxes": 200000}}
+    text = " ".join(sections._affine_remark(block))
+    assert (words in text) if words else text == ""
