@@ -359,7 +359,8 @@ class GeodesicController:
             _check_inputs(x, x_ref, u_ref, r_hat, (n, n, m, l))
         zero = np.zeros(self.n_interior)
         if np.array_equal(x, x_ref):
-            stats = SolverStats("none", True, "x_equals_reference", 0, 0.0)
+            stats = SolverStats("none", True, "x_equals_reference", 0,
+                                time.perf_counter() - start)
             return self._result(zero, x, x_ref, u_ref, r_hat, True, False, stats, start)
         newton_iterations, failed = 0, ""
         if self._fast is not None:

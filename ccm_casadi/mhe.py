@@ -469,6 +469,8 @@ class MovingHorizonEstimator:
         U = np.asarray(inputs, dtype=float)
         if U.ndim == 1 and m == 1:
             U = U.reshape(-1, 1)
+        if X.ndim == 1 and n == 1:  # a one-state plant's states as a plain vector, as its inputs
+            X = X.reshape(-1, 1)
         if X.ndim != 2 or X.shape[1] != n or U.ndim != 2 or U.shape[1] != m \
                 or X.shape[0] != U.shape[0] + 1:
             return (None, f"states {X.shape} and inputs {U.shape} are not (k+1, {n}) and "

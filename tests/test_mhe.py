@@ -312,3 +312,17 @@ def test_the_output_error_first_state_is_weighted_by_its_age(cstr, forgetting):
 
     added = value(xi + [0.1, 0.0]) - value(xi)
     assert added == pytest.approx(forgetting ** k * 0.01 / w.sum(), rel=1e-9)
+
+
+def test_a_one_state_plant_takes_its_states_as_a_plain_vector():
+    """Found by a review: 1-D inputs were taken for m = 1, 1-D states for n = 1 were not."""
+    import casadi as ca
+
+    plant = Model(lambda x, r: (0.9 * x + 0.1 * r[0], ca.DM.ones(1, 1) * 0.1), [[-2, 2]],
+                  [[-1, 1]], [[0.0, 2.0]], 1.0, name="scalar")
+    u = np.sin(np.arange(8.0))
+    x = [0.0]
+    for v in u:
+        x.append(0.9 * x[-1] + 0.1 * 1.3 + 0.1 * v)
+    res = MovingHorizonEstimator(plant, 8).step(np.array(x), u, [0.5])
+    assert res.success and res.estimate[0] == pytest.approx(1.3, abs=1e-6)
