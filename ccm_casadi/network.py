@@ -21,7 +21,7 @@ import numpy as np
 
 from .errors import ConfigError
 from .model import Model
-from .values import is_integral
+from .values import is_integer, is_integral
 
 __all__ = ["MetricNetwork"]
 
@@ -52,8 +52,7 @@ class MetricNetwork:
 
     def __post_init__(self):
         widths = list(self.hidden_layers)
-        if not widths or any(isinstance(h, (bool, np.bool_)) or not isinstance(
-                h, (int, np.integer)) or h < 1 for h in widths):
+        if not widths or any(not is_integer(h) or h < 1 for h in widths):
             raise ConfigError(f"hidden_layers must be a non-empty list of positive integers, "
                               f"got {self.hidden_layers!r}")
         # 0 is allowed (M = L Lᵀ, not uniformly positive definite: the verifier proves nothing)
