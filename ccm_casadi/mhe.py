@@ -526,7 +526,7 @@ class MovingHorizonEstimator:
         window starts at its first finite state (earlier steps are dropped), and
         the inputs must all be finite (the states are simulated through them).
         """
-        n_valid = self.settings.min_steps
+        least = self.settings.min_steps
         Xw, Uw = X[X.shape[0] - k - 1:], U[U.shape[0] - k:]
         bad_x = ~np.all(np.isfinite(Xw), axis=1)
         if self.settings.output_error:
@@ -538,9 +538,9 @@ class MovingHorizonEstimator:
         else:
             bad_u = ~np.all(np.isfinite(Uw), axis=1)
             usable = ~(bad_x[:-1] | bad_x[1:] | bad_u)
-        if int(np.sum(usable)) < n_valid:
+        if int(np.sum(usable)) < least:
             return (f"{int(np.sum(usable))} usable measured steps in the window (the others "
-                    f"read a non-finite measurement), at least {n_valid} needed")
+                    f"read a non-finite measurement), at least {least} needed")
         Xw = np.where(bad_x[:, None], self._x_fill, Xw)
         Uw = np.where(np.isfinite(Uw), Uw, self._u_fill)
         return Xw, Uw, usable

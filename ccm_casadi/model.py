@@ -254,9 +254,9 @@ class Model:
                     f"{successors.shape[1:]} entries, for a plant of {n} states, {self.m} "
                     f"inputs, {self.l} parameters")
         boxes = np.vstack([self.state_box, self.input_box, self.parameter_box])
-        ours = box_points(boxes, points.shape[0])
+        expected = box_points(boxes, points.shape[0])
         width = np.maximum(boxes[:, 1] - boxes[:, 0], 1e-300)
-        if not np.all(np.abs(points - ours) <= 1e-12 * (width + np.abs(ours))):
+        if not np.all(np.abs(points - expected) <= 1e-12 * (width + np.abs(expected))):
             return "the saved points are not those of this plant's boxes (another box)"
         ours = self._successors(points)
         scale = np.maximum(np.maximum(np.abs(ours), np.abs(successors)), 1.0)
